@@ -1,0 +1,43 @@
+"""The controller interface shared by every controller in phalanx.
+
+A controller is an immutable pytree with two methods:
+
+- ``init(meas, signals) -> state``: its internal state (a pytree) at t = 0,
+- ``step(t, state, meas, signals) -> (u, dstate, aux)``: the command ``u`` (N, 2)
+  = (F [N], tau [N m]) per robot, the time derivative of its state (same pytree as
+  ``state``) and a dict of per-robot diagnostics (arrays with leading axis N) that
+  the simulator records.
+
+``meas`` is a :class:`phalanx.sensing.Measurement` (possibly noisy) and ``signals``
+a :class:`Signals` computed from it: the formation gradient f and its rate f'. A
+controller is built from its own model parameters (e.g. a guess of m and J); it is
+never handed the plant, so it cannot read the true mass or inertia.
+
+In the ``continuous`` loop the state is integrated with the plant (RK4); in the
+``sampled`` loop it advances once per control period by forward Euler.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Protocol
+
+from jax import Array
+
+from ..sensing import Measurement
+
+
+class Signals(NamedTuple):
+    """Formation signals from measured positions: f (N, 2) [m^3] eq. (5), fdot (N, 2), eq. (26)."""
+
+    f: Array
+    fdot: Array
+
+
+class Controller(Protocol):
+    """init + step; see the module docstring."""
+
+    def init(self, meas: Measurement, signals: Signals) -> Any: ...
+
+    def step(
+        self, t: Array, state: Any, meas: Measurement, signals: Signals
+    ) -> tuple[Array, Any, dict[str, Array]]: ...

@@ -1,0 +1,84 @@
+"""Feedback linearization with a model of the dynamics, eq. (28) (Example I).
+
+    u_i = G_i^{-1}(theta_i) (H_i - f'_i - k1 e'_i - k2 e_i)                       (28)
+
+with the formation error (24)-(25)
+
+    e_i = z_i - z_ref_i + int_0^t f_i dt,    e'_i = z'_i + f_i,
+
+so that ``e'' + k1 e' + k2 e = 0`` (27) when the model is exact. ``z_ref = 0`` is the
+paper's start e(0) = z(0) (the formation's centroid is driven to the origin);
+``z_ref = z(0)`` gives e(0) = 0 and keeps the centroid where it began.
+
+``G`` is the corrected input matrix (13) built from the controller's *model*
+``m_model``, ``J_model``; with the true values this is Example I, with wrong values it is
+the "same wrong m and J" baseline.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..lookahead import h_term, input_matrix_inverse
+from ..sensing import Measurement
+from .base import Signals
+
+ERROR_STARTS = ("paper", "zero")
+
+
+class ErrorState(NamedTuple):
+    """integral: (N, 2) int_0^t f dt; z_ref: (N, 2) subtracted from z in e, eq. (24)."""
+
+    integral: Array
+    z_ref: Array
+
+
+def init_error_state(meas: Measurement, error_start: str) -> ErrorState:
+    z_ref = jnp.zeros_like(meas.z) if error_start == "paper" else meas.z
+    return ErrorState(jnp.zeros_like(meas.z), z_ref)
+
+
+def formation_error(es: ErrorState, meas: Measurement, signals: Signals) -> tuple[Array, Array]:
+    """(e, e') of eqs (24)-(25), each (N, 2)."""
+    e = meas.z - es.z_ref + es.integral
+    edot = meas.zdot + signals.f
+    return e, edot
+
+
+@dataclasses.dataclass(frozen=True)
+class FeedbackLinearization:
+    """Controller (28). k1, k2: gains of (27); m_model, J_model, L: (N,) model [kg, kg m^2, m]."""
+
+    k1: Array
+    k2: Array
+    m_model: Array
+    J_model: Array
+    L: Array
+    error_start: str = "paper"
+
+    def init(self, meas: Measurement, signals: Signals) -> ErrorState:
+        return init_error_state(meas, self.error_start)
+
+    def step(self, t, state: ErrorState, meas: Measurement, signals: Signals):
+        e, edot = formation_error(state, meas, signals)
+        v = -signals.fdot - self.k1 * edot - self.k2 * e
+
+        def one(theta, omega, qdot, vi, m, J, L):
+            H = h_term(theta, omega, qdot)
+            return input_matrix_inverse(theta, m, J, L) @ (H + vi)
+
+        u = jax.vmap(one)(meas.theta, meas.omega, meas.zdot, v, self.m_model, self.J_model, self.L)
+        dstate = ErrorState(integral=signals.f, z_ref=jnp.zeros_like(state.z_ref))
+        return u, dstate, {"e": e, "edot": edot, "integral": state.integral}
+
+
+jax.tree_util.register_dataclass(
+    FeedbackLinearization,
+    data_fields=["k1", "k2", "m_model", "J_model", "L"],
+    meta_fields=["error_start"],
+)
