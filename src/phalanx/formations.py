@@ -224,3 +224,14 @@ def fit_similarity(z: np.ndarray, target: np.ndarray) -> np.ndarray:
     u, _, vt = np.linalg.svd((t - tc).T @ (z - zc))
     rot = u @ vt
     return (t - tc) @ rot + zc
+
+
+def points_from_distances(dist: np.ndarray) -> np.ndarray:
+    """Planar points (N, 2) whose distances best match a table (classical MDS), for drawing."""
+    d2 = np.asarray(dist, float) ** 2
+    n = d2.shape[0]
+    c = np.eye(n) - np.ones((n, n)) / n
+    b = -0.5 * c @ d2 @ c
+    w, v = np.linalg.eigh(b)
+    idx = np.argsort(w)[::-1][:2]
+    return v[:, idx] * np.sqrt(np.maximum(w[idx], 0.0))

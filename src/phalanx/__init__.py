@@ -1,0 +1,33 @@
+"""phalanx: formation control of swarms of nonholonomic differential-drive robots.
+
+The public API (everything else may move):
+
+>>> import phalanx
+>>> scenario = phalanx.load_scenario("examples/paper/example1.toml")
+>>> result = phalanx.run(scenario)
+>>> result.metrics["final_potential"]
+
+Float64 is used when a scenario asks for it (the default): :func:`run` enables
+``jax_enable_x64`` for that; importing phalanx changes no JAX setting.
+"""
+
+__version__ = "0.1.0"
+
+from .errors import PhalanxError, ResultFileError, ScenarioError  # noqa: E402
+from .results import Result, load_result  # noqa: E402
+from .runner import run  # noqa: E402
+from .scenario import Scenario, build, load_scenario, scenario_from_dict  # noqa: E402
+
+__all__ = [
+    "PhalanxError",
+    "Result",
+    "ResultFileError",
+    "Scenario",
+    "ScenarioError",
+    "__version__",
+    "build",
+    "load_result",
+    "load_scenario",
+    "run",
+    "scenario_from_dict",
+]

@@ -1,0 +1,65 @@
+"""Run a scenario: build, simulate, measure. The one call behind ``phalanx run``."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .results import Result, trajectory_to_dataset
+from .scenario import BuiltRun, Scenario, build, load_scenario
+
+# Extra metrics by controller kind: fn(built, traj) -> dict (e.g. the H-infinity criterion (46)).
+EXTRA_METRICS: dict[str, object] = {}
+
+
+def metrics_of(built: BuiltRun, traj) -> dict:
+    from .metrics import compute_metrics
+
+    nv = max(int(traj.n_valid), 1)
+    cfg = built.cfg
+    m = compute_metrics(
+        np.asarray(traj.t)[:nv],
+        np.asarray(traj.plant)[:nv],
+        np.asarray(traj.u)[:nv],
+        np.asarray(traj.potential)[:nv],
+        np.asarray(built.system.robots.L),
+        built.system.formation.shape_pairs(),
+        status=int(traj.status),
+        t_fail=float(traj.t_fail),
+        robot_fail=int(traj.robot_fail),
+        loop=cfg.loop,
+        dt=cfg.dt,
+        substeps=cfg.substeps,
+    )
+    kind = built.scenario.controller_config().kind
+    if kind in EXTRA_METRICS:
+        m.update(EXTRA_METRICS[kind](built, traj))
+    return m
+
+
+def simulate_built(built: BuiltRun):
+    """Compile and run; returns (Trajectory, wall seconds incl. compilation)."""
+    import jax
+
+    from .simulate import simulate_jit
+
+    t0 = time.perf_counter()
+    traj = simulate_jit(built.system, built.plant0, built.key, built.cfg)
+    jax.block_until_ready(traj)
+    return traj, time.perf_counter() - t0
+
+
+def run(scenario: Scenario | str) -> Result:
+    """Simulate a scenario (object or TOML path) and return its :class:`Result`.
+
+    The result holds the trajectory as an xarray Dataset (``result.dataset``) and the
+    metrics dict (``result.metrics``, including ``wall_time_s``).
+    """
+    s = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
+    built = build(s)
+    traj, wall = simulate_built(built)
+    metrics = metrics_of(built, traj)
+    metrics["wall_time_s"] = wall
+    ds = trajectory_to_dataset(traj, built, metrics)
+    return Result(ds, metrics)
