@@ -199,6 +199,20 @@ def write_summary(rows: dict, out: Path) -> None:
     (out / "summary.md").write_text("\n".join(lines) + "\n")
 
 
+def _register_commands() -> None:
+    """Add the commands of every module in :mod:`phalanx.commands`."""
+    import importlib
+    import pkgutil
+
+    from . import commands
+
+    for mod in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        importlib.import_module(f"{commands.__name__}.{mod.name}").register(app)
+
+
+_register_commands()
+
+
 def main() -> None:
     """Console entry point: user errors as one line, exit code 2."""
     debug = "--debug" in sys.argv[1:]
