@@ -107,7 +107,7 @@ class PolynomialFormation:
         g = self.kappa * (r2 - self.c)
         gd = self.kappa * 2.0 * jnp.sum(z * zdot, axis=-1)
         f = f + 4.0 * g[:, None] * z
-        fd = fd + 4.0 * (2.0 * gd[:, None] * z + g[:, None] * zdot)
+        fd = fd + 4.0 * (gd[:, None] * z + g[:, None] * zdot)
         return f, fd
 
     def shape_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,0 +1,23 @@
+"""Tests run in float64 (as the CLI and scenario runner do)."""
+
+import jax
+import numpy as np
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+PAPER_POSES = np.array(
+    [
+        [0.6, -0.8, 0.3],
+        [0.9, 0.4, 2.0],
+        [-1.0, 1.0, -0.8],
+        [-0.5, -0.2, 1.2],
+        [0.1, 0.9, -2.5],
+        [-0.7, -0.9, 0.5],
+    ]
+)
+
+
+@pytest.fixture
+def paper_poses():
+    return PAPER_POSES.copy()
