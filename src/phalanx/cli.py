@@ -217,7 +217,9 @@ def main() -> None:
     """Console entry point: user errors as one line, exit code 2."""
     debug = "--debug" in sys.argv[1:]
     try:
-        app(standalone_mode=False)
+        rc = app(standalone_mode=False)
+        if isinstance(rc, int) and rc:
+            sys.exit(rc)
     except PhalanxError as e:
         if debug:
             raise
