@@ -63,3 +63,12 @@ def run(scenario: Scenario | str) -> Result:
     metrics["wall_time_s"] = wall
     ds = trajectory_to_dataset(traj, built, metrics)
     return Result(ds, metrics)
+
+
+def _hinf(built, traj) -> dict:
+    from .hinf import hinf_criterion
+
+    return hinf_criterion(built, traj)
+
+
+EXTRA_METRICS["adaptive_fuzzy_hinf"] = _hinf
