@@ -6,9 +6,26 @@ Applied to the controller's command before it reaches the plant. Per channel
     deadzone(c) = sign(c) max(|c| - b, 0),   then   clip(., -U, U).
 
 With wheel geometry (radius R, track W) the command is mapped to right and left
-wheel torques, ``tau_R = (F R + 2 tau R / W) / 2``, ``tau_L = (F R - 2 tau R / W) / 2``,
-saturated there and mapped back: ``F = (tau_R + tau_L) / R``,
-``tau = (tau_R - tau_L) W / (2 R)``.
+wheel torques (each wheel pushes with tau_w / R at +-W/2 from the axle centre):
+
+    tau_R = (F R + 2 tau R / W) / 2,     tau_L = (F R - 2 tau R / W) / 2,
+
+saturated there (each motor on its own, as a motor driver's current limit does) and
+mapped back:
+
+    F = (tau_R + tau_L) / R,     tau = (tau_R - tau_L) W / (2 R).
+
+Wheel speeds follow from the body velocities, ``w_R = (v + omega W / 2) / R`` and
+``w_L = (v - omega W / 2) / R``. With a wheel speed limit ``w_max`` (the no-load speed
+of a voltage-limited DC motor) the torque a wheel can deliver at speed ``w`` lies in the
+motor's speed-torque envelope
+
+    -tau_s min(1, 1 + w / w_max)  <=  tau_w  <=  tau_s min(1, 1 - w / w_max),
+
+with ``tau_s`` the stall torque (``wheel_torque_limit``): no torque is left to speed a
+wheel up at ``w = w_max``, so the wheel speeds stay within +-w_max; braking is always
+available. The envelope needs the plant state: it is applied when ``apply_actuators``
+is given ``plant`` (N, 5); without it only the constant torque limits act.
 """
 
 from __future__ import annotations
@@ -23,7 +40,9 @@ class Actuators(NamedTuple):
     """Actuator model, (N,) per robot; inf limits and zero dead-zones mean ideal actuators.
 
     force_limit [N], torque_limit [N m], force_deadzone [N], torque_deadzone [N m];
-    wheel_radius [m] and track [m] (0: no wheel mapping), wheel_torque_limit [N m].
+    wheel_radius [m] and track [m] (0: no wheel mapping), wheel_torque_limit [N m]
+    (the stall torque tau_s of each wheel's motor); max_wheel_speed [rad/s] (the no-load
+    speed w_max of the speed-torque envelope; None or inf: no envelope).
     """
 
     force_limit: Array
@@ -33,29 +52,70 @@ class Actuators(NamedTuple):
     wheel_radius: Array
     track: Array
     wheel_torque_limit: Array
+    max_wheel_speed: Array | None = None
 
 
 def ideal_actuators(n: int, dtype=jnp.float64) -> Actuators:
+    """Actuators that pass the command through unchanged, for n robots."""
     inf = jnp.full((n,), jnp.inf, dtype)
     zero = jnp.zeros((n,), dtype)
-    return Actuators(inf, inf, zero, zero, zero, zero, inf)
+    return Actuators(inf, inf, zero, zero, zero, zero, inf, None)
 
 
 def deadzone(c: Array, b: Array) -> Array:
+    """sign(c) max(|c| - b, 0)."""
     return jnp.sign(c) * jnp.maximum(jnp.abs(c) - b, 0.0)
 
 
-def apply_actuators(u: Array, a: Actuators) -> Array:
-    """Command u (N, 2) -> input reaching the plant (N, 2)."""
+def wheel_torques(u: Array, R: Array, W: Array) -> Array:
+    """(F, tau) (..., 2) -> (tau_R, tau_L) (..., 2) [N m] for wheel radius R [m], track W [m]."""
+    F, tau = u[..., 0], u[..., 1]
+    return jnp.stack([0.5 * (F * R + 2.0 * tau * R / W), 0.5 * (F * R - 2.0 * tau * R / W)], -1)
+
+
+def body_input(tw: Array, R: Array, W: Array) -> Array:
+    """(tau_R, tau_L) (..., 2) -> (F, tau) (..., 2), the inverse of :func:`wheel_torques`."""
+    tr, tl = tw[..., 0], tw[..., 1]
+    return jnp.stack([(tr + tl) / R, (tr - tl) * W / (2.0 * R)], -1)
+
+
+def wheel_speeds(v: Array, omega: Array, R: Array, W: Array) -> Array:
+    """(w_R, w_L) (..., 2) [rad/s] from forward speed v [m/s] and turn rate omega [rad/s]."""
+    return jnp.stack([(v + 0.5 * omega * W) / R, (v - 0.5 * omega * W) / R], -1)
+
+
+def motor_torque_bounds(w: Array, tau_s: Array, w_max: Array) -> tuple[Array, Array]:
+    """(lower, upper) torque [N m] a DC motor delivers at wheel speed w (speed-torque envelope).
+
+    upper = tau_s min(1, 1 - w / w_max), lower = -tau_s min(1, 1 + w / w_max); with
+    w_max = inf both are -+tau_s (a plain torque limit); with tau_s = inf, -+inf.
+    """
+    ratio = jnp.where(jnp.isfinite(w_max), w / jnp.where(jnp.isfinite(w_max), w_max, 1.0), 0.0)
+    finite = jnp.isfinite(tau_s)  # an envelope needs a finite stall torque
+    ts = jnp.where(finite, tau_s, 1.0)
+    upper = jnp.where(finite, ts * jnp.minimum(1.0, 1.0 - ratio), jnp.inf)
+    lower = jnp.where(finite, -ts * jnp.minimum(1.0, 1.0 + ratio), -jnp.inf)
+    return lower, upper
+
+
+def apply_actuators(u: Array, a: Actuators, plant: Array | None = None) -> Array:
+    """Command u (N, 2) -> input reaching the plant (N, 2).
+
+    plant: (N, 5) states ``(x, y, theta, v, omega)``; when given (and ``a.max_wheel_speed``
+    is set) the wheel torques are held in the motors' speed-torque envelope.
+    """
     F = jnp.clip(deadzone(u[:, 0], a.force_deadzone), -a.force_limit, a.force_limit)
     tau = jnp.clip(deadzone(u[:, 1], a.torque_deadzone), -a.torque_limit, a.torque_limit)
     has_wheels = a.wheel_radius > 0
     R = jnp.where(has_wheels, a.wheel_radius, 1.0)
     W = jnp.where(has_wheels, a.track, 1.0)
-    tr = 0.5 * (F * R + 2.0 * tau * R / W)
-    tl = 0.5 * (F * R - 2.0 * tau * R / W)
-    tr = jnp.clip(tr, -a.wheel_torque_limit, a.wheel_torque_limit)
-    tl = jnp.clip(tl, -a.wheel_torque_limit, a.wheel_torque_limit)
-    Fw = (tr + tl) / R
-    tauw = (tr - tl) * W / (2.0 * R)
-    return jnp.stack([jnp.where(has_wheels, Fw, F), jnp.where(has_wheels, tauw, tau)], axis=1)
+    tw = wheel_torques(jnp.stack([F, tau], -1), R, W)  # (N, 2)
+    tau_s = a.wheel_torque_limit[:, None]
+    if plant is not None and a.max_wheel_speed is not None:
+        w = wheel_speeds(plant[:, 3], plant[:, 4], R, W)
+        lo, hi = motor_torque_bounds(w, tau_s, a.max_wheel_speed[:, None])
+    else:
+        lo, hi = -tau_s, tau_s
+    tw = jnp.clip(tw, lo, hi)
+    uw = body_input(tw, R, W)
+    return jnp.where(has_wheels[:, None], uw, jnp.stack([F, tau], axis=1))

@@ -15,7 +15,7 @@ from typing import Annotated, Literal
 
 import jax.numpy as jnp
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from ..errors import ScenarioError, pydantic_one_line
 
@@ -64,8 +64,127 @@ class FeedbackLinearizationConfig(ControllerConfig):
         )
 
 
+PositiveOrInf = Annotated[float, Field(gt=0)]
+
+
+class KinematicConfig(ControllerConfig):
+    """Kinematic look-ahead baseline (:mod:`phalanx.controllers.kinematic`): z'_ref = -k_f f,
+    (v_ref, w_ref) from (18), one-factor scaling into the velocity limits, PI velocity loop
+    F = m_hat (k_v e_v + k_i I_v), tau = J_hat (k_w e_w + k_i I_w).
+
+    limits: a robot preset whose max_speed, max_turn_rate, wheel geometry and
+    max_wheel_speed bound the commands (``none``: unlimited); max_speed [m/s],
+    max_turn_rate [rad/s], max_wheel_speed [rad/s] override single limits."""
+
+    kind: Literal["kinematic"]
+    k_f: Gain = 1.0
+    k_v: Gain = 10.0
+    k_w: Gain = 10.0
+    k_i: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 25.0
+    integral_limit: PositiveOrInf = 1.0
+    limits: str = "none"
+    max_speed: PositiveOrInf | None = None
+    max_turn_rate: PositiveOrInf | None = None
+    max_wheel_speed: PositiveOrInf | None = None
+    model: ModelGuess = ModelGuess()
+
+    @field_validator("limits")
+    @classmethod
+    def _limits(cls, v):
+        from ..robots import PRESETS
+
+        if v != "none" and v not in PRESETS:
+            raise ValueError(f"unknown robot preset: use 'none' or one of {', '.join(PRESETS)}")
+        return v
+
+    def build(self, *, m_true, J_true, L, n, dtype):
+        from ..robots import PRESETS
+        from .kinematic import KinematicLookahead
+
+        p = PRESETS.get(self.limits)
+
+        def pick(own, preset_value):
+            v = own if own is not None else preset_value
+            return np.inf if v is None else float(v)
+
+        vmax = pick(self.max_speed, p.max_speed if p else None)
+        wmax = pick(self.max_turn_rate, p.max_turn_rate if p else None)
+        wheel_max = pick(self.max_wheel_speed, p.max_wheel_speed if p else None)
+        R = p.wheel_radius if p and p.wheel_radius else 0.0
+        W = p.track if p and p.track else 0.0
+        m, J = self.model.values(m_true, J_true)
+
+        def a(x):
+            return jnp.asarray(np.broadcast_to(np.asarray(x, float), (n,)), dtype)
+
+        return KinematicLookahead(
+            k_f=jnp.asarray(self.k_f, dtype), k_v=jnp.asarray(self.k_v, dtype),
+            k_w=jnp.asarray(self.k_w, dtype), k_i=jnp.asarray(self.k_i, dtype),
+            integral_limit=jnp.asarray(self.integral_limit, dtype),
+            m_model=a(m), J_model=a(J), L=a(L), max_speed=a(vmax), max_turn_rate=a(wmax),
+            max_wheel_speed=a(wheel_max), wheel_radius=a(R), track=a(W),
+        )
+
+
+class PDGradientConfig(ControllerConfig):
+    """PD-plus-gradient baseline (:mod:`phalanx.controllers.pd_gradient`):
+    u = D T(theta)^T (-k_p f - k_d z'), D = diag(m_hat, J_hat / L^2) (``scaling = "model"``,
+    then D T^T = M_hat of (15)) or the identity (``"none"``). Passive for any positive model."""
+
+    kind: Literal["pd_gradient"]
+    kp: Gain = 15.0
+    kd: Gain = 15.0
+    scaling: Literal["model", "none"] = "model"
+    model: ModelGuess = ModelGuess()
+
+    def build(self, *, m_true, J_true, L, n, dtype):
+        from .pd_gradient import PDGradient
+
+        m, J = self.model.values(m_true, J_true)
+        return PDGradient(
+            k_p=jnp.asarray(self.kp, dtype), k_d=jnp.asarray(self.kd, dtype),
+            m_model=jnp.asarray(m, dtype), J_model=jnp.asarray(J, dtype),
+            L=jnp.asarray(L, dtype), scaling=self.scaling,
+        )
+
+
+class FuzzySMCConfig(ControllerConfig):
+    """Adaptive fuzzy sliding-mode baseline after reference [34] (our reconstruction,
+    :mod:`phalanx.controllers.fuzzy_smc`): s = z' + lam f; u = M_hat(theta) (-Theta^T xi(X)
+    - k_s s - eta s / max(|s|, phi)); Theta' = gamma (xi s^T - sigma Theta); xi: 8N rules
+    over the swarm's 4N states (two sets per variable)."""
+
+    kind: Literal["fuzzy_smc"]
+    lam: Gain = 1.0
+    k_s: Gain = 15.0
+    eta: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.5
+    phi: Gain = 0.05
+    gamma: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 15.0
+    sigma: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.01
+    position_slope: Gain = 3.0
+    velocity_slope: Gain = 10.0
+    model: ModelGuess = ModelGuess()
+
+    def build(self, *, m_true, J_true, L, n, dtype):
+        from .fuzzy_smc import FuzzySMC
+
+        m, J = self.model.values(m_true, J_true)
+
+        def a(x):
+            return jnp.asarray(x, dtype)
+
+        return FuzzySMC(
+            lam=a(self.lam), k_s=a(self.k_s), eta=a(self.eta), phi=a(self.phi),
+            gamma=a(self.gamma), sigma=a(self.sigma), position_slope=a(self.position_slope),
+            velocity_slope=a(self.velocity_slope), m_model=a(m), J_model=a(J), L=a(L),
+        )
+
+
 CONFIGS: dict[str, type[ControllerConfig]] = {
     "feedback_linearization": FeedbackLinearizationConfig,
+    "kinematic": KinematicConfig,
+    "pd_gradient": PDGradientConfig,
+    "fuzzy_smc": FuzzySMCConfig,
 }
 ALIASES = {"fl": "feedback_linearization"}
 
