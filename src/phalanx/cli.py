@@ -1,8 +1,11 @@
-"""The ``phalanx`` command line: run, validate, reproduce (and more, see ``phalanx --help``).
+"""The ``phalanx`` command line: run, validate, reproduce, plot, animate (and more, see
+``phalanx --help``).
 
 Every error a user can cause prints one line on stderr and exits with code 2; ``--debug``
-shows the traceback. A run that diverges writes everything computed up to the divergence
-and exits with code 3.
+(anywhere on the command line) shows the traceback. A run that diverges writes everything
+computed up to the divergence and exits with code 3. On a terminal, long runs show a
+progress bar on stderr (never with ``--quiet`` or ``--json``); ``--json`` prints only JSON
+on stdout.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ class UsageError(PhalanxError):
 def _main(
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks of errors.")] = False,
 ):
-    STATE["debug"] = debug
+    STATE["debug"] = STATE["debug"] or debug
 
 
 def _enable_x64():
@@ -62,16 +65,51 @@ def _say(msg: str, quiet: bool):
         typer.echo(msg, err=True)
 
 
-def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png") -> dict:
-    """Run one scenario and write result.nc, metrics.json and figures into out."""
-    from . import runner
-    from .plotting import write_run_figures
+def show_progress(quiet: bool = False, as_json: bool = False) -> bool:
+    """Progress bars only for a person at a terminal: not with --quiet or --json, not when
+    stderr is a file or a pipe (tests, scripts, CI), not with TERM=dumb."""
+    if quiet or as_json or os.environ.get("TERM") == "dumb":
+        return False
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):
+        return False
 
-    result = runner.run(scenario)
+
+def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png", on_progress=None,
+                  source: str | None = None, artifacts: dict | None = None) -> dict:
+    """Run one scenario and write result.nc, metrics.json, figures (``scenario.outputs.plots``),
+    animation.gif (``outputs.animation``) and report.html (``outputs.report``) into out.
+
+    on_progress(t_sim, steps, wall): called as the simulation advances (see
+    :mod:`phalanx.progress`). artifacts: a dict that receives the result, the figure paths
+    and the report's animation, for a report over several runs. Returns the metrics.
+    """
+    from . import runner
+    from .plotting import write_all_figures
+
+    if on_progress is None:
+        result = runner.run(scenario)
+    else:
+        from . import progress
+
+        result = progress.run(scenario, on_progress)
     result.save(out / "result.nc")
     result.write_metrics(out / "metrics.json")
-    if scenario.outputs.plots:
-        write_run_figures(result.dataset, out, fmt)
+    figures = write_all_figures(result.dataset, out, fmt) if scenario.outputs.plots else None
+    anim = None
+    if scenario.outputs.animation:
+        from .animation import animate
+
+        animate(result, out / "animation.gif")
+    if scenario.outputs.report:
+        from .animation import render_animation
+        from .report import REPORT_ANIMATION, write_report
+
+        anim, _ = render_animation(result, "gif", **REPORT_ANIMATION)
+        write_report(result, out, figures=figures, animation=anim, source=source)
+    if artifacts is not None:
+        artifacts.update(result=result, figures=figures, animation=anim, source=source)
     return result.metrics
 
 
@@ -89,21 +127,36 @@ def run(
     scenario: Annotated[Path, typer.Argument(help="Scenario TOML file.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("out"),
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON on stdout.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON on stdout (and nothing else).")] = False,
 ):
-    """Run a scenario: writes result.nc, metrics.json, trajectory.png, potential.png into OUT."""
+    """Run a scenario; write result.nc, metrics.json, figures and report.html into OUT.
+
+    The figures are trajectory.png, potential.png, shape_error.png, distances.png,
+    inputs.png, speeds.png and controller.png; animation.gif too when the scenario's
+    [outputs] asks for it. Exit code 3 if the run diverges (what was computed is written).
+    """
     from .scenario import load_scenario
 
     s = load_scenario(scenario)
     out = _out_dir(out)
     _enable_x64()
+    quiet = quiet or as_json
     _say(f"running {s.name} ({s.robots.count} robots, {s.simulation.duration:g} s, {s.simulation.loop} loop)", quiet)
-    metrics = run_to_folder(s, out, quiet=quiet)
+    if show_progress(quiet, as_json):
+        from .progress import ProgressBar
+
+        with ProgressBar() as bar:
+            cb = bar.start_run(s.name, s.simulation.duration, s.simulation.n_steps)
+            metrics = run_to_folder(s, out, quiet=quiet, on_progress=cb, source=str(scenario))
+            bar.finish_run()
+    else:
+        metrics = run_to_folder(s, out, quiet=quiet, source=str(scenario))
     if as_json:
         typer.echo(json.dumps(_json_safe(metrics)))
     elif not quiet:
         _print_metrics(metrics)
-        typer.echo(f"wrote {out}/result.nc, metrics.json and figures", err=True)
+        extra = " and report.html" if s.outputs.report else ""
+        typer.echo(f"wrote {out}/result.nc, metrics.json, figures{extra}", err=True)
     if metrics.get("diverged"):
         _report_divergence(metrics, s.name)
         raise typer.Exit(EXIT_DIVERGED)
@@ -157,30 +210,65 @@ SUMMARY_KEYS = (
 def reproduce(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("reproduce"),
     examples: Annotated[Path | None, typer.Option(help="Folder of scenario files (default: the paper's examples).")] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout (and nothing else).")] = False,
 ):
-    """Run every example of the paper and write figures and a summary table (Markdown, JSON)."""
+    """Run every example of the paper; write summary.md, summary.json and report.html.
+
+    Each example goes into OUT/NAME as with 'phalanx run'; report.html compares every
+    example with the paper's claims.
+    """
+    from .report import compare_with_paper, write_reproduce_report
     from .scenario import load_scenario
 
     folder = examples or paper_examples_dir()
+    if not Path(folder).is_dir():
+        raise UsageError(f"--examples {folder}: no such folder: give a folder of .toml scenario files")
     files = sorted(Path(folder).glob("*.toml"))
     if not files:
         raise UsageError(f"--examples {folder}: no .toml scenario files there")
     scenarios = [load_scenario(f) for f in files]  # validate all before running any
     out = _out_dir(out)
     _enable_x64()
-    rows = {}
+    quiet = quiet or as_json
+    rows, runs = {}, []
     t0 = time.perf_counter()
-    for s in scenarios:
-        _say(f"running {s.name} ...", quiet)
-        sub = _out_dir(out / s.name)
-        m = run_to_folder(s, sub, quiet=quiet)
-        rows[s.name] = {k: m.get(k) for k in SUMMARY_KEYS} | {"paper_figure": s.paper_figure}
-        if m.get("diverged"):
-            _report_divergence(m, s.name)
+    bar = None
+    if show_progress(quiet, as_json):
+        from .progress import ProgressBar
+
+        bar = ProgressBar(total_runs=len(scenarios)).__enter__()
+    try:
+        for f, s in zip(files, scenarios):
+            if bar is None:
+                _say(f"running {s.name} ...", quiet)
+            sub = _out_dir(out / s.name)
+            art: dict = {}
+            cb = bar.start_run(s.name, s.simulation.duration, s.simulation.n_steps) if bar else None
+            m = run_to_folder(s, sub, quiet=quiet, on_progress=cb, source=str(f), artifacts=art)
+            if bar:
+                bar.finish_run()
+            cmp = compare_with_paper(art["result"]) or {}
+            rows[s.name] = {k: m.get(k) for k in SUMMARY_KEYS} | {
+                "paper_figure": s.paper_figure,
+                "paper_claim": cmp.get("claim"),
+                "paper_claim_reproduced": cmp.get("reproduced"),
+            }
+            if s.outputs.report:
+                runs.append(art)
+            if m.get("diverged"):
+                _report_divergence(m, s.name)
+    finally:
+        if bar is not None:
+            bar.__exit__(None, None, None)
     write_summary(rows, out)
-    _say(f"wrote {out}/summary.md and summary.json ({time.perf_counter() - t0:.1f} s)", quiet)
-    if not quiet:
+    wall = time.perf_counter() - t0
+    if runs:
+        write_reproduce_report(runs, out, wall_s=wall)
+    _say(f"wrote {out}/summary.md, summary.json{' and report.html' if runs else ''} ({wall:.1f} s)", quiet)
+    if as_json:
+        typer.echo(json.dumps(_json_safe(rows)))
+    elif not quiet:
         typer.echo((out / "summary.md").read_text())
     if any(r["diverged"] for r in rows.values()):
         raise typer.Exit(EXIT_DIVERGED)
@@ -188,13 +276,15 @@ def reproduce(
 
 def write_summary(rows: dict, out: Path) -> None:
     (out / "summary.json").write_text(json.dumps(_json_safe(rows), indent=2) + "\n")
-    cols = ["example", "paper figure", *SUMMARY_KEYS]
+    cols = ["example", "paper figure", *SUMMARY_KEYS, "paper claim"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    verdict = {True: "reproduced", False: "not reproduced", None: ""}
     for name, r in rows.items():
         cells = [name, r.get("paper_figure") or ""]
         for k in SUMMARY_KEYS:
             v = r.get(k)
             cells.append("" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v)))
+        cells.append(verdict.get(r.get("paper_claim_reproduced"), ""))
         lines.append("| " + " | ".join(cells) + " |")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
 
@@ -213,33 +303,65 @@ def _register_commands() -> None:
 _register_commands()
 
 
-def main() -> None:
-    """Console entry point: user errors as one line, exit code 2."""
-    debug = "--debug" in sys.argv[1:]
+def _click_exception_types() -> tuple[type, ...]:
+    """Click's exception base classes: typer's vendored copy and click itself, if present."""
+    import importlib
+
+    found = []
+    for name in ("typer._click.exceptions", "click.exceptions"):
+        try:
+            found.append(importlib.import_module(name).ClickException)
+        except (ImportError, AttributeError):
+            pass
+    return tuple(found)
+
+
+def _usage_line(e) -> str:
+    """A click usage error as one line: what is wrong and where to look."""
+    msg = " ".join(str(e.format_message()).split()).replace("Value error, ", "").rstrip(".")
+    ctx = getattr(e, "ctx", None)
+    where = f": see '{ctx.command_path} --help'" if ctx is not None else ""
+    return f"error: {msg}{where}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: user errors as one line on stderr with exit code 2."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in args
+    if debug:  # accepted anywhere, not only before the command
+        args = [a for a in args if a != "--debug"]
+        STATE["debug"] = True
+    click_errors = _click_exception_types()
     try:
-        rc = app(standalone_mode=False)
+        rc = app(args=args, prog_name="phalanx", standalone_mode=False)
         if isinstance(rc, int) and rc:
             sys.exit(rc)
     except PhalanxError as e:
         if debug:
             raise
-        typer.echo(f"error: {e}", err=True)
+        typer.echo(f"error: {' '.join(str(e).split())}", err=True)
         sys.exit(EXIT_USER)
     except typer.Exit as e:
         sys.exit(e.exit_code)
     except typer.Abort:
         typer.echo("aborted", err=True)
         sys.exit(130)
-    except Exception as e:  # click usage errors
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        typer.echo("interrupted", err=True)
+        sys.exit(130)
+    except Exception as e:
+        if click_errors and isinstance(e, click_errors):
+            if type(e).__name__ == "NoArgsIsHelpError":  # bare 'phalanx': typer printed the help
+                sys.exit(EXIT_USER)
             if debug:
                 raise
-            e.show()
-            sys.exit(EXIT_USER)
+            typer.echo(_usage_line(e), err=True)
+            sys.exit(getattr(e, "exit_code", EXIT_USER) or EXIT_USER)
         if isinstance(e, OSError) and not debug:
-            typer.echo(f"error: {e.strerror or e}: {getattr(e, 'filename', '') or ''}", err=True)
+            where = getattr(e, "filename", None)
+            typer.echo(f"error: {e.strerror or e}{': ' + str(where) if where else ''}", err=True)
             sys.exit(EXIT_USER)
         raise
 
