@@ -56,8 +56,9 @@ def divergence_advice(cause: str, loop: str, dt: float, substeps: int) -> str:
     if loop == "sampled":
         return (
             f"the sampled loop at a control period of {dt:g} s ({1 / dt:g} Hz) is too slow for "
-            f"these robot parameters and gains: try dt = {dt / 10:g} s ({10 / dt:g} Hz), actuator "
-            "limits, lower gains, or the continuous loop"
+            f"these robot parameters and gains: try dt = {dt / 5:g} s ({5 / dt:g} Hz), actuator "
+            "limits, lower gains, or the continuous loop (with the paper's robots 100 Hz fails for "
+            "most starts in [-1, 1]^2 and 200 Hz works)"
         )
     return (
         f"RK4 at a step of {dt / substeps:g} s is unstable for this start: try dt = {dt / 5:g} s "
