@@ -177,7 +177,9 @@ class FrameRenderer:
         axp.tick_params(labelsize=7)
         axp.grid(True, alpha=0.3)
         dt = np.diff(self.t)
-        self._t_decimals = 2 if not len(dt) else int(min(4, max(1, math.ceil(-math.log10(max(float(dt.min()), 1e-9))))))
+        # enough decimals to tell consecutive records apart (dt = 0.01 s: two)
+        step = float(np.median(dt)) if len(dt) else 0.01
+        self._t_decimals = int(min(4, max(1, math.ceil(-math.log10(max(step, 1e-9)) - 1e-6))))
         # Blitting: draw the static parts (axes, ticks, legend, grey F(t)) once, then only the
         # moving artists on a copy of that background in each frame.
         self.moving = [self.ring, self.trails, *self.bodies, *(w for ws in self.wheels for w in ws),
@@ -302,7 +304,9 @@ def _prepare(run, *, fps, duration, max_frames, size, trail, until):
     if until is not None:
         if not (until > t[0] and math.isfinite(until)):
             raise AnimationError(f"until = {until}: use a time [s] after the start of the run")
-        ds = ds.isel(time=slice(0, int(np.searchsorted(t, until, side="right"))))
+        # times are sums of dt: allow for the rounding of "until = 1.0" against t = 1.0000000000000007
+        cut = int(np.searchsorted(t, until + 1e-9 * max(1.0, abs(until)), side="right"))
+        ds = ds.isel(time=slice(0, cut))
         t = ds["time"].values
     idx, fps, length = frame_plan(len(t), float(t[-1]) if len(t) else 0.0, fps=fps,
                                   duration=duration, max_frames=int(max_frames))

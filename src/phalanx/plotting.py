@@ -320,13 +320,13 @@ def _per_robot_lines(ax, t, a, ylabel, *, dashed=None, symlog=False):
     peak = float(np.nanmax(np.abs(a))) if a.size else 0.0
     if symlog and peak > 0:
         # Transients peak orders of magnitude above the tail: a symmetric log axis shows both.
-        ax.set_yscale("symlog", linthresh=max(peak * 1e-3, 1e-12))
+        ax.set_yscale("symlog", linthresh=max(peak * 1e-2, 1e-12))
 
 
 def plot_inputs(ds, title: str | None = None):
     """Force F [N] and torque tau [N m] reaching each robot after the actuators (solid) and,
     where they differ, as commanded (dashed), eq. (9). Symmetric log axes (linear within
-    0.1 % of the peak), since the start transient is orders of magnitude above the rest."""
+    1 % of the peak), since the start transient is orders of magnitude above the rest."""
     ds = as_dataset(ds)
     with style():
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(5.8, 5.0), sharex=True)

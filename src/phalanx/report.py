@@ -176,7 +176,9 @@ def _ds_metrics(run):
     from .plotting import as_dataset
 
     ds = as_dataset(run)
-    metrics = getattr(run, "metrics", None)
+    # a Result carries its metrics; a Dataset has them as JSON in its attributes (and an
+    # xarray attribute lookup would give that string for ds.metrics)
+    metrics = run.metrics if (ds is not run and isinstance(getattr(run, "metrics", None), dict)) else None
     if metrics is None:
         metrics = json.loads(ds.attrs.get("metrics", "{}"))
     return ds, metrics
