@@ -25,6 +25,7 @@ from __future__ import annotations
 import io
 import math
 import tempfile
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -262,7 +263,10 @@ def _write_mp4(frames, path: Path, fps: float, size: int) -> None:
         pix_fmt_out="yuv420p", quality=7, macro_block_size=16, ffmpeg_log_level="error",
         output_params=["-movflags", "+faststart"],
     )
-    w.send(None)
+    with warnings.catch_warnings():
+        # JAX warns on every fork; this one is fork + exec of ffmpeg (no Python in the child)
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+        w.send(None)  # starts ffmpeg
     try:
         for f in frames:
             w.send(np.ascontiguousarray(f))
