@@ -189,3 +189,28 @@ def test_presets_are_cited_and_consistent():
         np.testing.assert_allclose(p.max_speed, p.max_wheel_speed * p.wheel_radius, rtol=0.03)
         # turning in place at the wheel speed limit: w_max = 2 v_max / W (within 5 %)
         np.testing.assert_allclose(p.max_turn_rate, 2 * p.max_speed / p.track, rtol=0.05)
+
+
+def test_kinematic_speed_loop_follows_a_step_without_overshoot():
+    """b = 0.5 cancels the PI zero: v follows a step of v_ref as 5 / (s + 5)."""
+    from phalanx.controllers.base import Signals
+
+    cfg = parse_controller({"kind": "kinematic", "model": {"m_error": 0.0}})
+    c = cfg.build(m_true=np.array([1.0]), J_true=np.array([2e-3]), L=np.array([0.05]), n=1,
+                  dtype=jnp.float64)
+    sig = Signals(f=jnp.array([[-0.2, 0.0]]), fdot=jnp.zeros((1, 2)))  # v_ref = 0.2 at theta = 0
+    m, J = jnp.array([1.0]), jnp.array([2e-3])
+
+    def step(carry, _):
+        s, integ = carry
+        meas = true_measurement(s, jnp.array([0.05]))
+        u, di, _ = c.step(0.0, integ, meas, sig)
+        s = s + 1e-3 * jax.vmap(unicycle_dynamics)(s, u, m, J)
+        s = s.at[:, 2].set(0.0)  # hold the heading: a pure speed step
+        return (s, integ + 1e-3 * di), s[0, 3]
+
+    _, v = jax.jit(lambda: jax.lax.scan(step, (jnp.zeros((1, 5)), jnp.zeros((1, 2))), None,
+                                        length=2000))()
+    v = np.asarray(v)
+    assert v.max() <= 0.2 * (1 + 1e-3)
+    np.testing.assert_allclose(v[999], 0.2 * (1 - np.exp(-5.0)), rtol=0.02)

@@ -20,11 +20,15 @@ Wheel speeds follow from the body velocities, ``w_R = (v + omega W / 2) / R`` an
 of a voltage-limited DC motor) the torque a wheel can deliver at speed ``w`` lies in the
 motor's speed-torque envelope
 
-    -tau_s min(1, 1 + w / w_max)  <=  tau_w  <=  tau_s min(1, 1 - w / w_max),
+    -tau_s c(1 + w / w_max)  <=  tau_w  <=  tau_s c(1 - w / w_max),   c(x) = clip(x, -1, 1),
 
-with ``tau_s`` the stall torque (``wheel_torque_limit``): no torque is left to speed a
-wheel up at ``w = w_max``, so the wheel speeds stay within +-w_max; braking is always
-available. The envelope needs the plant state: it is applied when ``apply_actuators``
+with ``tau_s`` the stall torque (``wheel_torque_limit``, also the drive's current limit):
+no torque is left to speed a wheel up at ``w = w_max``, so the wheel speeds stay within
++-w_max; braking is always available, and never more than tau_s. The envelope is a
+property of the motor at its present speed: it is sound where it is evaluated along the
+plant's integration (the ``continuous`` loop). Evaluated once per control period and
+held, it is not, for robots whose wheels reach w_max within a period (a TurtleBot3
+Burger at stall torque does in about 3 ms). The envelope needs the plant state: it is applied when ``apply_actuators``
 is given ``plant`` (N, 5); without it only the constant torque limits act.
 """
 
@@ -87,14 +91,15 @@ def wheel_speeds(v: Array, omega: Array, R: Array, W: Array) -> Array:
 def motor_torque_bounds(w: Array, tau_s: Array, w_max: Array) -> tuple[Array, Array]:
     """(lower, upper) torque [N m] a DC motor delivers at wheel speed w (speed-torque envelope).
 
-    upper = tau_s min(1, 1 - w / w_max), lower = -tau_s min(1, 1 + w / w_max); with
+    upper = tau_s clip(1 - w / w_max, -1, 1), lower = -tau_s clip(1 + w / w_max, -1, 1); with
     w_max = inf both are -+tau_s (a plain torque limit); with tau_s = inf, -+inf.
     """
     ratio = jnp.where(jnp.isfinite(w_max), w / jnp.where(jnp.isfinite(w_max), w_max, 1.0), 0.0)
     finite = jnp.isfinite(tau_s)  # an envelope needs a finite stall torque
     ts = jnp.where(finite, tau_s, 1.0)
-    upper = jnp.where(finite, ts * jnp.minimum(1.0, 1.0 - ratio), jnp.inf)
-    lower = jnp.where(finite, -ts * jnp.minimum(1.0, 1.0 + ratio), -jnp.inf)
+    # the drive's current limit caps |tau| <= tau_s also when back-EMF brakes an over-speed wheel
+    upper = jnp.where(finite, ts * jnp.clip(1.0 - ratio, -1.0, 1.0), jnp.inf)
+    lower = jnp.where(finite, -ts * jnp.clip(1.0 + ratio, -1.0, 1.0), -jnp.inf)
     return lower, upper
 
 

@@ -9,16 +9,19 @@ the dynamic plant (8)-(9). Per robot i (index dropped):
     w_ref   = (-z'_ref,x sin(theta) + z'_ref,y cos(theta)) / L         (18), corrected
     (v_ref, w_ref) <- c (v_ref, w_ref),
         c = min(1, v_max/|v_ref|, w_max/|w_ref|, W_max/|w_R|, W_max/|w_L|)
-    F       = m_hat [k_v (v_ref - v) + k_i I_v],     I_v' = v_ref - v
-    tau     = J_hat [k_w (w_ref - w) + k_i I_w],     I_w' = w_ref - w
+    F       = m_hat [k_v (b v_ref - v) + k_i I_v],     I_v' = v_ref - v
+    tau     = J_hat [k_w (b w_ref - w) + k_i I_w],     I_w' = w_ref - w
 
 ``c`` scales both commands by one factor, so a saturated command keeps its curvature
 (the Robotarium's wheel-speed scaling); ``w_R, w_L = (v_ref +- w_ref W / 2) / R`` are the
-commanded wheel speeds. The velocity loop is a PI with the model's m_hat, J_hat (the
-robot's nominal mass and inertia) so its bandwidth does not depend on them: with the true
-values the speed error obeys e'' + k_v e' + k_i e = 0 (k_v = 10 1/s, k_i = 25 1/s^2: a
-double pole at -5 1/s). The integrals are frozen while |I| >= integral_limit and growing
-(anti-windup). The actuator limits of the scenario act on (F, tau) after this, as for every
+commanded wheel speeds. The velocity loop is a PI with set-point weight b, scaled by the
+model's m_hat, J_hat (the robot's nominal mass and inertia) so that its bandwidth does not
+depend on them. With the true values, v(s) / v_ref(s) = (b k_v s + k_i) / (s^2 + k_v s +
+k_i): k_v = 10 1/s, k_i = 25 1/s^2 put a double pole at -5 1/s, and b = 0.5 puts the zero
+on it, so the speed follows a step of v_ref as 5 / (s + 5), without overshoot (with b = 1
+it overshoots by 14 %, and a command held at the wheel speed limit would be exceeded).
+The integrals reject constant disturbances; they are frozen while |I| >= integral_limit
+and growing (anti-windup). The actuator limits of the scenario act on (F, tau) after this, as for every
 controller.
 
 Unlike (28) this controller has no formation-error integral (24): it leaves the centroid
@@ -71,7 +74,8 @@ class KinematicLookahead:
     """Velocity commands from zdot = -k_f f and a PI velocity loop. See the module docstring.
 
     k_f [1/s per m^2 of f]: gain of the gradient flow (7); k_v, k_w [1/s]: proportional gains
-    of the speed and turn-rate loops; k_i [1/s^2]: their integral gain; integral_limit [m, rad]:
+    of the speed and turn-rate loops; k_i [1/s^2]: their integral gain; b: set-point weight
+    of the proportional term; integral_limit [m, rad]:
     anti-windup bound on the integrals; m_model [kg], J_model [kg m^2], L [m]: (N,) the
     controller's model; max_speed [m/s], max_turn_rate [rad/s], max_wheel_speed [rad/s]:
     (N,) command limits (inf: none); wheel_radius, track [m]: (N,) wheel geometry for the
@@ -82,6 +86,7 @@ class KinematicLookahead:
     k_v: Array
     k_w: Array
     k_i: Array
+    b: Array
     integral_limit: Array
     m_model: Array
     J_model: Array
@@ -108,7 +113,9 @@ class KinematicLookahead:
         err = jnp.stack([v_ref - meas.v, w_ref - meas.omega], axis=1)  # (N, 2)
         kp = jnp.stack([jnp.broadcast_to(self.k_v, v_ref.shape),
                         jnp.broadcast_to(self.k_w, v_ref.shape)], axis=1)
-        acc = kp * err + self.k_i * state
+        ref = jnp.stack([v_ref, w_ref], axis=1)
+        meas_vel = jnp.stack([meas.v, meas.omega], axis=1)
+        acc = kp * (self.b * ref - meas_vel) + self.k_i * state
         u = jnp.stack([self.m_model * acc[:, 0], self.J_model * acc[:, 1]], axis=1)
         winding = (jnp.abs(state) >= self.integral_limit) & (state * err > 0)
         dstate = jnp.where(winding, 0.0, err)
@@ -117,7 +124,7 @@ class KinematicLookahead:
 
 jax.tree_util.register_dataclass(
     KinematicLookahead,
-    data_fields=["k_f", "k_v", "k_w", "k_i", "integral_limit", "m_model", "J_model", "L",
+    data_fields=["k_f", "k_v", "k_w", "k_i", "b", "integral_limit", "m_model", "J_model", "L",
                  "max_speed", "max_turn_rate", "max_wheel_speed", "wheel_radius", "track"],
     meta_fields=[],
 )

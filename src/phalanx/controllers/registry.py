@@ -70,7 +70,8 @@ PositiveOrInf = Annotated[float, Field(gt=0)]
 class KinematicConfig(ControllerConfig):
     """Kinematic look-ahead baseline (:mod:`phalanx.controllers.kinematic`): z'_ref = -k_f f,
     (v_ref, w_ref) from (18), one-factor scaling into the velocity limits, PI velocity loop
-    F = m_hat (k_v e_v + k_i I_v), tau = J_hat (k_w e_w + k_i I_w).
+    F = m_hat (k_v (b v_ref - v) + k_i I_v), tau = J_hat (k_w (b w_ref - w) + k_i I_w),
+    I' = (v_ref - v, w_ref - w); b = 0.5 cancels the PI zero (no overshoot).
 
     limits: a robot preset whose max_speed, max_turn_rate, wheel geometry and
     max_wheel_speed bound the commands (``none``: unlimited); max_speed [m/s],
@@ -81,6 +82,7 @@ class KinematicConfig(ControllerConfig):
     k_v: Gain = 10.0
     k_w: Gain = 10.0
     k_i: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 25.0
+    b: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.5
     integral_limit: PositiveOrInf = 1.0
     limits: str = "none"
     max_speed: PositiveOrInf | None = None
@@ -120,6 +122,7 @@ class KinematicConfig(ControllerConfig):
         return KinematicLookahead(
             k_f=jnp.asarray(self.k_f, dtype), k_v=jnp.asarray(self.k_v, dtype),
             k_w=jnp.asarray(self.k_w, dtype), k_i=jnp.asarray(self.k_i, dtype),
+            b=jnp.asarray(self.b, dtype),
             integral_limit=jnp.asarray(self.integral_limit, dtype),
             m_model=a(m), J_model=a(J), L=a(L), max_speed=a(vmax), max_turn_rate=a(wmax),
             max_wheel_speed=a(wheel_max), wheel_radius=a(R), track=a(W),
