@@ -1,0 +1,140 @@
+"""phalanx compare: a row per controller, variants, study files, output files, CLI errors."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import csv
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from phalanx.compare import (
+    Case,
+    CompareError,
+    Variant,
+    build_run,
+    compare_scenario,
+    compare_study,
+    is_study_file,
+    make_cases,
+    resolve_controllers,
+    run_comparison,
+    write_comparison,
+)
+
+# the settings of tests/test_baselines.py, so its compiled loops are reused in one session
+SCENARIO = """
+name = "cmp_check"
+[robots]
+count = 6
+m = 0.2
+J = 1.0
+L = 0.1
+[robots.random]
+x = [-1.0, 1.0]
+y = [-1.0, 1.0]
+seed = 3
+[formation]
+shape = "hexagon"
+[controller]
+kind = "feedback_linearization"
+[simulation]
+loop = "continuous"
+dt = 0.01
+duration = 6.0
+record_every = 10
+"""
+
+
+@pytest.fixture
+def scenario_file(tmp_path):
+    p = tmp_path / "cmp_check.toml"
+    p.write_text(SCENARIO)
+    return p
+
+
+def test_compare_gives_a_row_per_controller_and_writes_files(scenario_file, tmp_path):
+    names = ["kinematic", "pd_gradient", "fuzzy_smc"]  # compiled in test_baselines.py too
+    comp = compare_scenario(scenario_file, names)
+    assert [r["controller"] for r in comp.rows] == names
+    for r in comp.rows:
+        assert not r["diverged"]
+        assert r["shape_error"] < 1e-2, r
+        assert r["settling_time_s"] is not None and r["settling_time_s"] < 6.0
+        for k in ("peak_force", "peak_torque", "control_effort", "min_distance"):
+            assert np.isfinite(r[k]) and r[k] > 0
+    out = tmp_path / "out"
+    write_comparison(comp, out)
+    for f in ("comparison.md", "comparison.json", "comparison.csv", "shape_error.png",
+              "potential.png", "effort.png"):
+        assert (out / f).stat().st_size > 0, f
+    with open(out / "comparison.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["controller"] for r in rows] == names
+    data = json.loads((out / "comparison.json").read_text())
+    assert len(data["rows"]) == 3
+    md = (out / "comparison.md").read_text()
+    assert all(f"| {n} |" in md for n in names)
+
+
+def test_plant_scaling_keeps_the_nominal_model_except_for_the_oracle(scenario_file):
+    from phalanx.scenario import load_scenario_dict
+
+    data = load_scenario_dict(scenario_file)
+    case = Case("heavy", "cmp_check", Variant(name="m +50%", plant_m_scale=1.5), data)
+    specs = {s.name: s for s in resolve_controllers(["fl_nominal", "fl_oracle", "pd_gradient"])}
+    for name, m_model in (("fl_nominal", 0.2), ("fl_oracle", 0.3), ("pd_gradient", 0.2)):
+        built, _ = build_run(case, specs[name], {})
+        np.testing.assert_allclose(built.system.robots.m, 0.3)  # the plant is heavier
+        np.testing.assert_allclose(built.system.controller.m_model, m_model)
+    built, _ = build_run(case, specs["fl_nominal"], {"m_error": 0.5})
+    np.testing.assert_allclose(built.system.controller.m_model, 0.3)
+
+
+def test_variants_run_as_one_batch(scenario_file):
+    from phalanx.scenario import load_scenario_dict
+
+    cases = make_cases([("cmp_check", load_scenario_dict(scenario_file))],
+                       [Variant(name="m +50%", plant_m_scale=1.5)])
+    comp = run_comparison(cases, resolve_controllers(["pd_gradient"]))
+    assert [r["case"] for r in comp.rows] == ["cmp_check", "cmp_check / m +50%"]
+    # the passive PD baseline converges with the wrong mass too
+    assert all(r["shape_error"] < 1e-2 and not r["diverged"] for r in comp.rows)
+    assert comp.rows[0]["control_effort"] != comp.rows[1]["control_effort"]
+
+
+def test_study_file(scenario_file, tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(f"""
+[study]
+name = "tiny_study"
+scenarios = ["{scenario_file.name}"]
+controllers = ["pd_gradient"]
+[nominal]
+m_error = 0.5
+[[variants]]
+name = "m +50%"
+plant_m_scale = 1.5
+""")
+    assert is_study_file(study) and not is_study_file(scenario_file)
+    comp = compare_study(study)
+    assert comp.name == "tiny_study"
+    assert len(comp.rows) == 2 and comp.controllers == ["pd_gradient"]
+
+
+def test_unknown_controller_is_a_one_line_error(scenario_file, tmp_path, capsys, monkeypatch):
+    with pytest.raises(CompareError, match="unknown controller 'nope'"):
+        resolve_controllers(["pd_gradient", "nope"])
+    from phalanx import cli
+
+    monkeypatch.setattr(sys, "argv", ["phalanx", "compare", str(scenario_file),
+                                      "--controllers", "kinematic,nope", "--out",
+                                      str(tmp_path / "x")])
+    with pytest.raises(SystemExit) as e:
+        cli.main()
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "nope" in err[0]
