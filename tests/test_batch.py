@@ -7,12 +7,12 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import numpy as np
+import pytest
 
-import phalanx  # noqa: E402
-from phalanx import batch  # noqa: E402
-from phalanx.scenario import build, scenario_from_dict  # noqa: E402
+import phalanx
+from phalanx import batch
+from phalanx.scenario import build, scenario_from_dict
 
 SMALL = {
     "name": "small",
@@ -92,10 +92,10 @@ def test_signature_separates_shapes_not_values():
 
 def test_stack_and_member_round_trip():
     runs = [build(variant(s)) for s in range(3)]
-    system, plant0, keys = batch.stack_runs(runs, pad_to=4)
-    assert plant0.shape == (4, 4, 5) and keys.shape[0] == 4
-    np.testing.assert_array_equal(plant0[3], plant0[2])  # padding repeats the last member
-    one = batch.member(system, 1)
+    st = batch.stack_runs(runs, pad_to=4)
+    assert st.plant0.shape == (4, 4, 5) and st.keys.shape[0] == 4
+    np.testing.assert_array_equal(st.plant0[3], st.plant0[2])  # padding repeats the last member
+    one = jax.tree.unflatten(st.treedef, batch.member(st.leaves, 1))
     np.testing.assert_array_equal(np.asarray(one.robots.m), np.asarray(runs[1].system.robots.m))
     with pytest.raises(ValueError, match="different shapes"):
         batch.stack_runs([runs[0], build(variant(0, robots__count=5))])

@@ -4,9 +4,13 @@ Variants that share a *static signature* (the System pytree's structure and leaf
 and dtypes, the initial state's shape and the :class:`~phalanx.simulate.SimConfig`: in
 scenario terms the robot count, the simulation settings, the controller kind and its
 non-numeric options, the formation's type, the dtype) are stacked along a new leading
-axis B and run with :func:`phalanx.simulate.simulate_batch`. Numeric differences (seeds,
-initial poses, masses, gains, SNR, failure times, model errors) are data, not shape, so
-they share one compilation.
+axis B and run as ``jax.vmap`` of :func:`phalanx.simulate.simulate` over every leaf of
+the System, the initial state and the PRNG key, as :func:`phalanx.simulate.simulate_batch`
+does (here over the System's flat leaves, see :class:`StackedRuns`). Numeric differences
+(seeds, initial poses, masses, gains, SNR, failure times, model errors) are data, not
+shape, so they share one compilation. The loop's features (noise, failures, actuators:
+:class:`phalanx.simulate.Features`) are those any member of the group needs, so a batch
+that happens to need less does not compile another loop.
 
 Each member has its own status: a member that diverges is frozen at its last good state
 and marked in its metrics; the others run on as if alone (they match their single runs).
@@ -30,11 +34,11 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-# (signature, batch size) -> compiled executable of simulate_batch, per process
+# (signature, batch size, config, features) -> compiled batched simulator, per process
 _EXECUTABLES: dict[tuple, Any] = {}
 _STATS = {"compilations": 0}
 
@@ -91,11 +95,26 @@ def static_signature(built) -> tuple:
     return (treedef, shapes, p0.shape, str(p0.dtype), tuple(np.shape(built.key)), built.cfg)
 
 
-def stack_runs(builts: Sequence, pad_to: int | None = None):
+class StackedRuns(NamedTuple):
+    """Runs of one signature stacked along a leading axis B.
+
+    leaves: the System's leaves, each (B, ...) (``jax.tree.flatten`` order);
+    treedef: the System's structure; plant0: (B, N, 5); keys: (B, 2) PRNG keys.
+    The System is kept flat because some pytrees check their leaves' shapes when built
+    (a fuzzy basis wants (n_params,), not (B, n_params)); :func:`batched_simulator`
+    rebuilds one member's System inside ``jax.vmap``, where the leaves have their own shapes.
+    """
+
+    leaves: list
+    treedef: Any
+    plant0: np.ndarray
+    keys: np.ndarray
+
+
+def stack_runs(builts: Sequence, pad_to: int | None = None) -> StackedRuns:
     """Stack built runs (same signature) along a new leading axis.
 
-    Returns ``(system, plant0, keys)`` with leading axis B = max(len(builts), pad_to);
-    padding repeats the last member.
+    B = max(len(builts), pad_to); padding repeats the last member.
     """
     import jax
 
@@ -110,17 +129,19 @@ def stack_runs(builts: Sequence, pad_to: int | None = None):
             raise ValueError(
                 "runs of different shapes cannot share a batch: group them with group_by_signature"
             )
-    system = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *[b.system for b in members])
+    flat = [jax.tree.flatten(b.system)[0] for b in members]
+    treedef = jax.tree.structure(members[0].system)
+    leaves = [np.stack([np.asarray(f[k]) for f in flat]) for k in range(len(flat[0]))]
     plant0 = np.stack([np.asarray(b.plant0) for b in members])
     keys = np.stack([np.asarray(b.key) for b in members])
-    return system, plant0, keys
+    return StackedRuns(leaves, treedef, plant0, keys)
 
 
-def member(traj, i: int):
-    """Member ``i`` of a batched Trajectory, as a Trajectory of NumPy arrays."""
+def member(tree, i: int):
+    """Member ``i`` of a batched pytree (e.g. a Trajectory), as NumPy arrays."""
     import jax
 
-    return jax.tree.map(lambda a: np.asarray(a)[i], traj)
+    return jax.tree.map(lambda a: np.asarray(a)[i], tree)
 
 
 def group_by_signature(builts: Sequence) -> dict[tuple, list[int]]:
@@ -131,27 +152,9 @@ def group_by_signature(builts: Sequence) -> dict[tuple, list[int]]:
     return groups
 
 
-def _features_of(system, hint: dict | None):
-    """The loop features a stacked System needs (any member), widened by ``hint``.
-
-    ``hint`` (name -> bool, e.g. from a whole sweep group) switches features on so that
-    every batch of a group compiles the same loop; None where the simulator takes no
-    features (then it compiles its general loop).
-    """
-    from . import simulate as sim
-
-    if not hasattr(sim, "system_features"):
-        return None
-    feats = sim.system_features(system)
-    if hint:
-        feats = feats._replace(**{k: bool(getattr(feats, k) or v) for k, v in hint.items()
-                                  if k in feats._fields})
-    return feats
-
-
 def features_hint(builts: Sequence) -> dict | None:
-    """The loop features any of ``builts`` needs, as a hint for :func:`run_batch` (None when
-    the simulator takes no features)."""
+    """The loop features any of ``builts`` needs (name -> bool), or None when the simulator
+    takes no features (:func:`phalanx.simulate.system_features`)."""
     from . import simulate as sim
 
     if not hasattr(sim, "system_features"):
@@ -163,32 +166,60 @@ def features_hint(builts: Sequence) -> dict | None:
     return out
 
 
-def _lower(system, plant0, keys, cfg, feats):
+def _features(builts: Sequence, hint: dict | None):
+    """The simulator's Features for these runs, widened by ``hint`` (e.g. a whole sweep
+    group's, so that every batch of the group compiles the same loop); None when the
+    simulator takes none."""
+    from . import simulate as sim
+
+    need = features_hint(builts)
+    if need is None or not hasattr(sim, "Features"):
+        return None
+    for k, v in (hint or {}).items():
+        if k in need:
+            need[k] = bool(need[k] or v)
+    return sim.Features(**{k: v for k, v in need.items() if k in sim.Features._fields})
+
+
+def batched_simulator(treedef, cfg, features=None):
+    """``fn(leaves, plant0, keys) -> Trajectory`` with batch axis B: ``jax.vmap`` of
+    :func:`phalanx.simulate.simulate` over every leaf (not compiled)."""
     import inspect
 
-    from .simulate import simulate_batch
+    import jax
 
-    if feats is not None and "features" in inspect.signature(simulate_batch.lower).parameters:
-        return simulate_batch.lower(system, plant0, keys, cfg, features=feats)
-    return simulate_batch.lower(system, plant0, keys, cfg)
+    from .simulate import simulate
+
+    takes_features = "features" in inspect.signature(simulate).parameters
+
+    def one(leaves, plant0, key):
+        system = jax.tree.unflatten(treedef, leaves)
+        if takes_features and features is not None:
+            return simulate(system, plant0, key, cfg, features)
+        return simulate(system, plant0, key, cfg)
+
+    return jax.vmap(one)
 
 
-def compiled_batch(builts: Sequence, batch_size: int, features_hint: dict | None = None):
-    """The compiled batched simulator for these runs' signature, features and ``batch_size``.
+def compiled_batch(stacked: StackedRuns, cfg, features=None):
+    """The compiled batched simulator for this stack's signature, size and features.
 
     Returns ``(executable, compile seconds)``; reused within the process (0 s).
     """
-    system, plant0, keys = stack_runs(builts, pad_to=batch_size)
-    feats = _features_of(system, features_hint)
-    key = (static_signature(builts[0]), batch_size, feats)
+    import jax
+
+    shapes = tuple((a.shape, str(a.dtype)) for a in stacked.leaves)
+    key = (stacked.treedef, shapes, stacked.plant0.shape, str(stacked.plant0.dtype),
+           stacked.keys.shape, cfg, features)
     exe = _EXECUTABLES.get(key)
     if exe is not None:
-        return exe, 0.0, (system, plant0, keys)
+        return exe, 0.0
     t0 = time.perf_counter()
-    exe = _lower(system, plant0, keys, builts[0].cfg, feats).compile()
+    fn = jax.jit(batched_simulator(stacked.treedef, cfg, features))
+    exe = fn.lower(stacked.leaves, stacked.plant0, stacked.keys).compile()
     _EXECUTABLES[key] = exe
     _STATS["compilations"] += 1
-    return exe, time.perf_counter() - t0, (system, plant0, keys)
+    return exe, time.perf_counter() - t0
 
 
 def _status_name(traj) -> str:
@@ -208,8 +239,8 @@ def run_batch(
 
     pad_to: run a batch of this size (at least ``len(builts)``) so that batches of
     different lengths share one compilation. features_hint: loop features to switch on
-    in any case (see :func:`_features_of`), so that batches of a group share one
-    compilation even when one batch happens to need less (no noise, no failure).
+    in any case (name -> bool, e.g. :func:`features_hint` of the whole group), so that the
+    batches of a group share one compilation even when one needs less (no noise, no failure).
     """
     import jax
 
@@ -219,8 +250,10 @@ def run_batch(
     n = len(builts)
     size = max(n, pad_to or 0)
     t0 = time.perf_counter()
-    exe, compile_s, (system, plant0, keys) = compiled_batch(builts, size, features_hint)
-    traj = jax.device_get(exe(system, plant0, keys))
+    stacked = stack_runs(builts, pad_to=size)
+    feats = _features(builts, features_hint)
+    exe, compile_s = compiled_batch(stacked, builts[0].cfg, feats)
+    traj = jax.device_get(exe(stacked.leaves, stacked.plant0, stacked.keys))
     wall = time.perf_counter() - t0
     metrics, trajs = [], []
     for i, b in enumerate(builts):
