@@ -11,8 +11,10 @@ and reports the simulated time after each. Its trajectory is that of the one-cal
 The simulator has no public way to start from a given state yet, so the chunk program
 is traced with :func:`phalanx.simulate.initial_carry` answering with the state carried
 over (for this thread only, while tracing). If the simulator's loop state ever gains
-fields this module does not know, chunking turns itself off and runs stay one call
-(with an elapsed-time display instead of a bar); ``chunking_supported()`` says which.
+fields (or its trajectory record fields) this module does not know, chunking turns itself
+off and runs stay one call (with a pulsing bar instead); ``chunking_supported()`` says which,
+and the tests fail when it is off. A public way to resume :func:`~phalanx.simulate.simulate`
+from a state would remove this coupling.
 
 Short runs gain nothing from a bar: runs under :data:`MIN_CHUNKED_STEPS` steps, or whose
 record count has no divisor giving :data:`MIN_CHUNKS`-:data:`MAX_CHUNKS` chunks (one
@@ -37,6 +39,8 @@ import numpy as np
 MIN_CHUNKED_STEPS = 2000
 MIN_CHUNKS, TARGET_CHUNKS, MAX_CHUNKS = 20, 100, 400
 _CARRY_FIELDS = {"t", "plant", "cstate", "status", "t_fail", "robot_fail", "step"}
+_SERIES = ("t", "plant", "u_cmd", "u", "d", "potential", "aux")  # per-record fields, joined
+_TRAJECTORY_FIELDS = {*_SERIES, "cstate", "status", "t_fail", "robot_fail", "n_valid"}
 
 ProgressCallback = Callable[[float, int, float], None]
 """on_progress(simulated time reached [s], steps done, wall time so far [s])."""
@@ -55,9 +59,11 @@ def chunking_supported() -> bool:
     """Whether :func:`simulate_chunked` can split runs with this version of the simulator."""
     S = _sim()
     carry_cls = getattr(S, "_Carry", None)
+    traj_cls = getattr(S, "Trajectory", None)
     return (
         callable(getattr(S, "initial_carry", None)) and callable(getattr(S, "simulate", None))
         and carry_cls is not None and set(getattr(carry_cls, "_fields", ())) == _CARRY_FIELDS
+        and traj_cls is not None and set(getattr(traj_cls, "_fields", ())) == _TRAJECTORY_FIELDS
     )
 
 
@@ -71,25 +77,35 @@ def chunk_length(n_records: int) -> int | None:
     return None if best is None else n_records // best
 
 
+_patch_depth = [0]
+
+
 @contextlib.contextmanager
 def _start_from(carry):
-    """While tracing in this thread, ``simulate.initial_carry`` returns ``carry``."""
+    """While tracing in this thread, ``simulate.initial_carry`` returns ``carry``; other
+    threads (and this one outside the block) get the original. The original is put back
+    when the last block ends."""
     S = _sim()
     with _patch_lock:
-        original = S.initial_carry
-        if not getattr(original, "_phalanx_progress", False):
+        if _patch_depth[0] == 0:
+            original = S.initial_carry
+
             def initial_carry(system, plant0):
                 c = getattr(_tls, "carry", None)
                 return original(system, plant0) if c is None else c
 
-            initial_carry._phalanx_progress = True
             initial_carry._original = original
             S.initial_carry = initial_carry
+        _patch_depth[0] += 1
     _tls.carry = carry
     try:
         yield
     finally:
         _tls.carry = None
+        with _patch_lock:
+            _patch_depth[0] -= 1
+            if _patch_depth[0] == 0:
+                S.initial_carry = S.initial_carry._original
 
 
 @functools.lru_cache(maxsize=16)
@@ -159,8 +175,7 @@ def simulate_chunked(built, on_progress: ProgressCallback | None = None, length:
         return np.concatenate([a[:-1] for a in leaves[:-1]] + [leaves[-1]], axis=0)
 
     last = parts[-1]
-    series = {f: jax.tree.map(join, *[getattr(p, f) for p in parts])
-              for f in ("t", "plant", "u_cmd", "u", "d", "potential", "aux")}
+    series = {f: jax.tree.map(join, *[getattr(p, f) for p in parts]) for f in _SERIES}
     n_valid = np.int32(np.sum(series["t"] < np.asarray(last.t_fail)))
     traj = last._replace(**series, n_valid=n_valid)
     return traj, time.perf_counter() - t0
