@@ -77,13 +77,14 @@ def show_progress(quiet: bool = False, as_json: bool = False) -> bool:
 
 
 def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png", on_progress=None,
-                  source: str | None = None, artifacts: dict | None = None) -> dict:
+                  source: str | None = None, artifacts: dict | None = None, on_stage=None) -> dict:
     """Run one scenario and write result.nc, metrics.json, figures (``scenario.outputs.plots``),
     animation.gif (``outputs.animation``) and report.html (``outputs.report``) into out.
 
     on_progress(t_sim, steps, wall): called as the simulation advances (see
-    :mod:`phalanx.progress`). artifacts: a dict that receives the result, the figure paths
-    and the report's animation, for a report over several runs. Returns the metrics.
+    :mod:`phalanx.progress`); on_stage(text): told what is being written after it.
+    artifacts: a dict that receives the result, the figure paths and the report's
+    animation, for a report over several runs. Returns the metrics.
     """
     from . import runner
     from .plotting import write_all_figures
@@ -94,6 +95,8 @@ def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png", 
         from . import progress
 
         result = progress.run(scenario, on_progress)
+    stage = on_stage or (lambda text: None)
+    stage("writing result.nc and figures")
     result.save(out / "result.nc")
     result.write_metrics(out / "metrics.json")
     figures = write_all_figures(result.dataset, out, fmt) if scenario.outputs.plots else None
@@ -101,11 +104,13 @@ def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png", 
     if scenario.outputs.animation:
         from .animation import animate
 
+        stage("writing animation.gif")
         animate(result, out / "animation.gif")
     if scenario.outputs.report:
         from .animation import render_animation
         from .report import REPORT_ANIMATION, write_report
 
+        stage("writing report.html")
         anim, _ = render_animation(result, "gif", **REPORT_ANIMATION)
         write_report(result, out, figures=figures, animation=anim, source=source)
     if artifacts is not None:
@@ -147,7 +152,8 @@ def run(
 
         with ProgressBar() as bar:
             cb = bar.start_run(s.name, s.simulation.duration, s.simulation.n_steps)
-            metrics = run_to_folder(s, out, quiet=quiet, on_progress=cb, source=str(scenario))
+            metrics = run_to_folder(s, out, quiet=quiet, on_progress=cb, source=str(scenario),
+                                    on_stage=bar.stage)
             bar.finish_run()
     else:
         metrics = run_to_folder(s, out, quiet=quiet, source=str(scenario))
@@ -245,7 +251,8 @@ def reproduce(
             sub = _out_dir(out / s.name)
             art: dict = {}
             cb = bar.start_run(s.name, s.simulation.duration, s.simulation.n_steps) if bar else None
-            m = run_to_folder(s, sub, quiet=quiet, on_progress=cb, source=str(f), artifacts=art)
+            m = run_to_folder(s, sub, quiet=quiet, on_progress=cb, source=str(f), artifacts=art,
+                              on_stage=bar.stage if bar else None)
             if bar:
                 bar.finish_run()
             cmp = compare_with_paper(art["result"]) or {}

@@ -248,9 +248,10 @@ class ProgressBar:
         """Add a bar for one run; returns the callback to hand to :func:`run`. Until the first
         report (compilation, or the whole of a run too short to split) the bar pulses."""
         self._task = task = self.progress.add_task(
-            f"{name} (compiling)", total=None, sim=f"t = 0/{duration_s:g} s", rate=""
+            f"{name} (compiling, running)", total=None, sim=f"t = 0/{duration_s:g} s", rate=""
         )
         self._duration = duration_s
+        self._name = name
         first: list[tuple[float, int]] = []
 
         def on_progress(t_sim: float, steps_done: int, wall: float):
@@ -267,8 +268,13 @@ class ProgressBar:
 
         return on_progress
 
+    def stage(self, text: str):
+        """Say what the current run is doing after its simulation (figures, report)."""
+        if self._task is not None:
+            self.progress.update(self._task, description=f"{self._name}: {text}")
+
     def finish_run(self):
         if self._task is not None:
-            self.progress.update(self._task, completed=self._duration)
+            self.progress.update(self._task, completed=self._duration, description=self._name)
         if self._overall is not None:
             self.progress.advance(self._overall)
