@@ -16,6 +16,7 @@ import subprocess
 import tempfile
 import time
 import tomllib
+import warnings
 from importlib.resources import files
 
 import jax
@@ -71,15 +72,20 @@ class Chromium:
             'exec "$0"', *(f"'{a}'" for a in FLAGS), f"'--user-data-dir={self.profile}'",
             "--remote-debugging-pipe", "about:blank", f"3<&{r_in} 4>&{w_out} {r_in}<&- {w_out}>&-",
         ])
-        self.proc = subprocess.Popen(
+        with warnings.catch_warnings():  # JAX warns on any fork; this is fork + exec
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+            self.proc = self._spawn(cmd, r_in, w_out)
+        os.close(r_in)
+        os.close(w_out)
+        return self
+
+    def _spawn(self, cmd, r_in, w_out):
+        return subprocess.Popen(
             # bash, not sh: dash takes only one-digit descriptors in redirections
             [shutil.which("bash") or "/bin/bash", "-c", cmd, self.binary],
             pass_fds=(r_in, w_out), stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )
-        os.close(r_in)
-        os.close(w_out)
-        return self
 
     def __exit__(self, *exc):
         try:
