@@ -96,16 +96,25 @@ class PolynomialFormation:
         return 4.0 * jnp.einsum("ij,ijk->ik", s, zij) + 4.0 * g[:, None] * z
 
     def gradient_rate(self, z: Array, zdot: Array) -> tuple[Array, Array]:
-        """(f, f') in closed form: the gradient and its time derivative along zdot. (N, 2) each."""
-        zij = z[:, None, :] - z[None, :, :]
-        vij = zdot[:, None, :] - zdot[None, :, :]
-        s = self.w * (jnp.sum(zij**2, axis=-1) - self.d)
-        sd = self.w * jnp.sum(zij * vij, axis=-1)
-        f = 4.0 * jnp.einsum("ij,ijk->ik", s, zij)
-        fd = 4.0 * (jnp.einsum("ij,ijk->ik", 2.0 * sd, zij) + jnp.einsum("ij,ijk->ik", s, vij))
-        r2 = jnp.sum(z**2, axis=-1)
-        g = self.kappa * (r2 - self.c)
-        gd = self.kappa * 2.0 * jnp.sum(z * zdot, axis=-1)
+        """(f, f') in closed form: the gradient and its time derivative along zdot. (N, 2) each.
+
+        The sums over j are written as ``sum_j a_ij (x_i - x_j) = x_i sum_j a_ij - (a x)_i``
+        (a weighted graph Laplacian): one matrix product instead of a reduction over an
+        (N, N, 2) array, which XLA:CPU compiles several times faster at every N (see
+        ``bench/README.md``); the two forms agree to round-off.
+        """
+        zx, zy, vx, vy = z[:, 0], z[:, 1], zdot[:, 0], zdot[:, 1]
+        ax, ay = zx[:, None] - zx[None, :], zy[:, None] - zy[None, :]
+        bx, by = vx[:, None] - vx[None, :], vy[:, None] - vy[None, :]
+        s = self.w * (ax * ax + ay * ay - self.d)  # (N, N)
+        sd = self.w * (ax * bx + ay * by)
+        rs, rsd = jnp.sum(s, axis=1)[:, None], jnp.sum(sd, axis=1)[:, None]
+        m1 = s @ jnp.concatenate([z, zdot], axis=1)  # (N, 4)
+        m2 = sd @ z
+        f = 4.0 * (rs * z - m1[:, :2])
+        fd = 4.0 * (2.0 * (rsd * z - m2) + rs * zdot - m1[:, 2:])
+        g = self.kappa * (zx * zx + zy * zy - self.c)
+        gd = self.kappa * 2.0 * (zx * vx + zy * vy)
         f = f + 4.0 * g[:, None] * z
         fd = fd + 4.0 * (gd[:, None] * z + g[:, None] * zdot)
         return f, fd
@@ -159,6 +168,219 @@ class PotentialFormation:
 jax.tree_util.register_dataclass(
     PotentialFormation, data_fields=["params", "target_distance"], meta_fields=["fn"]
 )
+
+
+@dataclasses.dataclass(frozen=True)
+class SparseFormation:
+    """The polynomial potential (4) over a sparse graph: robot i is tied to at most k others.
+
+    The same potential as :class:`PolynomialFormation` with weights w_ij on the graph's
+    edges (equal to it when the graph is complete), stored as padded neighbour lists so
+    that F, f and f' cost O(N k) (gathers) instead of O(N^2):
+
+        F   = 1/2 sum_i sum_a w_ia (|z_i - z_nbr[i,a]|^2 - d_ia)^2 + sum_i kappa_i (|z_i|^2 - c_i)^2
+        f_i = 4 sum_a w_ia (|z_ia|^2 - d_ia) z_ia + 4 kappa_i (|z_i|^2 - c_i) z_i
+
+    The lists are symmetric (j is a neighbour of i exactly when i is one of j, with the same
+    d and w), so each edge appears twice in the sum, hence the 1/2.
+
+    nbr: (N, k) int32 neighbour indices; padding entries point at the robot itself.
+    mask: (N, k) 1 for a real edge, 0 for padding.
+    d: (N, k) values compared with |z_i - z_nbr|^2 [m^2] (0 on padding).
+    w: (N, k) edge weights (0 on padding).
+    kappa: (N,) weights of the global term; c: (N,) its targets [m^2].
+    target_points: (N, 2) the target shape [m] (for the shape metrics).
+
+    Build it with :func:`sparse_formation`.
+    """
+
+    nbr: Array
+    mask: Array
+    d: Array
+    w: Array
+    kappa: Array
+    c: Array
+    target_points: Array
+
+    @property
+    def n(self) -> int:
+        return self.nbr.shape[0]
+
+    @property
+    def degree(self) -> int:
+        """k, the padded number of neighbours per robot."""
+        return self.nbr.shape[1]
+
+    def _pairs(self, z: Array) -> tuple[Array, Array]:
+        zia = z[:, None, :] - z[self.nbr]  # (N, k, 2)
+        return zia, self.w * (jnp.sum(zia**2, axis=-1) - self.d)
+
+    def potential(self, z: Array) -> Array:
+        """F(z), eq. (4) on the graph. z: (N, 2) [m]. Returns a scalar."""
+        zia = z[:, None, :] - z[self.nbr]
+        s = jnp.sum(zia**2, axis=-1) - self.d
+        g = jnp.sum(z**2, axis=-1) - self.c
+        return 0.5 * jnp.sum(self.w * s**2) + jnp.sum(self.kappa * g**2)
+
+    def gradient(self, z: Array) -> Array:
+        """f = dF/dz, closed form. Returns (N, 2)."""
+        zia, s = self._pairs(z)
+        g = self.kappa * (jnp.sum(z**2, axis=-1) - self.c)
+        return 4.0 * jnp.sum(s[:, :, None] * zia, axis=1) + 4.0 * g[:, None] * z
+
+    def gradient_rate(self, z: Array, zdot: Array) -> tuple[Array, Array]:
+        """(f, f') in closed form along zdot, (N, 2) each; cost O(N k)."""
+        zia = z[:, None, :] - z[self.nbr]
+        via = zdot[:, None, :] - zdot[self.nbr]
+        s = self.w * (jnp.sum(zia**2, axis=-1) - self.d)
+        sd = self.w * jnp.sum(zia * via, axis=-1)
+        f = 4.0 * jnp.sum(s[:, :, None] * zia, axis=1)
+        fd = 4.0 * jnp.sum(2.0 * sd[:, :, None] * zia + s[:, :, None] * via, axis=1)
+        g = self.kappa * (jnp.sum(z**2, axis=-1) - self.c)
+        gd = self.kappa * 2.0 * jnp.sum(z * zdot, axis=-1)
+        f = f + 4.0 * g[:, None] * z
+        fd = fd + 4.0 * (gd[:, None] * z + g[:, None] * zdot)
+        return f, fd
+
+    def edges(self) -> tuple[np.ndarray, np.ndarray]:
+        """The graph's edges as index arrays (i, j) with i < j."""
+        nbr, mask = np.asarray(self.nbr), np.asarray(self.mask) > 0
+        i = np.repeat(np.arange(self.n), self.degree).reshape(nbr.shape)
+        keep = mask & (i < nbr)
+        return i[keep], nbr[keep]
+
+    def shape_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pairs (i, j, target distance [m]) that the shape metrics compare: the graph's edges."""
+        i, j = self.edges()
+        p = np.asarray(self.target_points, dtype=float)
+        return i, j, np.linalg.norm(p[i] - p[j], axis=1)
+
+    @property
+    def target_distance(self) -> np.ndarray:
+        """(N, N) target distances [m] of all pairs (dense, O(N^2) memory: for small N only)."""
+        return distance_table(np.asarray(self.target_points))
+
+    def to_polynomial(self, dtype=None) -> PolynomialFormation:
+        """The same potential as a dense :class:`PolynomialFormation` (O(N^2), for checks)."""
+        n = self.n
+        dtype = dtype or self.d.dtype
+        nbr, mask = np.asarray(self.nbr), np.asarray(self.mask) > 0
+        i = np.repeat(np.arange(n), self.degree).reshape(nbr.shape)
+        w = np.zeros((n, n))
+        d = np.zeros((n, n))
+        w[i[mask], nbr[mask]] = np.asarray(self.w)[mask]
+        d[i[mask], nbr[mask]] = np.asarray(self.d)[mask]
+        return PolynomialFormation(
+            d=jnp.asarray(d, dtype), w=jnp.asarray(w, dtype), kappa=jnp.asarray(self.kappa, dtype),
+            c=jnp.asarray(self.c, dtype), target_distance=jnp.asarray(self.target_distance, dtype),
+        )
+
+
+jax.tree_util.register_dataclass(
+    SparseFormation,
+    data_fields=["nbr", "mask", "d", "w", "kappa", "c", "target_points"],
+    meta_fields=[],
+)
+
+SPARSE_GRAPHS = ("knn", "ring", "complete")
+
+
+def ring_edges(n: int, k: int) -> np.ndarray:
+    """Edges (E, 2) tying robot i to i +- 1, ..., i +- k (indices mod n): a band of width k."""
+    if not 1 <= k < n:
+        raise ValueError(f"ring of n={n} robots with k={k} neighbours per side: use 1 <= k < n")
+    i = np.repeat(np.arange(n), k)
+    j = (i + np.tile(np.arange(1, k + 1), n)) % n
+    return np.stack([i, j], axis=1)
+
+
+def knn_edges(points: np.ndarray, k: int) -> np.ndarray:
+    """Edges (E, 2) tying each target point to its k nearest target points (a k-d tree, O(N log N))."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, dtype=float)
+    n = p.shape[0]
+    if not 1 <= k < n:
+        raise ValueError(f"knn graph of {n} points with k={k}: use 1 <= k < {n}")
+    _, idx = cKDTree(p).query(p, k=k + 1)
+    i = np.repeat(np.arange(n), k)
+    j = idx[:, 1:].ravel()
+    return np.stack([i, j], axis=1)
+
+
+def sparse_formation(
+    target_points: np.ndarray,
+    *,
+    graph: str = "knn",
+    k: int = 6,
+    edges: np.ndarray | None = None,
+    distance_mode: str = "squared",
+    weight: float = 1.0,
+    kappa: np.ndarray | float = 0.0,
+    c: np.ndarray | float = 0.0,
+    dtype=jnp.float64,
+) -> SparseFormation:
+    """A :class:`SparseFormation` for a target shape ``target_points`` (N, 2) [m].
+
+    graph: ``"knn"`` ties each robot to the k nearest points of the target shape (the lists
+    are made symmetric, so a robot can have more than k neighbours), ``"ring"`` to the
+    robots i +- 1, ..., i +- k (the target points in order around a closed curve),
+    ``"complete"`` to all others (the dense potential (51), for checks). ``edges`` (E, 2):
+    any graph, overriding ``graph``. Pick a rigid graph (knn with k >= 4 on a lattice, a
+    ring with k >= 2) or the shape is not fixed by its edge lengths.
+    distance_mode: ``"squared"`` (edge targets = squared target distances: the exact shape)
+    or ``"literal"`` (the distances themselves, as (51) is printed).
+    """
+    p = np.asarray(target_points, dtype=float)
+    n = p.shape[0]
+    if edges is None:
+        if graph == "knn":
+            edges = knn_edges(p, k)
+        elif graph == "ring":
+            edges = ring_edges(n, k)
+        elif graph == "complete":
+            edges = np.stack(np.triu_indices(n, k=1), axis=1)
+        else:
+            raise ValueError(f"graph={graph!r}: use one of {SPARSE_GRAPHS} or give edges")
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if e.size and (e.min() < 0 or e.max() >= n):
+        raise ValueError(f"edges refer to robots outside 0..{n - 1}")
+    e = e[e[:, 0] != e[:, 1]]
+    e = np.unique(np.sort(e, axis=1), axis=0)  # undirected, no duplicates
+    both = np.concatenate([e, e[:, ::-1]])  # symmetric lists
+    order = np.lexsort((both[:, 1], both[:, 0]))
+    src, dst = both[order, 0], both[order, 1]
+    deg = np.bincount(src, minlength=n)
+    kmax = max(int(deg.max()) if deg.size else 0, 1)
+    start = np.concatenate([[0], np.cumsum(deg)[:-1]])
+    slot = np.arange(src.size) - start[src]
+    nbr = np.repeat(np.arange(n)[:, None], kmax, axis=1)
+    mask = np.zeros((n, kmax))
+    nbr[src, slot] = dst
+    mask[src, slot] = 1.0
+    dist = np.linalg.norm(p[:, None, :] - p[nbr], axis=-1)
+    if distance_mode == "squared":
+        d = dist**2
+    elif distance_mode == "literal":
+        d = dist
+    else:
+        raise ValueError(f"distance_mode={distance_mode!r}: use 'squared' or 'literal'")
+    kappa = np.broadcast_to(np.asarray(kappa, dtype=float), (n,))
+    c = np.broadcast_to(np.asarray(c, dtype=float), (n,))
+    return SparseFormation(
+        nbr=jnp.asarray(nbr, jnp.int32), mask=jnp.asarray(mask, dtype),
+        d=jnp.asarray(d * mask, dtype), w=jnp.asarray(weight * mask, dtype),
+        kappa=jnp.asarray(kappa, dtype), c=jnp.asarray(c, dtype),
+        target_points=jnp.asarray(p, dtype),
+    )
+
+
+def lattice_points(n: int, spacing: float = 1.0) -> np.ndarray:
+    """n target points (n, 2) [m] on a square lattice, row by row, centred at the origin."""
+    cols = int(np.ceil(np.sqrt(n)))
+    idx = np.arange(n)
+    pts = spacing * np.stack([idx % cols, idx // cols], axis=1).astype(float)
+    return pts - pts.mean(axis=0)
 
 
 def autodiff_gradient_rate(formation, z: Array, zdot: Array) -> tuple[Array, Array]:

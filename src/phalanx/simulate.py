@@ -16,26 +16,108 @@ state and a PRNG key, compiled with ``jax.jit`` and looped with ``jax.lax.scan``
 ``jax.vmap`` batches it. A run whose state becomes non-finite or leaves the bound
 is frozen at its last good state and marked in its :class:`Trajectory`; the other
 members of a batch are unaffected.
+
+Speed (see ``bench/README.md`` for the figures):
+
+- **Specialisation.** :func:`simulate_jit` and :func:`simulate_batch` look at the
+  concrete System before compiling and leave out what a run does not use
+  (:class:`Features`): no PRNG work without noise or random disturbances, no actuator
+  model for ideal actuators, no failure masks without failures. What is left out
+  contributes exact zeros (``x + 0``, ``clip(x, -inf, inf)``), so results are the same up
+  to round-off. The ``.lower`` of both compiles the general loop (valid for any data of
+  the same shapes) unless it is given ``features=``; :func:`system_features` says what a
+  System needs.
+- **XLA CPU.** The time loop of one run is a tiny computation repeated thousands of
+  times; XLA's CPU runtime dispatches every fused kernel of the loop body separately
+  unless the whole ``while`` loop is compiled into one function. XLA does that only for
+  loops under ``xla_cpu_small_while_loop_byte_threshold`` (1 kB by default). Importing
+  this module raises that threshold in ``XLA_FLAGS`` (see :func:`configure_xla_cpu`),
+  which makes a small run several times faster and changes nothing else. It must happen
+  before JAX's CPU backend starts: import :mod:`phalanx` (or this module) before running
+  any JAX computation, or set the flag yourself. ``PHALANX_XLA_FLAGS=0`` turns this off.
+- Records are written into preallocated buffers (no copy at the end), the potential
+  of the recorded states is evaluated after the loop, vectorised over records.
 """
 
 from __future__ import annotations
 
-import functools
+import inspect
+import os
+import warnings
 from typing import Any, NamedTuple
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from .actuators import Actuators, apply_actuators
 from .controllers.base import Signals
 from .events import Disturbance, Failures, disturbance_at, failed_mask
 from .robots import RobotParams, unicycle_dynamics
-from .sensing import Sensing, measure, true_measurement
+from .sensing import Measurement, Sensing, measure, true_measurement
+
+# --- XLA:CPU setting ------------------------------------------------------------------
+
+SMALL_WHILE_LOOP_FLAG = "xla_cpu_small_while_loop_byte_threshold"
+SMALL_WHILE_LOOP_BYTES = int(os.environ.get("PHALANX_SMALL_LOOP_BYTES", str(1 << 30)))
+
+
+def configure_xla_cpu(*, force: bool = False) -> bool:
+    """Let XLA:CPU compile a run's whole time loop into one function (a large speed-up).
+
+    Adds ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2^30``
+    to ``XLA_FLAGS`` unless the user already set that option or ``PHALANX_XLA_FLAGS=0``
+    (``PHALANX_SMALL_LOOP_BYTES`` changes the value). Called when this module is imported.
+    XLA reads ``XLA_FLAGS`` once, when JAX's CPU backend starts: if it has started
+    already, this warns and has no effect. Returns whether the option is in ``XLA_FLAGS``.
+    With ``force`` it is merged into an ``xla_backend_extra_options`` the user set.
+    """
+    if os.environ.get("PHALANX_XLA_FLAGS", "1") == "0" and not force:
+        return False
+    flags = os.environ.get("XLA_FLAGS", "")
+    if SMALL_WHILE_LOOP_FLAG in flags:
+        return True
+    opt = f"{SMALL_WHILE_LOOP_FLAG}={SMALL_WHILE_LOOP_BYTES}"
+    parts = flags.split()
+    for i, p in enumerate(parts):
+        if p.startswith("--xla_backend_extra_options="):
+            if not force:
+                return False
+            parts[i] = p + "," + opt
+            break
+    else:
+        parts.append(f"--xla_backend_extra_options={opt}")
+    os.environ["XLA_FLAGS"] = " ".join(parts)
+    if _backend_started():
+        warnings.warn(
+            "phalanx: JAX's backend started before phalanx.simulate was imported, so its "
+            "XLA_FLAGS setting cannot take effect and small runs will be several times "
+            "slower: import phalanx.simulate before running JAX code, or set XLA_FLAGS="
+            f"--xla_backend_extra_options={opt} yourself",
+            stacklevel=2,
+        )
+    return True
+
+
+def _backend_started() -> bool:
+    try:
+        from jax._src import xla_bridge
+
+        return bool(getattr(xla_bridge, "_backends", None))
+    except (ImportError, AttributeError):  # private API moved: assume not started
+        return False
+
+
+configure_xla_cpu()
 
 LOOPS = ("continuous", "sampled")
 STATUS_OK, STATUS_NONFINITE, STATUS_BOUND = 0, 1, 2
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_NONFINITE: "non-finite state", STATUS_BOUND: "state out of bound"}
+
+# apply_actuators(u, a, plant) holds wheel torques in the motors' speed-torque envelope
+_ACTUATORS_TAKE_PLANT = "plant" in inspect.signature(apply_actuators).parameters
 
 
 class System(NamedTuple):
@@ -59,6 +141,8 @@ class SimConfig(NamedTuple):
     substeps: RK4 sub-steps per step.
     loop: ``"continuous"`` or ``"sampled"``.
     bound: a run is stopped when any |state| exceeds it.
+    unroll: time-loop iterations per loop trip (``lax.scan``'s ``unroll``); 1 is fastest
+    on CPU for small swarms.
     """
 
     dt: float
@@ -67,6 +151,7 @@ class SimConfig(NamedTuple):
     substeps: int = 1
     loop: str = "continuous"
     bound: float = 1e6
+    unroll: int = 1
 
     @property
     def n_steps(self) -> int:
@@ -98,6 +183,86 @@ class Trajectory(NamedTuple):
     n_valid: Array
 
 
+class Features(NamedTuple):
+    """What a run uses (static: each combination is its own compilation).
+
+    noise: measurement noise (a PRNG draw per step); noise_draws: draw the noise once per
+    step for all RK4 stages (needs the known :class:`~phalanx.sensing.Sensing`, otherwise
+    :func:`~phalanx.sensing.measure` is called in each stage); disturbance: any nonzero
+    d; random_disturbance: its white-noise part; failures: some robot fails;
+    actuators: limits, dead-zones or wheels. All on is the general loop.
+    """
+
+    noise: bool = True
+    noise_draws: bool = False
+    disturbance: bool = True
+    random_disturbance: bool = True
+    failures: bool = True
+    actuators: bool = True
+
+
+ALL_FEATURES = Features()
+
+_KNOWN_FIELDS = {
+    Sensing: {("noise_scale",)},
+    Disturbance: {("constant", "amplitude", "frequency", "phase", "std")},
+    Failures: {("fail_time",)},
+    Actuators: {
+        ("force_limit", "torque_limit", "force_deadzone", "torque_deadzone", "wheel_radius",
+         "track", "wheel_torque_limit"),
+        ("force_limit", "torque_limit", "force_deadzone", "torque_deadzone", "wheel_radius",
+         "track", "wheel_torque_limit", "max_wheel_speed"),
+    },
+}
+
+
+def _host(part) -> dict | None:
+    """The fields of a known NamedTuple as NumPy arrays; None if unknown or traced."""
+    cls = type(part)
+    if cls not in _KNOWN_FIELDS or tuple(cls._fields) not in _KNOWN_FIELDS[cls]:
+        return None
+    out = {}
+    for name, leaf in zip(cls._fields, part):
+        if leaf is None:
+            continue
+        if isinstance(leaf, jax.core.Tracer):
+            return None
+        out[name] = np.asarray(leaf)
+    return out
+
+
+def system_features(system: System) -> Features:
+    """The :class:`Features` a concrete System needs (all on when it is traced or unknown).
+
+    Works on single Systems and on batches (leading axis B): a feature is on if any
+    member needs it.
+    """
+    s, d, f, a = (_host(p) for p in (system.sensing, system.disturbance, system.failures,
+                                     system.actuators))
+    noise = s is None or bool(np.any(s["noise_scale"] != 0))
+    if d is None:
+        random_d = det_d = True
+    else:
+        random_d = bool(np.any(d["std"] != 0))
+        det_d = bool(
+            np.any(d["constant"] != 0) or np.any(d["amplitude"] != 0)
+            or not np.all(np.isfinite(d["frequency"])) or not np.all(np.isfinite(d["phase"]))
+        )
+    failures = f is None or bool(np.any(~(f["fail_time"] == np.inf)))
+    if a is None:
+        act = True
+    else:
+        act = bool(
+            np.any(~(a["force_limit"] == np.inf)) or np.any(~(a["torque_limit"] == np.inf))
+            or np.any(a["force_deadzone"] != 0) or np.any(a["torque_deadzone"] != 0)
+            or np.any(~(a["wheel_radius"] <= 0))
+        )
+    return Features(
+        noise=noise, noise_draws=noise and s is not None, disturbance=random_d or det_d,
+        random_disturbance=random_d, failures=failures, actuators=act,
+    )
+
+
 class _Carry(NamedTuple):
     t: Array
     plant: Array
@@ -108,84 +273,237 @@ class _Carry(NamedTuple):
     step: Array
 
 
+class _NoiseDraws(NamedTuple):
+    """Standard normal draws of one step for z (N, 2), z' (N, 2) and theta (N,)."""
+
+    z: Array
+    zdot: Array
+    theta: Array
+
+
 def _mask_tree(tree, keep: Array):
     """Zero the leading-axis entries of every leaf where keep is False."""
     return jax.tree.map(lambda a: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0.0), tree)
-
-
-def _controller_eval(system: System, t, plant, cstate, key):
-    """Measure, compute the command. Returns (u_cmd, dcstate, aux)."""
-    meas = measure(plant, system.robots.L, system.sensing, key)
-    f, fdot = system.formation.gradient_rate(meas.z, meas.zdot)
-    return system.controller.step(t, cstate, meas, Signals(f, fdot))
-
-
-def _plant_field(system: System, t, plant, u_total):
-    ds = jax.vmap(unicycle_dynamics)(plant, u_total, system.robots.m, system.robots.J)
-    alive = ~failed_mask(system.failures, t)
-    return jnp.where(alive[:, None], ds, 0.0)
-
-
-def _closed_loop_field(system: System, t, y, key_noise, d):
-    plant, cstate = y
-    u_cmd, dcs, aux = _controller_eval(system, t, plant, cstate, key_noise)
-    u = apply_actuators(u_cmd, system.actuators)
-    ds = _plant_field(system, t, plant, u + d)
-    alive = ~failed_mask(system.failures, t)
-    return (ds, _mask_tree(dcs, alive)), (u_cmd, u, aux)
 
 
 def _tree_axpy(a, x, y):
     return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
 
 
+def _rk4_combine(h, y, k1, k2, k3, k4):
+    incr = jax.tree.map(lambda a, b, c, d: (a + 2.0 * b + 2.0 * c + d) / 6.0, k1, k2, k3, k4)
+    return _tree_axpy(h, incr, y)
+
+
 def rk4_step(field, t, y, h):
     """One classical RK4 step of ``field(t, y) -> (dy, out)``; returns (y_next, out at stage 1)."""
     k1, out = field(t, y)
+    return _rk4_from_k1(field, t, y, h, k1), out
+
+
+def _rk4_from_k1(field, t, y, h, k1):
+    """RK4 step whose first stage ``k1 = field(t, y)[0]`` is already known."""
     k2, _ = field(t + 0.5 * h, _tree_axpy(0.5 * h, k1, y))
     k3, _ = field(t + 0.5 * h, _tree_axpy(0.5 * h, k2, y))
     k4, _ = field(t + h, _tree_axpy(h, k3, y))
-    incr = jax.tree.map(lambda a, b, c, d: (a + 2.0 * b + 2.0 * c + d) / 6.0, k1, k2, k3, k4)
-    return _tree_axpy(h, incr, y), out
+    return _rk4_combine(h, y, k1, k2, k3, k4)
+
+
+# --- Sharing sin and cos ----------------------------------------------------------
+#
+# XLA:CPU counts sin and cos as cheap and recomputes them in every fused kernel that
+# uses them (the measurement, the controller's G^-1, the plant's rate each call libm
+# for every robot and stage: about half of a small run's time). exp is "expensive", so
+# XLA computes it once and shares the buffer. The closed loop's vector field is therefore
+# traced to a jaxpr and re-evaluated with cos x = Re exp(i x), sin x = Im exp(i x)
+# (exp(0) = 1 exactly, so the values are libm's cos and sin, bit for bit).
+
+
+def _share_trig(fn):
+    """``fn`` with every real sin and cos evaluated through one complex exp (CPU only)."""
+
+    def wrapped(*args):
+        if jax.default_backend() != "cpu" or os.environ.get("PHALANX_SHARE_TRIG", "1") == "0":
+            return fn(*args)
+        flat, tree = jax.tree.flatten(args)
+        dyn = [i for i, a in enumerate(flat) if isinstance(a, (jax.Array, np.ndarray))]
+
+        def traced(*a):
+            leaves = list(flat)
+            for i, x in zip(dyn, a):
+                leaves[i] = x
+            return fn(*jax.tree.unflatten(tree, leaves))
+
+        closed, out_shape = jax.make_jaxpr(traced, return_shape=True)(*[flat[i] for i in dyn])
+        out = _eval_sharing_trig(closed.jaxpr, closed.consts, [flat[i] for i in dyn])
+        return jax.tree.unflatten(jax.tree.structure(out_shape), out)
+
+    return wrapped
+
+
+def _eval_sharing_trig(jaxpr, consts, args):
+    from jax.extend.core import Literal
+
+    env = {}
+
+    def read(v):
+        return v.val if isinstance(v, Literal) else env[v]
+
+    for v, x in zip(jaxpr.constvars, consts):
+        env[v] = x
+    for v, x in zip(jaxpr.invars, args):
+        env[v] = x
+    for eqn in jaxpr.eqns:
+        invals = [read(v) for v in eqn.invars]
+        name = eqn.primitive.name
+        if (
+            name in ("sin", "cos") and eqn.params.get("accuracy") is None
+            and jnp.issubdtype(eqn.invars[0].aval.dtype, jnp.floating)
+        ):
+            x = invals[0]
+            y = jax.lax.sin(x) if name == "sin" else jax.lax.cos(x)
+            ans = jnp.sum(jnp.stack([y, jnp.full_like(y, -0.0)]), axis=0)
+        elif name in ("pjit", "jit") and "jaxpr" in eqn.params:
+            inner = eqn.params["jaxpr"]
+            ans = _eval_sharing_trig(inner.jaxpr, inner.consts, invals)
+        else:
+            with eqn.ctx.manager:
+                ans = eqn.primitive.bind(*invals, **eqn.primitive.get_bind_params(eqn.params))
+        if eqn.primitive.multiple_results or name in ("pjit", "jit"):
+            for v, a in zip(eqn.outvars, ans):
+                env[v] = a
+        else:
+            env[eqn.outvars[0]] = ans
+    return [read(v) for v in jaxpr.outvars]
+
+
+# --- One step ------------------------------------------------------------------
+
+
+def _step_inputs(system: System, feats: Features, key: Array, step: Array, t: Array, dtype):
+    """What is held over one step: the noise source (None, draws or a key) and d (N, 2) or None."""
+    noise = d = None
+    if feats.noise or feats.random_disturbance:
+        k_noise, k_dist = jax.random.split(jax.random.fold_in(key, step))
+        if feats.noise:
+            noise = _draw_noise(k_noise, system.robots.L.shape[0], dtype) if feats.noise_draws else k_noise
+        if feats.random_disturbance:
+            d = disturbance_at(system.disturbance, t, k_dist)
+    if d is None and feats.disturbance:
+        dist = system.disturbance  # disturbance_at without its (zero) random part
+        d = dist.constant + dist.amplitude * jnp.sin(2.0 * jnp.pi * dist.frequency * t + dist.phase)
+    return noise, d
+
+
+def _draw_noise(k_noise: Array, n: int, dtype) -> _NoiseDraws:
+    """The draws :func:`phalanx.sensing.measure` makes with this key."""
+    kz, kv, kt = jax.random.split(k_noise, 3)
+    return _NoiseDraws(
+        jax.random.normal(kz, (n, 2), dtype), jax.random.normal(kv, (n, 2), dtype),
+        jax.random.normal(kt, (n,), dtype),
+    )
+
+
+def _measure_with_draws(plant: Array, L: Array, scale: Array, xi: _NoiseDraws) -> Measurement:
+    """:func:`phalanx.sensing.measure` with its standard normal draws given."""
+    m = true_measurement(plant, L)
+    z = m.z + scale * jnp.sqrt(jnp.mean(m.z**2)) * xi.z
+    zd = m.zdot + scale * jnp.sqrt(jnp.mean(m.zdot**2)) * xi.zdot
+    th = m.theta + scale * jnp.sqrt(jnp.mean(m.theta**2)) * xi.theta
+    c, s = jnp.cos(th), jnp.sin(th)
+    v = zd[:, 0] * c + zd[:, 1] * s
+    omega = (-zd[:, 0] * s + zd[:, 1] * c) / L
+    return Measurement(z=z, zdot=zd, theta=th, v=v, omega=omega)
+
+
+def _measure(system: System, plant: Array, noise) -> Measurement:
+    if noise is None:
+        return true_measurement(plant, system.robots.L)
+    if isinstance(noise, _NoiseDraws):
+        return _measure_with_draws(plant, system.robots.L, system.sensing.noise_scale, noise)
+    return measure(plant, system.robots.L, system.sensing, noise)
+
+
+@_share_trig
+def _command(system: System, feats: Features, t, plant, cstate, noise):
+    """Measure and compute the command. Returns (u_cmd, u after the actuators, dcstate, aux)."""
+    meas = _measure(system, plant, noise)
+    f, fdot = system.formation.gradient_rate(meas.z, meas.zdot)
+    u_cmd, dcs, aux = system.controller.step(t, cstate, meas, Signals(f, fdot))
+    if not feats.actuators:
+        u = u_cmd
+    elif _ACTUATORS_TAKE_PLANT:
+        u = apply_actuators(u_cmd, system.actuators, plant)
+    else:
+        u = apply_actuators(u_cmd, system.actuators)
+    return u_cmd, u, dcs, aux
+
+
+@_share_trig
+def _plant_rate(system: System, feats: Features, t, plant, u, d):
+    u_total = u if d is None else u + d
+    ds = jax.vmap(unicycle_dynamics)(plant, u_total, system.robots.m, system.robots.J)
+    if feats.failures:
+        alive = ~failed_mask(system.failures, t)
+        ds = jnp.where(alive[:, None], ds, 0.0)
+    return ds
+
+
+@_share_trig
+def _closed_loop_field(system: System, feats: Features, t, y, noise, d):
+    plant, cstate = y
+    u_cmd, u, dcs, aux = _command(system, feats, t, plant, cstate, noise)
+    ds = _plant_rate(system, feats, t, plant, u, d)
+    if feats.failures:
+        dcs = _mask_tree(dcs, ~failed_mask(system.failures, t))
+    return (ds, dcs), (u_cmd, u, aux)
+
+
+def _first_stage(system: System, feats: Features, cfg: SimConfig, c: _Carry, noise, d):
+    """The evaluation at the start of a step: (what the step reuses, outputs (u_cmd, u, aux))."""
+    if cfg.loop == "continuous":
+        k1, out = _closed_loop_field(system, feats, c.t, (c.plant, c.cstate), noise, d)
+        return k1, out
+    if cfg.loop == "sampled":
+        u_cmd, u, dcs, aux = _command(system, feats, c.t, c.plant, c.cstate, noise)
+        return (u, dcs), (u_cmd, u, aux)
+    raise ValueError(f"loop={cfg.loop!r}: use one of {LOOPS}")
+
+
+def _finish_step(system: System, feats: Features, cfg: SimConfig, c: _Carry, noise, d, first):
+    """Plant and controller state after one step of dt from c, given :func:`_first_stage`."""
+    t = c.t
+    dt = jnp.asarray(cfg.dt, c.plant.dtype)
+    h = dt / cfg.substeps
+    if cfg.loop == "continuous":
+        def field(tt, y):
+            return _closed_loop_field(system, feats, tt, y, noise, d)
+
+        y = _rk4_from_k1(field, t, (c.plant, c.cstate), h, first)
+        for i in range(1, cfg.substeps):
+            y, _ = rk4_step(field, t + i * h, y, h)
+        plant, cstate = y
+    else:
+        u, dcs = first
+        if feats.failures:
+            dcs = _mask_tree(dcs, ~failed_mask(system.failures, t))
+        cstate = _tree_axpy(dt, dcs, c.cstate)
+
+        def pfield(tt, p):
+            return _plant_rate(system, feats, tt, p, u, d), None
+
+        plant = c.plant
+        for i in range(cfg.substeps):
+            plant, _ = rk4_step(pfield, t + i * h, plant, h)
+    if feats.failures:
+        plant = _zero_failed_velocity(system, t + dt, plant)
+    return plant, cstate
 
 
 def _zero_failed_velocity(system: System, t, plant):
     failed = failed_mask(system.failures, t)
     vel = jnp.where(failed[:, None], 0.0, plant[:, 3:])
     return plant.at[:, 3:].set(vel)
-
-
-def _advance(system: System, cfg: SimConfig, t, plant, cstate, key):
-    """One step of dt. Returns (plant, cstate, outputs at the step start)."""
-    dt = jnp.asarray(cfg.dt, plant.dtype)
-    k_noise, k_dist = jax.random.split(key)
-    d = disturbance_at(system.disturbance, t, k_dist)
-    h = dt / cfg.substeps
-    if cfg.loop == "continuous":
-        def field(tt, y):
-            return _closed_loop_field(system, tt, y, k_noise, d)
-
-        y = (plant, cstate)
-        (y, out) = rk4_step(field, t, y, h)
-        for i in range(1, cfg.substeps):
-            y, _ = rk4_step(field, t + i * h, y, h)
-        plant, cstate = y
-    elif cfg.loop == "sampled":
-        u_cmd, dcs, aux = _controller_eval(system, t, plant, cstate, k_noise)
-        u = apply_actuators(u_cmd, system.actuators)
-        alive = ~failed_mask(system.failures, t)
-        cstate = _tree_axpy(dt, _mask_tree(dcs, alive), cstate)
-
-        def pfield(tt, p):
-            return _plant_field(system, tt, p, u + d), None
-
-        for i in range(cfg.substeps):
-            plant, _ = rk4_step(pfield, t + i * h, plant, h)
-        out = (u_cmd, u, aux)
-    else:
-        raise ValueError(f"loop={cfg.loop!r}: use one of {LOOPS}")
-    plant = _zero_failed_velocity(system, t + dt, plant)
-    return plant, cstate, out + (d,)
 
 
 def _check(plant, cstate, bound):
@@ -197,9 +515,8 @@ def _check(plant, cstate, bound):
     return ~finite, finite & ~inside
 
 
-def _guarded_step(system: System, cfg: SimConfig, key: Array, c: _Carry):
-    k = jax.random.fold_in(key, c.step)
-    plant, cstate, out = _advance(system, cfg, c.t, c.plant, c.cstate, k)
+def _accept(cfg: SimConfig, c: _Carry, plant, cstate) -> _Carry:
+    """Advance the carry to the new state, or freeze it and mark the run if it diverged."""
     nonfinite, outside = _check(plant, cstate, cfg.bound)
     bad = nonfinite | outside
     newly = (c.status == STATUS_OK) & jnp.any(bad)
@@ -208,17 +525,21 @@ def _guarded_step(system: System, cfg: SimConfig, key: Array, c: _Carry):
     )
     t_next = c.t + cfg.dt
     ok = status == STATUS_OK
-    plant = jnp.where(ok, plant, c.plant)
-    cstate = jax.tree.map(lambda a, b: jnp.where(ok, a, b), cstate, c.cstate)
     return _Carry(
         t=t_next,
-        plant=plant,
-        cstate=cstate,
+        plant=jnp.where(ok, plant, c.plant),
+        cstate=jax.tree.map(lambda a, b: jnp.where(ok, a, b), cstate, c.cstate),
         status=status,
         t_fail=jnp.where(newly, t_next, c.t_fail),
         robot_fail=jnp.where(newly, jnp.argmax(bad).astype(jnp.int32), c.robot_fail),
         step=c.step + 1,
-    ), out
+    )
+
+
+def _full_step(system: System, feats: Features, cfg: SimConfig, key: Array, c: _Carry) -> _Carry:
+    noise, d = _step_inputs(system, feats, key, c.step, c.t, c.plant.dtype)
+    first, _ = _first_stage(system, feats, cfg, c, noise, d)
+    return _accept(cfg, c, *_finish_step(system, feats, cfg, c, noise, d, first))
 
 
 def initial_carry(system: System, plant0: Array) -> _Carry:
@@ -237,35 +558,69 @@ def _true_potential(system: System, plant):
     return system.formation.potential(true_measurement(plant, system.robots.L).z)
 
 
-def simulate(system: System, plant0: Array, key: Array, cfg: SimConfig) -> Trajectory:
+def _record_potentials(system: System, plants: Array) -> Array:
+    """F of every recorded state (R, N, 5) -> (R,), vectorised in batches of bounded size."""
+    R, n = plants.shape[0], plants.shape[1]
+    batch = int(max(1, min(R, (1 << 22) // max(1, n * n))))
+    if batch >= R:
+        return jax.vmap(lambda p: _true_potential(system, p))(plants)
+    return jax.lax.map(lambda p: _true_potential(system, p), plants, batch_size=batch)
+
+
+# --- The run ---------------------------------------------------------------------
+
+
+def simulate(
+    system: System, plant0: Array, key: Array, cfg: SimConfig, features: Features | None = None
+) -> Trajectory:
     """Run the closed loop from plant states ``plant0`` (N, 5). Pure; jit with cfg static.
 
+    features: what the loop includes (:class:`Features`); None: what
+    :func:`system_features` finds, which is everything when ``system`` is traced.
     See :func:`simulate_jit` for the compiled version and :func:`simulate_batch` for a batch.
     """
+    feats = system_features(system) if features is None else features
+    if cfg.loop not in LOOPS:
+        raise ValueError(f"loop={cfg.loop!r}: use one of {LOOPS}")
+    dtype = plant0.dtype
     carry = initial_carry(system, plant0)
+    n_rec = cfg.n_records
+    R = n_rec + 1
 
-    def chunk(c: _Carry, _):
-        t_rec, plant_rec = c.t, c.plant
-        c, out = _guarded_step(system, cfg, key, c)
+    def outputs(c: _Carry):
+        """Inputs held over the step from c, its first stage, and the record of c."""
+        noise, d = _step_inputs(system, feats, key, c.step, c.t, dtype)
+        first, (u_cmd, u, aux) = _first_stage(system, feats, cfg, c, noise, d)
+        rec = (c.t, c.plant, u_cmd, u, aux) + ((d,) if feats.disturbance else ())
+        return (noise, d, first), rec
+
+    # preallocated record buffers (R, ...), written in place
+    rec_shapes = jax.eval_shape(lambda c: outputs(c)[1], carry)
+    bufs = jax.tree.map(lambda s: jnp.zeros((R,) + s.shape, s.dtype), rec_shapes)
+
+    def body(state, i):
+        c, bufs = state
+        (noise, d, first), rec = outputs(c)
+        bufs = jax.tree.map(lambda b, r: jax.lax.dynamic_update_index_in_dim(b, r, i, 0), bufs, rec)
+        c = _accept(cfg, c, *_finish_step(system, feats, cfg, c, noise, d, first))
         if cfg.record_every > 1:
             c = jax.lax.fori_loop(
-                1, cfg.record_every, lambda _, cc: _guarded_step(system, cfg, key, cc)[0], c
+                1, cfg.record_every, lambda _, cc: _full_step(system, feats, cfg, key, cc), c
             )
-        u_cmd, u, aux, d = out
-        rec = (t_rec, plant_rec, u_cmd, u, d, _true_potential(system, plant_rec), aux)
-        return c, rec
+        return (c, bufs), None
 
-    carry, recs = jax.lax.scan(chunk, carry, None, length=cfg.n_records)
-    # outputs at the final state
-    k = jax.random.fold_in(key, carry.step)
-    k_noise, k_dist = jax.random.split(k)
-    u_cmd, _, aux = _controller_eval(system, carry.t, carry.plant, carry.cstate, k_noise)
-    u = apply_actuators(u_cmd, system.actuators)
-    d = disturbance_at(system.disturbance, carry.t, k_dist)
-    last = (carry.t, carry.plant, u_cmd, u, d, _true_potential(system, carry.plant), aux)
-    t, plant, u_cmd, u, d, pot, aux = jax.tree.map(
-        lambda a, b: jnp.concatenate([a, b[None]], axis=0), recs, last
+    (carry, bufs), _ = jax.lax.scan(
+        body, (carry, bufs), jnp.arange(n_rec, dtype=jnp.int32), unroll=max(1, cfg.unroll)
     )
+    # the final state's record
+    _, rec = outputs(carry)
+    bufs = jax.tree.map(lambda b, r: b.at[n_rec].set(r), bufs, rec)
+    if feats.disturbance:
+        t, plant, u_cmd, u, aux, d = bufs
+    else:
+        t, plant, u_cmd, u, aux = bufs
+        d = jnp.zeros(u.shape, u.dtype)
+    pot = _record_potentials(system, plant)
     n_valid = jnp.sum(t < carry.t_fail).astype(jnp.int32)
     return Trajectory(
         t=t, plant=plant, u_cmd=u_cmd, u=u, d=d, potential=pot, aux=aux, cstate=carry.cstate,
@@ -273,14 +628,48 @@ def simulate(system: System, plant0: Array, key: Array, cfg: SimConfig) -> Traje
     )
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
-def simulate_jit(system: System, plant0: Array, key: Array, cfg: SimConfig) -> Trajectory:
-    """Compiled :func:`simulate` (one compilation per shape and config)."""
-    return simulate(system, plant0, key, cfg)
+def _batched(system: System, plant0: Array, keys: Array, cfg: SimConfig, features: Features):
+    return jax.vmap(lambda s, p, k: simulate(s, p, k, cfg, features))(system, plant0, keys)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
-def simulate_batch(system: System, plant0: Array, keys: Array, cfg: SimConfig) -> Trajectory:
+class _Specialized:
+    """A compiled simulator that specialises on :func:`system_features` of its arguments.
+
+    Calling it inspects the (concrete) System and compiles once per feature set;
+    ``.lower(...)`` compiles the general loop unless ``features=`` is given, so that an
+    executable compiled ahead of time is valid for any System of the same shapes.
+    """
+
+    def __init__(self, fn, doc: str):
+        self._jit = jax.jit(fn, static_argnames=("cfg", "features"))
+        self.__doc__ = doc
+        self.__name__ = fn.__name__
+
+    def __call__(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
+        if features is None:
+            features = system_features(system)
+        return self._jit(system, plant0, keys, cfg=cfg, features=features)
+
+    def lower(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
+        return self._jit.lower(system, plant0, keys, cfg=cfg, features=features or ALL_FEATURES)
+
+
+def _single(system: System, plant0: Array, key: Array, cfg: SimConfig, features: Features):
+    return simulate(system, plant0, key, cfg, features)
+
+
+simulate_jit = _Specialized(
+    _single,
+    """Compiled :func:`simulate`: ``simulate_jit(system, plant0, key, cfg, features=None)``.
+
+    One compilation per shape, config and :class:`Features` (found from ``system`` when
+    not given).""",
+)
+
+simulate_batch = _Specialized(
+    _batched,
     """A batch of runs in one compiled call: every leaf of ``system``, ``plant0`` (B, N, 5)
-    and ``keys`` (B, ...) carries a leading batch axis B. Each member has its own status."""
-    return jax.vmap(lambda s, p, k: simulate(s, p, k, cfg))(system, plant0, keys)
+    and ``keys`` (B, ...) carries a leading batch axis B. Each member has its own status.
+    ``simulate_batch(system, plant0, keys, cfg, features=None)``; the features are those any
+    member needs.""",
+)
