@@ -138,3 +138,25 @@ def test_unknown_controller_is_a_one_line_error(scenario_file, tmp_path, capsys,
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and "nope" in err[0]
+
+
+def test_complexity_rules_flat_for_the_proposed_and_8n_for_smc(tmp_path):
+    from phalanx.complexity import (
+        PROPOSED,
+        SMC,
+        available_kinds,
+        complexity_study,
+        write_complexity,
+    )
+
+    res = complexity_study((2, 5), repeats=1, min_time=0.0)
+    rows = res["rows"]
+    assert [r[f"{SMC}_rules"] for r in rows] == [16, 40]  # 8N per robot
+    assert [r[f"{SMC}_scalars"] for r in rows] == [32, 80]
+    if PROPOSED in available_kinds():
+        assert len({r[f"{PROPOSED}_rules"] for r in rows}) == 1  # independent of N
+        assert rows[0][f"{PROPOSED}_rules"] == 24  # Table 3: 21 for H_hat + 3 for G_hat
+    assert all(r[f"{k}_step_s"] > 0 for r in rows for k in res["kinds"])
+    files = write_complexity(res, tmp_path)
+    assert all(f.stat().st_size > 0 for f in files)
+    assert "| 5 |" in (tmp_path / "complexity.md").read_text()

@@ -30,6 +30,7 @@ SMC = "fuzzy_smc"
 
 def _swarm(n: int, seed: int, dtype):
     """Measurement and formation signals of n robots at random states (polygon targets)."""
+    import jax
     import jax.numpy as jnp
 
     from .controllers.base import Signals
@@ -42,11 +43,15 @@ def _swarm(n: int, seed: int, dtype):
         rng.uniform(-radius, radius, (n, 2)), rng.uniform(-np.pi, np.pi, (n, 1)),
         rng.normal(0, 0.1, (n, 2)),
     ], axis=1)
-    L = jnp.full((n,), 0.1, dtype)
-    meas = true_measurement(jnp.asarray(plant, dtype), L)
     form = polynomial_formation(distance_table(regular_polygon(n, radius)), dtype=dtype)
-    f, fdot = form.gradient_rate(meas.z, meas.zdot)
-    return meas, Signals(f, fdot), form
+
+    @jax.jit
+    def signals_of(p):
+        meas = true_measurement(p, jnp.full((n,), 0.1, dtype))
+        return meas, Signals(*form.gradient_rate(meas.z, meas.zdot))
+
+    meas, signals = signals_of(jnp.asarray(plant, dtype))
+    return meas, signals, form
 
 
 def _build(kind: str, n: int, dtype):
