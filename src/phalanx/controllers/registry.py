@@ -207,3 +207,9 @@ def parse_controller(data: dict) -> ControllerConfig:
         return CONFIGS[kind].model_validate(data)
     except ValidationError as e:
         raise ScenarioError(pydantic_one_line(e, loc_prefix="controller")) from None
+
+
+from .adaptive_config import AdaptiveFuzzyConfig  # noqa: E402
+
+CONFIGS["adaptive_fuzzy_hinf"] = AdaptiveFuzzyConfig
+ALIASES["adaptive"] = "adaptive_fuzzy_hinf"
