@@ -31,10 +31,11 @@ Speed (see ``bench/README.md`` for the figures):
   times; XLA's CPU runtime dispatches every fused kernel of the loop body separately
   unless the whole ``while`` loop is compiled into one function. XLA does that only for
   loops under ``xla_cpu_small_while_loop_byte_threshold`` (1 kB by default). Importing
-  this module raises that threshold in ``XLA_FLAGS`` (see :func:`configure_xla_cpu`),
-  which makes a small run several times faster and changes nothing else. It must happen
-  before JAX's CPU backend starts: import :mod:`phalanx` (or this module) before running
-  any JAX computation, or set the flag yourself. ``PHALANX_XLA_FLAGS=0`` turns this off.
+  this module raises that threshold and turns XLA's experimental YNNPACK kernels off in
+  ``XLA_FLAGS`` (see :func:`configure_xla_cpu`), which makes a small run several times
+  faster and a batch four times faster. It must happen before JAX's CPU backend starts:
+  import this module before running any JAX computation (it warns otherwise), or set the
+  flags yourself. ``PHALANX_XLA_FLAGS=0`` turns this off.
 - Records are written into preallocated buffers (no copy at the end), the potential
   of the recorded states is evaluated after the loop, vectorised over records.
 """
@@ -56,49 +57,76 @@ from .actuators import Actuators, apply_actuators
 from .controllers.base import Signals
 from .events import Disturbance, Failures, disturbance_at, failed_mask
 from .robots import RobotParams, unicycle_dynamics
-from .sensing import Measurement, Sensing, measure, true_measurement
+from .sensing import (
+    Measurement,
+    NoiseDraws,
+    Sensing,
+    draw_noise,
+    measure,
+    measure_with_draws,
+    true_measurement,
+)
 
 # --- XLA:CPU setting ------------------------------------------------------------------
 
 SMALL_WHILE_LOOP_FLAG = "xla_cpu_small_while_loop_byte_threshold"
 SMALL_WHILE_LOOP_BYTES = int(os.environ.get("PHALANX_SMALL_LOOP_BYTES", str(1 << 30)))
+YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
+DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
 
 
-def configure_xla_cpu(*, force: bool = False) -> bool:
-    """Let XLA:CPU compile a run's whole time loop into one function (a large speed-up).
+def configure_xla_cpu(*, devices: int | None = None, force: bool = False) -> str:
+    """Set the XLA:CPU options phalanx is fast with; returns the resulting ``XLA_FLAGS``.
 
-    Adds ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2^30``
-    to ``XLA_FLAGS`` unless the user already set that option or ``PHALANX_XLA_FLAGS=0``
-    (``PHALANX_SMALL_LOOP_BYTES`` changes the value). Called when this module is imported.
+    Called when this module is imported. Adds to ``XLA_FLAGS``, keeping what the user set
+    (an option the user set is never changed):
+
+    - ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2^30``: XLA
+      compiles a run's whole time loop into one function instead of dispatching each of
+      its kernels (1 kB by default; ``PHALANX_SMALL_LOOP_BYTES`` changes the value);
+    - ``--xla_cpu_experimental_ynn_fusion_type=`` (empty: off): XLA's experimental YNNPACK
+      kernels are slower for the loop's small arrays and keep the loop from being compiled
+      as one function (4x the time of a batch of runs);
+    - with ``devices=n``, ``--xla_force_host_platform_device_count=n``: n CPU devices, over
+      which :func:`simulate_batch` splits a batch (one per core).
+
     XLA reads ``XLA_FLAGS`` once, when JAX's CPU backend starts: if it has started
-    already, this warns and has no effect. Returns whether the option is in ``XLA_FLAGS``.
-    With ``force`` it is merged into an ``xla_backend_extra_options`` the user set.
+    already, this warns and changes nothing. ``PHALANX_XLA_FLAGS=0`` turns it off (unless
+    ``force``).
     """
-    if os.environ.get("PHALANX_XLA_FLAGS", "1") == "0" and not force:
-        return False
     flags = os.environ.get("XLA_FLAGS", "")
-    if SMALL_WHILE_LOOP_FLAG in flags:
-        return True
-    opt = f"{SMALL_WHILE_LOOP_FLAG}={SMALL_WHILE_LOOP_BYTES}"
+    if os.environ.get("PHALANX_XLA_FLAGS", "1") == "0" and not force:
+        return flags
     parts = flags.split()
-    for i, p in enumerate(parts):
-        if p.startswith("--xla_backend_extra_options="):
-            if not force:
-                return False
-            parts[i] = p + "," + opt
-            break
-    else:
-        parts.append(f"--xla_backend_extra_options={opt}")
-    os.environ["XLA_FLAGS"] = " ".join(parts)
+    added = []
+    if SMALL_WHILE_LOOP_FLAG not in flags:
+        opt = f"{SMALL_WHILE_LOOP_FLAG}={SMALL_WHILE_LOOP_BYTES}"
+        for i, p in enumerate(parts):
+            if p.startswith("--xla_backend_extra_options="):
+                parts[i] = p + ("," if not p.endswith("=") else "") + opt
+                break
+        else:
+            parts.append(f"--xla_backend_extra_options={opt}")
+        added.append(opt)
+    if YNN_FLAG not in flags:
+        parts.append(YNN_FLAG + "=")
+        added.append(YNN_FLAG + "=")
+    if devices and DEVICE_COUNT_FLAG not in flags:
+        parts.append(f"{DEVICE_COUNT_FLAG}={int(devices)}")
+        added.append(parts[-1])
+    if not added:
+        return flags
     if _backend_started():
         warnings.warn(
             "phalanx: JAX's backend started before phalanx.simulate was imported, so its "
-            "XLA_FLAGS setting cannot take effect and small runs will be several times "
-            "slower: import phalanx.simulate before running JAX code, or set XLA_FLAGS="
-            f"--xla_backend_extra_options={opt} yourself",
+            f"XLA_FLAGS settings ({' '.join(added)}) cannot take effect and small runs will be "
+            "several times slower: import phalanx.simulate before running JAX code, or set "
+            "XLA_FLAGS yourself (see phalanx.simulate.configure_xla_cpu)",
             stacklevel=2,
         )
-    return True
+        return flags
+    os.environ["XLA_FLAGS"] = " ".join(parts)
+    return os.environ["XLA_FLAGS"]
 
 
 def _backend_started() -> bool:
@@ -273,12 +301,7 @@ class _Carry(NamedTuple):
     step: Array
 
 
-class _NoiseDraws(NamedTuple):
-    """Standard normal draws of one step for z (N, 2), z' (N, 2) and theta (N,)."""
-
-    z: Array
-    zdot: Array
-    theta: Array
+_NoiseDraws = NoiseDraws
 
 
 def _mask_tree(tree, keep: Array):
@@ -309,18 +332,25 @@ def _rk4_from_k1(field, t, y, h, k1):
     return _rk4_combine(h, y, k1, k2, k3, k4)
 
 
-# --- Sharing sin and cos ----------------------------------------------------------
+# --- CPU rewrites of the vector field ------------------------------------------------
 #
-# XLA:CPU counts sin and cos as cheap and recomputes them in every fused kernel that
-# uses them (the measurement, the controller's G^-1, the plant's rate each call libm
-# for every robot and stage: about half of a small run's time). exp is "expensive", so
-# XLA computes it once and shares the buffer. The closed loop's vector field is therefore
-# traced to a jaxpr and re-evaluated with cos x = Re exp(i x), sin x = Im exp(i x)
-# (exp(0) = 1 exactly, so the values are libm's cos and sin, bit for bit).
+# Two things XLA:CPU does badly for the tiny arrays of a swarm's vector field, fixed by
+# tracing the field to a jaxpr and evaluating it again with equivalent operations:
+#
+# - sin and cos count as cheap, so XLA recomputes them in every fused kernel that uses
+#   them (the measurement, the controller's G^-1, the plant's rate each call libm for
+#   every robot and stage: about half of a small run's time). Each is evaluated once as
+#   ``sum([y, -0.0])`` (a reduction, which XLA treats as expensive and shares); the values
+#   are libm's, bit for bit.
+# - a dot_general with a short contraction (the controller's 2 x 2 G^-1 applied per
+#   robot; under vmap any small matrix product) runs as a loop of tiny GEMM calls; it is evaluated as a product and a sum over the contraction instead,
+#   which XLA fuses with its neighbours. Same sums, possibly another order: round-off.
+
+_SMALL_CONTRACTION = 16
 
 
 def _share_trig(fn):
-    """``fn`` with every real sin and cos evaluated through one complex exp (CPU only)."""
+    """``fn`` with its sin/cos shared and its small batched dots fused (CPU only)."""
 
     def wrapped(*args):
         if jax.default_backend() != "cpu" or os.environ.get("PHALANX_SHARE_TRIG", "1") == "0":
@@ -363,6 +393,9 @@ def _eval_sharing_trig(jaxpr, consts, args):
             x = invals[0]
             y = jax.lax.sin(x) if name == "sin" else jax.lax.cos(x)
             ans = jnp.sum(jnp.stack([y, jnp.full_like(y, -0.0)]), axis=0)
+        elif name == "dot_general" and _small_batched_dot(eqn):
+            ans = _dot_as_reduce(*invals, eqn.params["dimension_numbers"],
+                                 eqn.outvars[0].aval.dtype)
         elif name in ("pjit", "jit") and "jaxpr" in eqn.params:
             inner = eqn.params["jaxpr"]
             ans = _eval_sharing_trig(inner.jaxpr, inner.consts, invals)
@@ -375,6 +408,28 @@ def _eval_sharing_trig(jaxpr, consts, args):
         else:
             env[eqn.outvars[0]] = ans
     return [read(v) for v in jaxpr.outvars]
+
+
+def _small_batched_dot(eqn) -> bool:
+    (lc, _), (lb, _) = eqn.params["dimension_numbers"]
+    a = eqn.invars[0].aval
+    size = int(np.prod([a.shape[i] for i in lc])) if lc else 1
+    del lb  # batched or not: under vmap every dot of the field gets batch dimensions
+    return size <= _SMALL_CONTRACTION and eqn.params.get("precision") is None
+
+
+def _dot_as_reduce(lhs, rhs, dimension_numbers, dtype):
+    """dot_general as broadcast, multiply, sum (output order: batch, lhs free, rhs free)."""
+    (lc, rc), (lb, rb) = dimension_numbers
+    lf = [i for i in range(lhs.ndim) if i not in lc and i not in lb]
+    rf = [i for i in range(rhs.ndim) if i not in rc and i not in rb]
+    nb, nl, nr, nc = len(lb), len(lf), len(rf), len(lc)
+    lt = jnp.transpose(lhs, list(lb) + lf + list(lc))
+    rt = jnp.transpose(rhs, list(rb) + rf + list(rc))
+    lt = jax.lax.expand_dims(lt, [nb + nl + i for i in range(nr)])
+    rt = jax.lax.expand_dims(rt, [nb + i for i in range(nl)])
+    prod = lt.astype(dtype) * rt.astype(dtype)
+    return jnp.sum(prod, axis=tuple(range(nb + nl + nr, nb + nl + nr + nc)))
 
 
 # --- One step ------------------------------------------------------------------
@@ -397,30 +452,14 @@ def _step_inputs(system: System, feats: Features, key: Array, step: Array, t: Ar
 
 def _draw_noise(k_noise: Array, n: int, dtype) -> _NoiseDraws:
     """The draws :func:`phalanx.sensing.measure` makes with this key."""
-    kz, kv, kt = jax.random.split(k_noise, 3)
-    return _NoiseDraws(
-        jax.random.normal(kz, (n, 2), dtype), jax.random.normal(kv, (n, 2), dtype),
-        jax.random.normal(kt, (n,), dtype),
-    )
-
-
-def _measure_with_draws(plant: Array, L: Array, scale: Array, xi: _NoiseDraws) -> Measurement:
-    """:func:`phalanx.sensing.measure` with its standard normal draws given."""
-    m = true_measurement(plant, L)
-    z = m.z + scale * jnp.sqrt(jnp.mean(m.z**2)) * xi.z
-    zd = m.zdot + scale * jnp.sqrt(jnp.mean(m.zdot**2)) * xi.zdot
-    th = m.theta + scale * jnp.sqrt(jnp.mean(m.theta**2)) * xi.theta
-    c, s = jnp.cos(th), jnp.sin(th)
-    v = zd[:, 0] * c + zd[:, 1] * s
-    omega = (-zd[:, 0] * s + zd[:, 1] * c) / L
-    return Measurement(z=z, zdot=zd, theta=th, v=v, omega=omega)
+    return draw_noise(k_noise, n, dtype)
 
 
 def _measure(system: System, plant: Array, noise) -> Measurement:
     if noise is None:
         return true_measurement(plant, system.robots.L)
     if isinstance(noise, _NoiseDraws):
-        return _measure_with_draws(plant, system.robots.L, system.sensing.noise_scale, noise)
+        return measure_with_draws(plant, system.robots.L, system.sensing.noise_scale, noise)
     return measure(plant, system.robots.L, system.sensing, noise)
 
 
@@ -640,18 +679,40 @@ class _Specialized:
     executable compiled ahead of time is valid for any System of the same shapes.
     """
 
-    def __init__(self, fn, doc: str):
+    def __init__(self, fn, doc: str, batched: bool = False):
         self._jit = jax.jit(fn, static_argnames=("cfg", "features"))
+        self._batched = batched
         self.__doc__ = doc
         self.__name__ = fn.__name__
 
     def __call__(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
         if features is None:
             features = system_features(system)
+        if self._batched:
+            system, plant0, keys = _split_over_devices((system, plant0, keys))
         return self._jit(system, plant0, keys, cfg=cfg, features=features)
 
     def lower(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
         return self._jit.lower(system, plant0, keys, cfg=cfg, features=features or ALL_FEATURES)
+
+
+def _split_over_devices(tree):
+    """Place a batch (leading axis B on every leaf) across the CPU devices, B / n each.
+
+    With one device (the default; see :func:`configure_xla_cpu` for more) or a batch that
+    does not divide evenly, or traced inputs, the tree is returned as it is.
+    """
+    devices = jax.devices()
+    leaves = jax.tree.leaves(tree)
+    if len(devices) < 2 or not leaves or any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return tree
+    b = np.shape(leaves[0])[0] if np.ndim(leaves[0]) else 0
+    if b == 0 or b % len(devices) or any(np.ndim(x) == 0 or np.shape(x)[0] != b for x in leaves):
+        return tree
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+    return jax.device_put(tree, sharding)
 
 
 def _single(system: System, plant0: Array, key: Array, cfg: SimConfig, features: Features):
@@ -671,5 +732,7 @@ simulate_batch = _Specialized(
     """A batch of runs in one compiled call: every leaf of ``system``, ``plant0`` (B, N, 5)
     and ``keys`` (B, ...) carries a leading batch axis B. Each member has its own status.
     ``simulate_batch(system, plant0, keys, cfg, features=None)``; the features are those any
-    member needs.""",
+    member needs. With several CPU devices (``configure_xla_cpu(devices=2)`` before JAX
+    starts) the batch is split over them, one part per core.""",
+    batched=True,
 )

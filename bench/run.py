@@ -1,0 +1,634 @@
+#!/usr/bin/env python
+"""phalanx benchmarks: ``python bench/run.py [--only NAME[,NAME...]] [--json] [--quick]``.
+
+Runs every benchmark (or the named ones) and prints a table, or with ``--json`` one JSON
+object holding every figure. Each figure is the median over repeats after warm-up; its
+spread (quartiles, min, max, repeats) is under ``spread``. Timings that are compared are
+measured alternately in the same process (phalanx and the C loop take turns), so that the
+load of a shared machine hits both alike. See bench/README.md.
+
+Benchmarks (``--only``): example1, cold, example2, batch, scaling, numpy, float32.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+BUILD = HERE / "build"
+sys.path.insert(0, str(HERE))
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# phalanx.simulate sets XLA_FLAGS on import: before anything runs on JAX's backend.
+import phalanx.simulate as sim
+from phalanx.actuators import ideal_actuators
+from phalanx.controllers import FeedbackLinearization
+from phalanx.events import no_disturbance, no_failures
+from phalanx.formations import (
+    distance_table,
+    lattice_points,
+    polynomial_formation,
+    regular_polygon,
+    sparse_formation,
+)
+from phalanx.robots import RobotParams
+from phalanx.sensing import sensing_from_snr
+
+jax.config.update("jax_enable_x64", True)
+
+PAPER_POSES = np.array(
+    [[0.6, -0.8, 0.3], [0.9, 0.4, 2.0], [-1.0, 1.0, -0.8],
+     [-0.5, -0.2, 1.2], [0.1, 0.9, -2.5], [-0.7, -0.9, 0.5]]
+)
+STEPS = 3000  # 30 s at 0.01 s
+DT = 0.01
+
+FIGURES: dict = {}
+SPREAD: dict = {}
+NOTES: dict = {}
+UNITS: dict = {}
+
+
+# --- helpers ----------------------------------------------------------------------
+
+
+def summary(xs) -> dict:
+    a = np.asarray(xs, float)
+    return {
+        "median": float(np.median(a)), "q25": float(np.percentile(a, 25)),
+        "q75": float(np.percentile(a, 75)), "min": float(a.min()), "max": float(a.max()),
+        "n": int(a.size),
+    }
+
+
+def put(key, samples_or_value, unit="", note=""):
+    """Record a figure: a list of samples (median + spread) or a single value."""
+    if isinstance(samples_or_value, (list, tuple, np.ndarray)):
+        s = summary(samples_or_value)
+        FIGURES[key] = s["median"]
+        SPREAD[key] = s
+    else:
+        FIGURES[key] = samples_or_value
+    if unit:
+        UNITS[key] = unit
+    if note:
+        NOTES[key] = note
+
+
+def log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def block(x):
+    jax.block_until_ready(x)
+    return x
+
+
+def timed(fn, repeats, warmup=1):
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def build_example1(dtype=jnp.float64, poses=PAPER_POSES):
+    """Example I from the core modules: (System, plant0)."""
+    n = poses.shape[0]
+    ones = jnp.ones(n, dtype)
+    rob = RobotParams(0.2 * ones, 1.0 * ones, 0.1 * ones)
+    form = polynomial_formation(distance_table(regular_polygon(n)), dtype=dtype)
+    ctrl = FeedbackLinearization(
+        jnp.asarray(15.0, dtype), jnp.asarray(4.0, dtype), rob.m, rob.J, rob.L, "paper"
+    )
+    system = sim.System(
+        rob, form, ctrl, sensing_from_snr(None, dtype), no_disturbance(n, dtype),
+        no_failures(n, dtype), ideal_actuators(n, dtype),
+    )
+    plant0 = jnp.asarray(np.concatenate([poses, np.zeros((n, 2))], axis=1), dtype)
+    return system, plant0
+
+
+def build_example2():
+    """Example II from examples/paper/example2.toml: (System, plant0, key, cfg) or raises."""
+    from phalanx.scenario import build, load_scenario
+
+    s = load_scenario(str(ROOT / "examples" / "paper" / "example2.toml"))
+    b = build(s)
+    return b.system, b.plant0, b.key, b.cfg
+
+
+def example2_or_skip():
+    try:
+        import phalanx.controllers.adaptive_fuzzy  # noqa: F401
+
+        return build_example2()
+    except Exception as e:  # noqa: BLE001 - not written yet, or its scenario support missing
+        msg = f"example2 skipped: the adaptive fuzzy controller is not usable yet ({type(e).__name__}: {e})"
+        log(msg)
+        NOTES["example2"] = msg
+        return None
+
+
+def c_library():
+    """Compile bench/c_loop.c with gcc -O2 into bench/build/ and load it."""
+    BUILD.mkdir(exist_ok=True)
+    lib = BUILD / "libc_loop.so"
+    src = HERE / "c_loop.c"
+    if not lib.exists() or lib.stat().st_mtime < src.stat().st_mtime:
+        cc = shutil.which("gcc") or shutil.which("cc")
+        if cc is None:
+            raise RuntimeError("no C compiler (gcc) to build bench/c_loop.c")
+        subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(lib), str(src), "-lm"], check=True)
+    so = ctypes.CDLL(str(lib))
+    so.c_loop_run.restype = ctypes.c_double
+    so.c_loop_run.argtypes = [ctypes.c_int, ctypes.c_double] + [ctypes.c_void_p] * 3
+    return so
+
+
+def final_shape_error(plant, L, target):
+    """Largest |d_ij - target_ij| [m] over all pairs of the final look-ahead points."""
+    p = np.asarray(plant, float)
+    z = p[:, :2] + np.asarray(L, float)[:, None] * np.stack([np.cos(p[:, 2]), np.sin(p[:, 2])], 1)
+    return float(np.max(np.abs(distance_table(z) - distance_table(target))))
+
+
+# --- benchmarks -------------------------------------------------------------------
+
+
+def bench_example1(args):
+    """Example I, 30 s at 0.01 s, continuous loop: phalanx (compiled) and the C loop, alternately."""
+    system, plant0 = build_example1()
+    cfg = sim.SimConfig(dt=DT, n_records=STEPS)
+    key = jax.random.PRNGKey(0)
+    so = c_library()
+    rec_plant = np.empty((STEPS + 1, 6, 5))
+    rec_u = np.empty((STEPS + 1, 6, 2))
+    y_end = np.empty(6 * 7)
+
+    def run_c():
+        return so.c_loop_run(STEPS, DT, rec_plant.ctypes.data, rec_u.ctypes.data, y_end.ctypes.data)
+
+    def run_phalanx():
+        return block(sim.simulate_jit(system, plant0, key, cfg))
+
+    tr = run_phalanx()
+    f_c = run_c()
+    dev = float(np.max(np.abs(np.asarray(tr.plant) - rec_plant)))
+    put("example1_c_max_state_difference", dev, "m, rad, m/s, rad/s",
+        "largest difference between phalanx's and the C loop's recorded states")
+    put("example1_final_potential", float(tr.potential[-1]))
+    put("example1_c_final_potential", float(f_c))
+    reps = 10 if args.quick else 40
+    for _ in range(3):
+        run_phalanx()
+        run_c()
+    tp, tc = [], []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        run_phalanx()
+        t1 = time.perf_counter()
+        run_c()
+        t2 = time.perf_counter()
+        tp.append(t1 - t0)
+        tc.append(t2 - t1)
+    put("example1_steady_s", tp, "s", "one 30 s run after compilation (simulate_jit)")
+    put("example1_c_loop_s", tc, "s", "the same maths as a plain C loop (gcc -O2), same process")
+    put("example1_vs_c_ratio", float(np.median(tp) / np.median(tc)), "x", "target <= 2")
+    put("example1_vs_c_ratio_per_pair", [a / b for a, b in zip(tp, tc)], "x",
+        "ratio of each alternate pair")
+    put("example1_robot_steps_per_s", 6 * STEPS / float(np.median(tp)), "robot-steps/s")
+    put("example1_us_per_step", 1e6 * float(np.median(tp)) / STEPS, "us")
+
+
+COLD_SCRIPT = r"""
+import time
+t0 = time.perf_counter()
+import phalanx.simulate as sim
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp, numpy as np
+from phalanx.actuators import ideal_actuators
+from phalanx.controllers import FeedbackLinearization
+from phalanx.events import no_disturbance, no_failures
+from phalanx.formations import distance_table, polynomial_formation, regular_polygon
+from phalanx.robots import RobotParams
+from phalanx.sensing import sensing_from_snr
+P = np.array([[0.6, -0.8, 0.3], [0.9, 0.4, 2.0], [-1.0, 1.0, -0.8], [-0.5, -0.2, 1.2], [0.1, 0.9, -2.5], [-0.7, -0.9, 0.5]])
+o = jnp.ones(6)
+rob = RobotParams(0.2 * o, 1.0 * o, 0.1 * o)
+system = sim.System(rob, polynomial_formation(distance_table(regular_polygon(6))),
+    FeedbackLinearization(jnp.asarray(15.0), jnp.asarray(4.0), rob.m, rob.J, rob.L, "paper"),
+    sensing_from_snr(None), no_disturbance(6), no_failures(6), ideal_actuators(6))
+plant0 = jnp.asarray(np.concatenate([P, np.zeros((6, 2))], 1))
+tr = sim.simulate_jit(system, plant0, jax.random.PRNGKey(0), sim.SimConfig(dt=0.01, n_records=3000))
+jax.block_until_ready(tr)
+print(time.perf_counter() - t0, float(tr.potential[-1]))
+"""
+
+
+def _cold_env(cache_dir=None):
+    env = dict(os.environ)
+    for k in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+        env.pop(k, None)
+    if cache_dir:
+        env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+        env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    return env
+
+
+def bench_cold(args):
+    """Example I cold: a new Python process, import, compile, run (no compilation cache)."""
+    reps = 2 if args.quick else 3
+    wall, inner = [], []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = subprocess.run([sys.executable, "-c", COLD_SCRIPT], capture_output=True, text=True,
+                             env=_cold_env(), cwd=ROOT, check=True)
+        wall.append(time.perf_counter() - t0)
+        inner.append(float(out.stdout.split()[0]))
+    put("example1_cold_s", wall, "s", "new process: Python start, import, compile, one run")
+    put("example1_cold_in_process_s", inner, "s", "the same from the first import on")
+    with tempfile.TemporaryDirectory() as cache:
+        subprocess.run([sys.executable, "-c", COLD_SCRIPT], capture_output=True, env=_cold_env(cache),
+                       cwd=ROOT, check=True)
+        cached = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", COLD_SCRIPT], capture_output=True,
+                           env=_cold_env(cache), cwd=ROOT, check=True)
+            cached.append(time.perf_counter() - t0)
+    put("example1_cold_cached_s", cached, "s", "cold, with JAX's persistent compilation cache warm")
+    exe = shutil.which("phalanx")
+    if exe is None:
+        NOTES["phalanx_run_cold_s"] = "no phalanx executable on PATH"
+        return
+    toml = ROOT / "examples" / "paper" / "example1.toml"
+    runs = []
+    for _ in range(reps):
+        with tempfile.TemporaryDirectory() as out:
+            t0 = time.perf_counter()
+            r = subprocess.run([exe, "run", str(toml), "-q", "-o", out], capture_output=True,
+                               text=True, env=_cold_env(), cwd=ROOT, check=False)
+            runs.append(time.perf_counter() - t0)
+            if r.returncode != 0:
+                NOTES["phalanx_run_cold_s"] = f"phalanx run failed: {r.stderr.strip()[-300:]}"
+                return
+    put("phalanx_run_cold_s", runs, "s",
+        "`phalanx run examples/paper/example1.toml` (writes result.nc, metrics, figures); target < 5")
+
+
+def bench_example2(args):
+    """Example II (adaptive fuzzy H-infinity), 30 s at 0.01 s, continuous loop."""
+    ex = example2_or_skip()
+    if ex is None:
+        return
+    system, plant0, key, cfg = ex
+    t0 = time.perf_counter()
+    tr = block(sim.simulate_jit(system, plant0, key, cfg))
+    put("example2_first_call_s", time.perf_counter() - t0, "s", "compilation and one run")
+    reps = 5 if args.quick else 15
+    ts = timed(lambda: block(sim.simulate_jit(system, plant0, key, cfg)), reps, warmup=2)
+    put("example2_steady_s", ts, "s", "one 30 s run after compilation")
+    put("example2_final_potential", float(tr.potential[-1]))
+    put("example2_robot_steps_per_s", 6 * STEPS / float(np.median(ts)), "robot-steps/s")
+
+
+def _stack(system, b):
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), system)
+
+
+def _batch_poses(b, seed=0):
+    rng = np.random.default_rng(seed)
+    p = np.concatenate([PAPER_POSES, np.zeros((6, 2))], 1)[None]
+    noise = np.concatenate([rng.uniform(-0.05, 0.05, (b, 6, 3)), np.zeros((b, 6, 2))], 2)
+    return p + noise
+
+
+BATCH_SIZES = (1, 4, 16, 64, 256, 1024, 4096)
+BATCH_CFG = sim.SimConfig(dt=DT, n_records=30, record_every=100)  # 30 s, a record per second
+
+
+def _batch_throughput(system, plant_b, cfg, sizes, reps, label):
+    best = (0.0, None)
+    table = {}
+    for b in sizes:
+        sb = _stack(system, b)
+        p0 = jnp.asarray(plant_b[:b])
+        keys = jax.random.split(jax.random.PRNGKey(1), b)
+        t0 = time.perf_counter()
+        out = block(sim.simulate_batch(sb, p0, keys, cfg))
+        first = time.perf_counter() - t0
+        r = reps if b < 1024 else max(1, reps // 2)
+        ts = timed(lambda sb=sb, p0=p0, keys=keys: block(sim.simulate_batch(sb, p0, keys, cfg)), r, 0)
+        rate = b * 6 * cfg.n_steps / float(np.median(ts))
+        ok = int(np.sum(np.asarray(out.status) == 0))
+        table[str(b)] = {"s": float(np.median(ts)), "robot_steps_per_s": rate, "first_call_s": first, "ok": ok}
+        SPREAD[f"{label}_batch{b}_s"] = summary(ts)
+        log(f"  {label} batch {b:5d}: {np.median(ts):8.3f} s  {rate / 1e6:7.2f} M robot-steps/s  ({ok}/{b} ok)")
+        if rate > best[0]:
+            best = (rate, b)
+    return table, best
+
+
+BATCH2_SCRIPT = r"""
+import json, sys
+sys.path.insert(0, {here!r})
+import phalanx.simulate as sim
+sim.configure_xla_cpu(devices=2)
+import run as bench
+import jax
+print(json.dumps(bench.batch_two_devices({sizes!r}, {reps!r})))
+"""
+
+
+def batch_two_devices(sizes, reps):
+    """(In a process started with two CPU devices.) Example I batches split over both."""
+    assert len(jax.devices()) == 2, jax.devices()
+    system, _ = build_example1()
+    plant_b = _batch_poses(max(sizes))
+    table, best = _batch_throughput(system, plant_b, BATCH_CFG, sizes, reps, "example1_2dev")
+    return {"table": table, "best": best}
+
+
+def bench_batch(args):
+    """Batches of N = 6 runs (vmap), 30 s each; robot-steps per second per batch size."""
+    sizes = BATCH_SIZES[:-1] if args.quick else BATCH_SIZES
+    reps = 2 if args.quick else 3
+    system, _ = build_example1()
+    plant_b = _batch_poses(max(sizes))
+    table, (rate, b) = _batch_throughput(system, plant_b, BATCH_CFG, sizes, reps, "example1")
+    put("batch_robot_steps_per_s", rate, "robot-steps/s", f"Example I, best batch ({b}), one device")
+    put("batch_best_size", b)
+    FIGURES["example1_batch_table"] = table
+    # the same split over two CPU devices (one per core), in a process that has two
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    big = [s for s in sizes if s >= 16]
+    r = subprocess.run(
+        [sys.executable, "-c", BATCH2_SCRIPT.format(here=str(HERE), sizes=big, reps=reps)],
+        capture_output=True, text=True, env=env, cwd=ROOT, check=False,
+    )
+    if r.returncode == 0:
+        res = json.loads(r.stdout.strip().splitlines()[-1])
+        FIGURES["example1_batch_2dev_table"] = res["table"]
+        put("batch_2dev_robot_steps_per_s", res["best"][0], "robot-steps/s",
+            f"Example I, best batch ({res['best'][1]}) split over 2 CPU devices")
+        put("batch_robot_steps_per_s_best", max(rate, res["best"][0]), "robot-steps/s",
+            "best of one and two devices")
+    else:
+        NOTES["batch_2dev"] = f"two-device run failed: {r.stderr.strip()[-400:]}"
+    ex = example2_or_skip()
+    if ex is None:
+        return
+    system2, plant0, _, cfg2 = ex
+    cfg2 = cfg2._replace(n_records=30, record_every=100)
+    sizes2 = [s for s in sizes if s <= (256 if args.quick else 1024)]
+    p2 = np.asarray(plant0)[None] + (_batch_poses(max(sizes2)) - np.concatenate([PAPER_POSES, np.zeros((6, 2))], 1)[None])
+    table2, (rate2, b2) = _batch_throughput(system2, p2, cfg2, sizes2, reps, "example2")
+    put("example2_batch_robot_steps_per_s", rate2, "robot-steps/s", f"Example II, best batch ({b2})")
+    FIGURES["example2_batch_table"] = table2
+
+
+def _per_step(system, plant0, steps, reps):
+    cfg = sim.SimConfig(dt=DT, n_records=1, record_every=steps)
+    key = jax.random.PRNGKey(0)
+    block(sim.simulate_jit(system, plant0, key, cfg))
+    ts = timed(lambda: block(sim.simulate_jit(system, plant0, key, cfg)), reps, 0)
+    return [t / steps for t in ts]
+
+
+def _fit_exponent(ns, ts):
+    x, y = np.log(np.asarray(ns, float)), np.log(np.asarray(ts, float))
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def _system_for(form, n):
+    ones = jnp.ones(n)
+    rob = RobotParams(0.2 * ones, 1.0 * ones, 0.1 * ones)
+    ctrl = FeedbackLinearization(jnp.asarray(15.0), jnp.asarray(4.0), rob.m, rob.J, rob.L, "zero")
+    return sim.System(rob, form, ctrl, sensing_from_snr(None), no_disturbance(n), no_failures(n),
+                      ideal_actuators(n))
+
+
+def _start(points, seed, spread):
+    rng = np.random.default_rng(seed)
+    n = points.shape[0]
+    poses = np.concatenate([points + rng.uniform(-spread, spread, (n, 2)),
+                            rng.uniform(-np.pi, np.pi, (n, 1))], 1)
+    return jnp.asarray(np.concatenate([poses, np.zeros((n, 2))], 1))
+
+
+def bench_scaling(args):
+    """Time per step against N: all pairs (N^2) and a sparse k-neighbour graph (N k)."""
+    dense_ns = [6, 16, 64, 256, 1024] if args.quick else [6, 16, 64, 256, 1024, 4096]
+    sparse_ns = [100, 1000, 10000] if args.quick else [100, 1000, 10000, 100000]
+    k = 6
+    reps = 3
+    dense = {}
+    for n in dense_ns:
+        pts = regular_polygon(n, max(1.0, n / (2 * np.pi)))
+        form = polynomial_formation(distance_table(pts))
+        steps = int(np.clip(4e6 / (n * n), 4, 300))
+        t = _per_step(_system_for(form, n), _start(pts, 0, 0.1), steps, reps)
+        dense[str(n)] = float(np.median(t))
+        SPREAD[f"scaling_dense_{n}_s_per_step"] = summary(t)
+        log(f"  dense  N = {n:6d}: {np.median(t) * 1e6:10.1f} us per step")
+    sparse = {}
+    for n in sparse_ns:
+        pts = lattice_points(n)
+        form = sparse_formation(pts, graph="knn", k=k)
+        steps = int(np.clip(2e6 / (n * form.degree), 4, 300))
+        t = _per_step(_system_for(form, n), _start(pts, 0, 0.1), steps, reps)
+        sparse[str(n)] = float(np.median(t))
+        SPREAD[f"scaling_sparse_{n}_s_per_step"] = summary(t)
+        log(f"  sparse N = {n:6d}: {np.median(t) * 1e6:10.1f} us per step (k = {k}, padded degree {form.degree})")
+    FIGURES["scaling_dense_s_per_step"] = dense
+    FIGURES["scaling_sparse_s_per_step"] = sparse
+    big_d = [n for n in dense_ns if n >= 256]
+    big_s = [n for n in sparse_ns if n >= 1000]
+    put("scaling_dense_exponent", _fit_exponent(big_d, [dense[str(n)] for n in big_d]), "",
+        "slope of log(time per step) against log N for N >= 256 (N^2: 2)")
+    put("scaling_sparse_exponent", _fit_exponent(big_s, [sparse[str(n)] for n in big_s]), "",
+        "same for the sparse graph, N >= 1000 (N k: 1)")
+    # the sparse formation still converges to its shape
+    n = 400 if args.quick else 1024
+    pts = lattice_points(n)
+    form = sparse_formation(pts, graph="knn", k=k)
+    system = _system_for(form, n)
+    plant0 = _start(pts, 3, 0.15)
+    cfg = sim.SimConfig(dt=DT, n_records=30, record_every=100)
+    tr = block(sim.simulate_jit(system, plant0, jax.random.PRNGKey(0), cfg))
+    pot = np.asarray(tr.potential)
+    i, j, target = form.shape_pairs()
+    p = np.asarray(tr.plant[-1])
+    z = p[:, :2] + 0.1 * np.stack([np.cos(p[:, 2]), np.sin(p[:, 2])], 1)
+    edge_err = float(np.max(np.abs(np.linalg.norm(z[i] - z[j], axis=1) - target)))
+    put("sparse_convergence_n", n)
+    put("sparse_convergence_potential_ratio", float(pot[-1] / pot[0]), "",
+        f"F(30 s) / F(0), lattice of {n} robots, knn k = {k}, start within +-0.15 m of the shape")
+    put("sparse_convergence_edge_error_m", edge_err, "m", "largest |edge length - target| at 30 s")
+    put("sparse_convergence_shape_error_m", final_shape_error(tr.plant[-1], system.robots.L, pts), "m",
+        "largest |d_ij - target| over all pairs at 30 s")
+    put("sparse_convergence_status", int(tr.status))
+
+
+def bench_numpy(args):
+    """A hand-written NumPy loop of Example I beside phalanx."""
+    import numpy_loop
+
+    reps = 3 if args.quick else 5
+    tn = timed(lambda: numpy_loop.run(STEPS, DT), reps, warmup=1)
+    put("numpy_loop_s", tn, "s", "bench/numpy_loop.py: NumPy over robots, a Python loop over time")
+    if "example1_steady_s" not in FIGURES:
+        system, plant0 = build_example1()
+        cfg = sim.SimConfig(dt=DT, n_records=STEPS)
+        ts = timed(lambda: block(sim.simulate_jit(system, plant0, jax.random.PRNGKey(0), cfg)), 10, 3)
+        put("example1_steady_s", ts, "s", "one 30 s run after compilation (simulate_jit)")
+    put("speedup_vs_numpy", float(np.median(tn)) / FIGURES["example1_steady_s"], "x")
+    _, _, f_np = numpy_loop.run(STEPS, DT)
+    put("numpy_loop_final_potential", float(f_np))
+
+
+def bench_float32(args):
+    """Example I in float32 against float64: time and final shape error."""
+    target = regular_polygon(6)
+    out = {}
+    reps = 10 if args.quick else 30
+    cfg = sim.SimConfig(dt=DT, n_records=STEPS)
+    runs = {}
+    for name, dtype in (("f64", jnp.float64), ("f32", jnp.float32)):
+        system, plant0 = build_example1(dtype)
+        tr = block(sim.simulate_jit(system, plant0, jax.random.PRNGKey(0), cfg))
+        runs[name] = (system, plant0)
+        out[name] = tr
+    tt = {"f64": [], "f32": []}
+    for run in runs.values():
+        for _ in range(3):
+            block(sim.simulate_jit(*run, jax.random.PRNGKey(0), cfg))
+    for _ in range(reps):
+        for name, run in runs.items():
+            t0 = time.perf_counter()
+            block(sim.simulate_jit(*run, jax.random.PRNGKey(0), cfg))
+            tt[name].append(time.perf_counter() - t0)
+    put("float64_steady_s", tt["f64"], "s")
+    put("float32_steady_s", tt["f32"], "s")
+    put("float32_speedup", float(np.median(tt["f64"]) / np.median(tt["f32"])), "x")
+    for name in runs:
+        tr = out[name]
+        put(f"{'float64' if name == 'f64' else 'float32'}_final_shape_error_m",
+            final_shape_error(tr.plant[-1], runs[name][0].robots.L, target), "m",
+            "largest |d_ij - target| at 30 s")
+        put(f"{'float64' if name == 'f64' else 'float32'}_final_potential", float(tr.potential[-1]))
+    put("float32_max_state_difference", float(np.max(np.abs(
+        np.asarray(out["f32"].plant, np.float64) - np.asarray(out["f64"].plant)))), "",
+        "largest difference of the recorded states from the float64 run")
+
+
+BENCHES = {
+    "example1": bench_example1,
+    "cold": bench_cold,
+    "example2": bench_example2,
+    "batch": bench_batch,
+    "scaling": bench_scaling,
+    "numpy": bench_numpy,
+    "float32": bench_float32,
+}
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import jaxlib
+
+    return {
+        "cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
+        "python": platform.python_version(), "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+        "devices": [str(d) for d in jax.devices()], "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "load_average_start": list(os.getloadavg()),
+    }
+
+
+def print_table(fig):
+    rows = []
+    for k, v in fig.items():
+        if isinstance(v, dict):
+            continue
+        s = SPREAD.get(k)
+        if isinstance(v, float):
+            val = f"{v:.4g}"
+        else:
+            val = str(v)
+        spread = f"[{s['q25']:.4g}, {s['q75']:.4g}] n={s['n']}" if s else ""
+        rows.append((k, val, UNITS.get(k, ""), spread, NOTES.get(k, "")))
+    w = [max(len(r[i]) for r in rows) if rows else 0 for i in range(4)]
+    print(f"{'figure':{w[0]}}  {'median':>{w[1]}}  {'unit':{w[2]}}  {'quartiles':{w[3]}}  note")
+    for r in rows:
+        print(f"{r[0]:{w[0]}}  {r[1]:>{w[1]}}  {r[2]:{w[2]}}  {r[3]:{w[3]}}  {r[4]}")
+    for k, v in fig.items():
+        if isinstance(v, dict):
+            print(f"\n{k}:")
+            for kk, vv in v.items():
+                if isinstance(vv, dict):
+                    print(f"  {kk:>8}: " + ", ".join(f"{a} {b:.4g}" if isinstance(b, float) else f"{a} {b}" for a, b in vv.items()))
+                else:
+                    print(f"  {kk:>8}: {vv:.4g}")
+    for k, v in NOTES.items():
+        if k not in fig:
+            print(f"note: {k}: {v}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--only", help=f"comma-separated benchmarks: {', '.join(BENCHES)}")
+    ap.add_argument("--json", action="store_true", help="print one JSON object with every figure")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and smaller sizes")
+    args = ap.parse_args(argv)
+    names = list(BENCHES) if not args.only else [n.strip() for n in args.only.split(",")]
+    for n in names:
+        if n not in BENCHES:
+            ap.error(f"unknown benchmark {n!r}: use one of {', '.join(BENCHES)}")
+    info = machine()
+    t0 = time.perf_counter()
+    for n in names:
+        log(f"[{n}] {BENCHES[n].__doc__.splitlines()[0]}")
+        t = time.perf_counter()
+        BENCHES[n](args)
+        log(f"[{n}] done in {time.perf_counter() - t:.0f} s")
+    info["load_average_end"] = list(os.getloadavg())
+    info["bench_wall_s"] = time.perf_counter() - t0
+    if args.json:
+        print(json.dumps({**FIGURES, "spread": SPREAD, "units": UNITS, "notes": NOTES, "machine": info}, indent=1))
+    else:
+        print(f"machine: {info['cpu']}, {info['cores']} cores, jax {info['jax']}, "
+              f"load {info['load_average_start'][0]:.1f} -> {info['load_average_end'][0]:.1f}")
+        print_table(FIGURES)
+
+
+if __name__ == "__main__":
+    main()
