@@ -136,11 +136,16 @@ class StudyHeader(_Strict):
     controllers: list[str] | None = None
     include_base: bool = True
     duration: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    set: dict[str, Any] = Field(default_factory=dict)
 
 
 class Study(_Strict):
     """A study file: ``[study]``, optional ``[nominal]``, ``[controllers.NAME]`` tables and
-    ``[[variants]]``; scenario paths are relative to the study file."""
+    ``[[variants]]``; scenario paths are relative to the study file.
+
+    ``[study]`` keys: name, description, scenarios, controllers, include_base (run each
+    scenario unchanged too), duration (override), set (a table deep-merged into every
+    scenario before the variants, e.g. ``set = {simulation = {dt = 0.005}}``)."""
 
     study: StudyHeader
     nominal: Nominal | None = None
@@ -544,7 +549,7 @@ def compare_study(path: str | Path, controllers: list[str] | None = None, *,
     for rel in st.study.scenarios:
         p = (base / rel) if not Path(rel).is_absolute() else Path(rel)
         load_scenario(p)
-        data = load_scenario_dict(p)
+        data = deep_merge(load_scenario_dict(p), st.study.set)
         scenarios.append((data.get("name", p.stem), data))
     names = controllers or st.study.controllers
     if names is None:
