@@ -144,10 +144,11 @@ def test_specialised_loop_matches_the_general_loop(loop, case):
 
 
 def test_noise_drawn_once_per_step_equals_measure():
+    """The loop draws a step's noise once and measures every RK4 stage with those draws."""
     system, plant0 = _example1(sensing=sensing_from_snr(20.0))
     key = jax.random.PRNGKey(5)
     draws = sim._draw_noise(key, 6, plant0.dtype)
-    a = sim._measure_with_draws(plant0, system.robots.L, system.sensing.noise_scale, draws)
+    a = sim._measure(system, plant0, draws)
     b = measure(plant0, system.robots.L, system.sensing, key)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
