@@ -39,6 +39,12 @@ themselves, then 9 over (zdot_x, zdot_y) normalised among themselves) and
 normalised; normalising each group on its own is the choice of the design notes
 (section 4).
 
+Three sets over theta cannot represent sin theta: the least-squares fit of the input
+matrix Gamma(theta) with :func:`paper_g_basis` has its determinant fall to about a tenth
+of det Gamma near theta = +-pi/2 (see :mod:`phalanx.controllers.adaptive_fuzzy`).
+:func:`uniform_angle_basis` (n periodic Gaussians, not in the paper) is a richer
+alternative.
+
 :func:`validate_basis` checks a rule base before any evaluation and raises a
 ``ValueError`` with one line naming the bad set or variable; it runs when a
 :class:`FuzzyBasis` is built.
@@ -123,7 +129,18 @@ def membership(kind: str, p: Array, x: Array, fn: Callable | None = None) -> Arr
 
 
 def fuzzy_set(name: str, variable: str, kind: str, *params: float, fn=None) -> FuzzySet:
-    """Build a :class:`FuzzySet`, e.g. ``fuzzy_set("slow", "v", "gaussian", 0.0, 0.1)``."""
+    """Build a :class:`FuzzySet`, e.g. ``fuzzy_set("slow", "v", "gaussian", 0.0, 0.1)``.
+
+    Raises ValueError (one line) for an unknown kind or a wrong number of parameters."""
+    if kind not in KINDS:
+        raise ValueError(f"fuzzy set {name!r}: unknown kind {kind!r}; use one of {sorted(KINDS)}")
+    n_p = KINDS[kind]
+    if n_p is not None and len(params) != n_p:
+        raise ValueError(
+            f"fuzzy set {name!r}: kind {kind!r} takes {n_p} parameters, got {len(params)}"
+        )
+    if kind == "custom" and fn is None:
+        raise ValueError(f"fuzzy set {name!r}: kind 'custom' needs fn(x, params)")
     return FuzzySet(name, variable, kind, jnp.asarray(params, dtype=float), fn)
 
 
@@ -164,7 +181,8 @@ class FuzzyBasis:
     normalize: bool = True
 
     def __post_init__(self):
-        validate_basis(self)
+        # names and kinds only: jax rebuilds this pytree with batched or placeholder leaves
+        validate_basis(self, check_params=False)
 
     @property
     def n_rules(self) -> int:
@@ -189,10 +207,11 @@ jax.tree_util.register_dataclass(
 )
 
 
-def validate_basis(basis: FuzzyBasis) -> None:
+def validate_basis(basis: FuzzyBasis, check_params: bool = True) -> None:
     """Raise ValueError (one line) if the rule base references a set or variable that
     does not exist, a set sits on another variable than the rule uses it for, a kind is
-    unknown or a set name is repeated. Only names and kinds are checked (safe under jit)."""
+    unknown, a set name is repeated or (``check_params``) a set has the wrong number of
+    parameters. Runs when a :class:`FuzzyBasis` is built (names and kinds only)."""
     variables = tuple(basis.variables)
     if len(set(variables)) != len(variables):
         raise ValueError(f"fuzzy basis: repeated input variable in {variables}")
@@ -221,7 +240,7 @@ def validate_basis(basis: FuzzyBasis) -> None:
             )
         n_p = KINDS[s.kind]
         shape = getattr(s.params, "shape", None)
-        if n_p is not None and shape is not None and tuple(shape) != (n_p,):
+        if check_params and n_p is not None and shape is not None and tuple(shape) != (n_p,):
             raise ValueError(
                 f"fuzzy set {s.name!r}: kind {s.kind!r} takes {n_p} parameters, got shape {shape}"
             )
@@ -273,18 +292,40 @@ def _inputs(basis: FuzzyBasis, x) -> dict[str, Array]:
     return vals
 
 
+def _memberships(basis: FuzzyBasis, vals: dict[str, Array]) -> Array:
+    """mu of every set at its variable's value, (n_sets,), evaluated one kind at a time
+    (a few vectorised operations instead of one per set: a smaller graph to compile)."""
+    sets = basis.sets
+    x = jnp.stack([vals[s.variable] for s in sets])
+    parts, order = [], []
+    for kind in KINDS:
+        idx = [i for i, s in enumerate(sets) if s.kind == kind]
+        if not idx:
+            continue
+        if kind == "custom":
+            parts.append(jnp.stack([sets[i](x[i]) for i in idx]))
+        else:
+            p = jnp.stack([jnp.asarray(sets[i].params) for i in idx], axis=1)  # (n_p, k)
+            parts.append(membership(kind, p, x[np.asarray(idx)]))
+        order.extend(idx)
+    mu = jnp.concatenate(parts)
+    inverse = np.argsort(np.asarray(order))
+    return mu[inverse]
+
+
+def _group_index(basis: FuzzyBasis, g: RuleGrid) -> np.ndarray:
+    """(n_rules_g, n_vars_g) indices into basis.sets of each rule's premises, row-major."""
+    pos = {s.name: i for i, s in enumerate(basis.sets)}
+    grids = np.meshgrid(*[np.arange(len(names)) for names in g.sets], indexing="ij")
+    combos = np.stack([a.reshape(-1) for a in grids], axis=1)
+    table = [[pos[nm] for nm in names] for names in g.sets]
+    return np.array([[table[v][c] for v, c in enumerate(row)] for row in combos], dtype=int)
+
+
 def firing_strengths(basis: FuzzyBasis, x) -> list[Array]:
     """Unnormalised product firing strengths, one (n_rules_g,) array per group."""
-    vals = _inputs(basis, x)
-    by_name = {s.name: s for s in basis.sets}
-    out = []
-    for g in basis.groups:
-        w = jnp.ones((1,), dtype=jnp.result_type(float))
-        for var, names in zip(g.variables, g.sets, strict=True):
-            mu = jnp.stack([by_name[nm](vals[var]) for nm in names])
-            w = (w[:, None] * mu[None, :]).reshape(-1)
-        out.append(w)
-    return out
+    mu = _memberships(basis, _inputs(basis, x))
+    return [jnp.prod(mu[_group_index(basis, g)], axis=1) for g in basis.groups]
 
 
 def basis_vector(basis: FuzzyBasis, x) -> Array:
@@ -392,8 +433,9 @@ def h_inputs(z: Array, zdot: Array, theta: Array) -> Array:
     return jnp.stack([z[0], z[1], zdot[0], zdot[1], theta])
 
 
+@jax.jit
 def basis_matrix(basis: FuzzyBasis, xs: Array) -> Array:
-    """zeta at many inputs: xs (K, n_vars) -> (K, n_rules)."""
+    """zeta at many inputs: xs (K, n_vars) -> (K, n_rules) (compiled)."""
     return jax.vmap(lambda x: basis_vector(basis, x))(jnp.asarray(xs))
 
 

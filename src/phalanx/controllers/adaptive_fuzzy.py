@@ -1,0 +1,536 @@
+"""Adaptive fuzzy H-infinity formation controller, eqs (29)-(31) and (42)-(45) (Examples II, III).
+
+Per robot i (index i dropped), with E = [e1, e1', e2, e2'] the formation error (24)-(25)
+and s = B^T P E (2,):
+
+    u    = Ghat^-1(theta) [Hhat - f' - k1 e' - k2 e + u_a]                              (31)
+    u_a  = -(1/r) s                                                                    (42)
+    Hhat = phi_H^T zeta_H(z, z', theta),            phi_H (21, 2)                       (29)
+    Ghat[a, b] = sum_k zeta_G[k](theta) phi_G[k, a, b],   phi_G (3, 2, 2)               (30)
+    phi_H' = -gamma1 zeta_H s^T                                    (- leak_H phi_H)     (43)
+    phi_G' = +gamma2 zeta_G s u^T W / n(u)                (- leak_G (phi_G - phi_G(0)))  (44)
+
+P solves the Riccati-like equation (45) (:func:`phalanx.riccati.solve_riccati`). The plant
+is ``z'' = -H + G u`` with the corrected ``G = Gamma`` of (13) and ``H = omega (z'_y, -z'_x)``
+(design notes, section 4). The controller holds only its own model guess (``m_guess``,
+``J_guess``) and the look-ahead distance ``L`` it uses; it is never handed the plant.
+
+``law="literal"`` is the paper as printed: phi(0) = 0, W = I, n(u) = 1, no leakage, no
+projection. It cannot work: Ghat(0) = 0 has no inverse, the damped inverse gives u = 0,
+and (44) is proportional to u^T, so phi_G never moves and the robots never move (a
+test shows it). ``law="robust"`` (default) is what was made to work, each piece measured
+(Example II: six robots, plant m = 0.2, J = 1, L = 0.1, continuous loop, dt = 0.01 s, 30 s;
+Example III: the same with 20 dB noise and robot 3 failed, 90 s):
+
+- **Nominal start with a margin.** phi_G(0) = least-squares fit of Ghat(theta) to
+  Gamma(theta; m_guess / c_F, J_guess / c_tau, L) over a theta grid, c = ``g_margin``
+  = (2, 2); phi_H(0) = 0 (H vanishes at rest and does not depend on m, J). Why the
+  margin: with K = G Ghat^-1 the loop's fastest mode is about -K (lambda_max(Hessian F)
+  + k1) ~ -K (170 + 15) 1/s, and RK4 at dt = 0.01 s is stable only for |lambda| dt < 2.8,
+  i.e. K < ~1.5. Feedback linearization with m, J 1.6x too large already diverges in
+  0.07 s at dt = 0.01 (1.4x converges). The three-set theta basis cannot represent
+  sin theta, so the fit's det drops to ~0.1 L/(m J) near theta = +-pi/2 and K there
+  reaches ~2.5 even with the true m, J. With c = 1 (all else default) the run for
+  m_guess = 0.3, J_guess = 2 diverges at 6.3 s and m_guess = 0.3, J_guess = 0.5 needs
+  28 s to get F below 1e-3; with c = 2 every guess tried, (m, J) in {(0.2, 1), (0.3, 2),
+  (0.1, 0.5), (0.1, 2), (0.3, 0.5)}, converges (c = 2 puts K in about [0.25, 1] away
+  from theta = +-pi/2 for guesses within a factor 2).
+- **Scaled, normalised G update.** The law runs on psi = phi_G S with S = diag(m_guess,
+  J_guess / L) and the input u_s = S^-1 u [m/s^2]: phi_G' = gamma2 zeta_G s u_s^T S^-1 /
+  (1 + |u_s|^2), i.e. (44) with the adaptation gain W = S^-2 (the proof of (46) holds for
+  any constant W > 0, with |phi~_G S|^2 / gamma2 in (47)) and normalised. Why: the
+  columns of G have scales 1/m = 5 and L/J = 0.1 and u has F ~ 1e2 N, tau ~ 1e3 N m;
+  unscaled, the (1 + |u|^2) normalisation moves the small tau column by 80 % within
+  0.6 s and det Ghat to ~0 (diverged at 1.3 s with the true m, J, c = 1, gamma1 = 0);
+  unnormalised, (44) is ~1e3 times too fast (``law="literal", g_start="nominal"``
+  diverges within 0.1-7 s).
+- **Leakage** (sigma-modification, Ioannou and Kokotovic 1983) ``leak_H = leak_G = 1``
+  1/s, towards phi_H = 0 and phi_G(0). Why: under noise u is correlated with s, the
+  mean of s u^T pushes Ghat towards singular (d det Ghat/dt ~ -det tr(Ghat^-1
+  Ghat^-T) < 0) and H adaptation integrates noise: without leakage 7 of 32 Example III
+  runs survive 90 s, with it 32 of 32. It also ends the slow wind-down of Hhat: final F
+  of Example II 1e-19 instead of 1e-5 to 1e-8 with gamma1 = 15 and no leakage.
+- **Projection** (Wang 1997, :func:`project_ball`, :func:`project_det`): phi_H in
+  |phi_H| <= D_H, psi in |psi| <= D_G, and the G update frozen while det Ghat(theta) < eps
+  and the update would lower it. Switches in the derivative: the same in both loops. With
+  the leakage on, none of them binds in Examples II and III (|phi_H| <= 3.5 of 20,
+  |psi| <= 4.8 of 18, det Ghat >= 0.066 against eps = 0.017 for m = 0.3, J = 2): they are
+  the safety net for other settings, e.g. ``leak_G = 0``.
+
+Not in the paper's proof: the leakage, the normalisation and the margin change (47)-(49)
+(leakage adds -sigma phi~^T (phi - phi_0), bounded but not sign-definite), so the bound
+(46) is checked on runs (:mod:`phalanx.hinf`), not guaranteed.
+
+Measured with the defaults (float64, CPU; see the tests and the report of this change):
+Example II final potential 1.5e-19 to 4.7e-19 and F < 1e-3 from 4.7 to 5.6 s for the
+guesses above; Example III final shape error 0.017 to 0.045 m (mean 0.027 m) over
+32 noise seeds, none diverged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from ..fuzzy import FuzzyBasis, basis_matrix, basis_vector, h_inputs, paper_g_basis, paper_h_basis
+from ..lookahead import h_term, input_matrix
+from ..riccati import solve_riccati
+from ..sensing import Measurement
+from .base import Signals
+from .feedback_linearization import ERROR_STARTS, ErrorState, formation_error, init_error_state
+
+LAWS = ("robust", "literal")
+G_STARTS = ("nominal", "zero")
+
+# damping of the inverse of Ghat: u = adj(Ghat) v det / (det^2 + DET_DAMP^2). It only
+# matters when det Ghat is ~0: with Ghat = 0 exactly (the paper's zero start) it gives u = 0.
+DET_DAMP = 1e-9
+
+
+class AdaptiveState(NamedTuple):
+    """State of the adaptive fuzzy controller; every leaf has leading axis N.
+
+    error: :class:`ErrorState` (integral of f (N, 2), z_ref (N, 2)).
+    phi_H: (N, n_H, 2) consequents of Hhat (n_H = 21 for Table 3a).
+    phi_G: (N, n_G, 2, 2) consequents of Ghat (n_G = 3 for Table 3b).
+    phi_G0: (N, n_G, 2, 2) phi_G(0), the centre of the leakage (constant).
+    """
+
+    error: ErrorState
+    phi_H: Array
+    phi_G: Array
+    phi_G0: Array
+
+
+# --- Projection ----------------------------------------------------------------------
+
+def project_ball(phi: Array, dphi: Array, radius: Array, pull: Array = 0.0) -> Array:
+    """Projected parameter rate keeping ``phi`` in the ball ``|phi| <= radius`` (Frobenius).
+
+    Wang (1997)'s projection: inside the ball, or on/outside its boundary while moving
+    inward (``<phi, dphi> <= 0``), the rate is unchanged; on/outside the boundary while
+    moving outward the outward component is removed,
+    ``dphi - <phi, dphi> phi / |phi|^2``. Outside the ball (only reachable through the
+    discretisation) a radial pull ``-pull (|phi| - radius) phi / |phi|`` is added.
+
+    Invariants (tested):
+    - ``<phi, result> <= 0`` whenever ``|phi| >= radius``: the ball is forward invariant
+      for the ODE ``phi' = result``;
+    - the result equals ``dphi`` when ``|phi| < radius``, and ``|result| <= |dphi|`` when
+      ``pull = 0``;
+    - an Euler step of size h from the boundary ends at ``|phi + h result|^2 <= radius^2 +
+      h^2 |dphi|^2`` (the tangent step's second-order excess); a step from inside can end
+      at most ``h |dphi|`` outside; ``pull`` takes such an excess back (at a rate of
+      ``pull``; with ``pull * h = 1`` one Euler step removes it, above 2 Euler oscillates);
+    - with phi* in the ball, ``<phi - phi*, result - dphi> <= 0``: the Lyapunov function
+      (47) decreases at least as fast as without projection.
+    """
+    n2 = jnp.sum(phi**2)
+    inner = jnp.sum(phi * dphi)
+    r2 = radius**2
+    outward = (n2 >= r2) & (inner > 0.0)
+    safe_n2 = jnp.where(n2 > 0.0, n2, 1.0)
+    out = jnp.where(outward, dphi - (inner / safe_n2) * phi, dphi)
+    norm = jnp.sqrt(safe_n2)
+    excess = jnp.maximum(norm - radius, 0.0)
+    return out - pull * jnp.where(n2 > r2, excess / norm, 0.0) * phi
+
+
+def ghat(zeta_G: Array, phi_G: Array) -> Array:
+    """Ghat = sum_k zeta_G[k] phi_G[k] (2, 2), eq. (30)."""
+    return jnp.einsum("k,kab->ab", zeta_G, phi_G)
+
+
+def det2(M: Array) -> Array:
+    return M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+
+
+def adj2(M: Array) -> Array:
+    """Adjugate of a 2x2 matrix: M adj(M) = det(M) I."""
+    return jnp.array([[M[1, 1], -M[0, 1]], [-M[1, 0], M[0, 0]]])
+
+
+def project_det(phi_G: Array, dphi_G: Array, zeta_G: Array, eps: Array) -> Array:
+    """Freeze the G update while det Ghat(theta) < eps and the update would lower it.
+
+    d/dt det Ghat = tr(adj(Ghat) dGhat) at fixed theta, dGhat = sum_k zeta_G[k] dphi_G[k].
+    The result is ``dphi_G`` unless ``det Ghat < eps`` and that rate is negative; then 0.
+
+    Invariants (tested): at a fixed theta the set {det Ghat >= eps} is forward invariant
+    for the ODE; an Euler step of size h from det >= eps ends at
+    det >= eps - h |d det/dt| - O(h^2) and the next step cannot go lower. (theta itself
+    moves: det Ghat(theta) at a new heading can be below eps; the rule then lets only
+    updates that raise it pass.)
+    """
+    G = ghat(zeta_G, phi_G)
+    ddet = jnp.sum(adj2(G).T * ghat(zeta_G, dphi_G))  # tr(adj(G) dG)
+    freeze = (det2(G) < eps) & (ddet < 0.0)
+    return jnp.where(freeze, jnp.zeros_like(dphi_G), dphi_G)
+
+
+def damped_solve(G: Array, v: Array) -> Array:
+    """G^-1 v as adj(G) v det / (det^2 + DET_DAMP^2): exact unless |det G| ~ DET_DAMP; 0 at G = 0."""
+    d = det2(G)
+    return adj2(G) @ v * (d / (d**2 + DET_DAMP**2))
+
+
+# --- Nominal start and offline optimum -----------------------------------------------
+
+def theta_grid(n: int = 360) -> np.ndarray:
+    """n headings evenly spaced in (-pi, pi]."""
+    return np.pi - 2.0 * np.pi * np.arange(n) / n
+
+
+@functools.partial(jax.jit, static_argnames=("n_grid",))
+def _column_fits(g_basis: FuzzyBasis, n_grid: int) -> tuple[Array, Array]:
+    """Least-squares fits (n_G, 2, 2) of the two columns' theta patterns of Gamma:
+    [[cos, 0], [sin, 0]] (times 1/m) and [[0, -sin], [0, cos]] (times L/J)."""
+    th = jnp.asarray(theta_grid(n_grid))
+    Z = basis_matrix(g_basis, th[:, None])  # (K, n_G)
+    pinv = jnp.linalg.pinv(Z)
+    c, s = jnp.cos(th), jnp.sin(th)
+    zero = jnp.zeros_like(th)
+    col_F = jnp.stack([jnp.stack([c, zero], -1), jnp.stack([s, zero], -1)], -2)  # (K,2,2)
+    col_t = jnp.stack([jnp.stack([zero, -s], -1), jnp.stack([zero, c], -1)], -2)
+    return jnp.einsum("nk,kab->nab", pinv, col_F), jnp.einsum("nk,kab->nab", pinv, col_t)
+
+
+def nominal_phi_G(g_basis: FuzzyBasis, m: Array, J: Array, L: Array, n_grid: int = 360) -> Array:
+    """Least-squares fit of Ghat(theta | phi_G) to Gamma(theta; m, J, L) over a theta grid.
+
+    m, J, L: (N,) model values. Returns (N, n_G, 2, 2). Gamma is linear in (1/m, L/J), so
+    the fit is ``(1/m) Phi_F + (L/J) Phi_tau`` with two fixed fits of the columns.
+    """
+    phi_F, phi_t = _column_fits(g_basis, n_grid)
+    m, J, L = jnp.asarray(m), jnp.asarray(J), jnp.asarray(L)
+    return (1.0 / m)[:, None, None, None] * phi_F + (L / J)[:, None, None, None] * phi_t
+
+
+def _ball_lstsq(X: np.ndarray, Y: np.ndarray, radius: float | None) -> np.ndarray:
+    """argmin |X phi - Y|_F subject to |phi|_F <= radius (ridge with the multiplier found by bisection)."""
+    phi = np.linalg.lstsq(X, Y, rcond=None)[0]
+    if radius is None or np.linalg.norm(phi) <= radius:
+        return phi
+    XtX, XtY = X.T @ X, X.T @ Y
+    eye = np.eye(X.shape[1])
+
+    def sol(lam):
+        return np.linalg.solve(XtX + lam * eye, XtY)
+
+    lo, hi = 0.0, 1.0
+    while np.linalg.norm(sol(hi)) > radius:
+        hi *= 10.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if np.linalg.norm(sol(mid)) > radius else (lo, mid)
+    return sol(hi)
+
+
+def true_h(zdot: np.ndarray, theta: np.ndarray, L: float) -> np.ndarray:
+    """H = omega (z'_y, -z'_x), omega = (-z'_x sin theta + z'_y cos theta) / L, for (K, 2), (K,)."""
+    omega = (-zdot[:, 0] * np.sin(theta) + zdot[:, 1] * np.cos(theta)) / L
+    return omega[:, None] * np.stack([zdot[:, 1], -zdot[:, 0]], axis=1)
+
+
+def optimal_parameters(
+    m: Array, J: Array, L: Array, *,
+    h_basis: FuzzyBasis | None = None, g_basis: FuzzyBasis | None = None,
+    samples: np.ndarray | None = None, n_samples: int = 4000,
+    z_range: float = 2.0, zdot_range: float = 0.5, seed: int = 0,
+    D_H: float | None = None, D_G: float | None = None, n_grid: int = 360,
+) -> tuple[np.ndarray, np.ndarray]:
+    """phi_H* (N, n_H, 2) and phi_G* (N, n_G, 2, 2) of (32)-(33), fitted offline to the TRUE H, G.
+
+    For the simulator side (which knows the plant), e.g. to evaluate the H-infinity
+    criterion (46). The sup-norm of (32)-(33) is replaced by least squares:
+    phi_H* over ``samples`` (K, 5) of (z_x, z_y, z'_x, z'_y, theta) (default: n_samples
+    uniform draws, |z| <= z_range, |z'| <= zdot_range per axis, any theta); phi_G* over a
+    theta grid. With D_H / D_G given the fit is restricted to the ball |phi_H| <= D_H /
+    |phi_G| <= D_G (in phi_G's own units; the controller's Omega_G bounds psi = phi_G S when
+    it scales its inputs). m, J, L: (N,) plant values.
+    """
+    h_basis = paper_h_basis() if h_basis is None else h_basis
+    g_basis = paper_g_basis() if g_basis is None else g_basis
+    m, J, L = (np.atleast_1d(np.asarray(a, float)) for a in (m, J, L))
+    if samples is None:
+        rng = np.random.default_rng(seed)
+        samples = np.concatenate([
+            rng.uniform(-z_range, z_range, (n_samples, 2)),
+            rng.uniform(-zdot_range, zdot_range, (n_samples, 2)),
+            rng.uniform(-np.pi, np.pi, (n_samples, 1)),
+        ], axis=1)
+    samples = np.asarray(samples, float)
+    X = np.asarray(basis_matrix(h_basis, jnp.asarray(samples)))
+    phi_H = np.stack([
+        _ball_lstsq(X, true_h(samples[:, 2:4], samples[:, 4], Li), D_H) for Li in L
+    ])
+    th = theta_grid(n_grid)
+    Z = np.asarray(basis_matrix(g_basis, jnp.asarray(th)[:, None]))
+    c, s = np.cos(th), np.sin(th)
+    phi_G = []
+    for mi, Ji, Li in zip(m, J, L, strict=True):
+        Gs = np.stack([c / mi, -Li * s / Ji, s / mi, Li * c / Ji], axis=1)  # Gamma (13), corrected
+        phi_G.append(_ball_lstsq(Z, Gs, D_G).reshape(-1, 2, 2))
+    return phi_H, np.stack(phi_G)
+
+
+def approximation_error(
+    phi_H_star: Array, phi_G_star: Array, meas: Measurement, u: Array, d: Array,
+    m: Array, J: Array, L: Array, *,
+    h_basis: FuzzyBasis | None = None, g_basis: FuzzyBasis | None = None,
+) -> Array:
+    """w' = (Hhat(phi_H*) - H) + (G - Ghat(phi_G*)) u + G d, (N, 2), eqs (34) and (41).
+
+    The paper prints (41) as w' = B w + B G d; B belongs outside (it multiplies w' in (38)),
+    so w' = w + G d. ``meas`` is the TRUE measurement (simulator side), u the applied
+    input (N, 2), d the input disturbance (N, 2), m, J, L (N,) the plant's values.
+    """
+    h_basis = paper_h_basis() if h_basis is None else h_basis
+    g_basis = paper_g_basis() if g_basis is None else g_basis
+    return _approximation_error(
+        jnp.asarray(phi_H_star), jnp.asarray(phi_G_star), meas, jnp.asarray(u), jnp.asarray(d),
+        jnp.asarray(m), jnp.asarray(J), jnp.asarray(L), h_basis, g_basis)
+
+
+@jax.jit
+def _approximation_error(phi_H_star, phi_G_star, meas, u, d, m, J, L, h_basis, g_basis):
+    def one(z, zd, th, om, ui, di, pH, pG, mi, Ji, Li):
+        zH = basis_vector(h_basis, h_inputs(z, zd, th))
+        zG = basis_vector(g_basis, th[None])
+        G = input_matrix(th, mi, Ji, Li)
+        H = h_term(th, om, zd)
+        return (pH.T @ zH - H) + (G - ghat(zG, pG)) @ ui + G @ di
+
+    return jax.vmap(one)(meas.z, meas.zdot, meas.theta, meas.omega, u, d,
+                         phi_H_star, phi_G_star, m, J, L)
+
+
+# --- The controller ------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class AdaptiveFuzzy:
+    """Controller (31) with (42)-(44). Build it with :func:`adaptive_fuzzy`.
+
+    k1, k2: gains of (27); gamma1, gamma2: adaptation rates of (43), (44); r: weight of the
+    robust term (42); P: (4, 4) solution of (45); m_guess, J_guess, L: (N,) the
+    controller's own model [kg, kg m^2, m]; g_margin: (2,) margins (c_F, c_tau) of the
+    nominal start (0: the zero start); D_H, D_G: radii of Omega_H (phi_H) and Omega_G
+    (psi = phi_G S); eps: lower bound kept on det Ghat [1/(kg^2 m)]; pull: radial pull back
+    into the balls [1/s]; leak_H, leak_G: leakage rates [1/s]; s_deadzone: dead-zone on
+    |s| for the adaptation (0: none); normalize_g_update, projection, g_scaling: switches
+    (boolean arrays, so that every law shares one compiled loop); h_basis, g_basis: fuzzy
+    bases. Static: error_start ("paper": e(0) = z(0); "zero": e(0) = 0).
+    """
+
+    k1: Array
+    k2: Array
+    gamma1: Array
+    gamma2: Array
+    r: Array
+    P: Array
+    m_guess: Array
+    J_guess: Array
+    L: Array
+    g_margin: Array
+    D_H: Array
+    D_G: Array
+    eps: Array
+    pull: Array
+    leak_H: Array
+    leak_G: Array
+    s_deadzone: Array
+    normalize_g_update: Array
+    projection: Array
+    g_scaling: Array
+    h_basis: FuzzyBasis
+    g_basis: FuzzyBasis
+    error_start: str = "paper"
+
+    @property
+    def g_start(self) -> str:
+        """"zero" when phi_G(0) = 0 (g_margin = 0), else "nominal"."""
+        try:
+            return "zero" if not np.any(np.asarray(self.g_margin)) else "nominal"
+        except jax.errors.TracerArrayConversionError:
+            return "nominal"
+
+    def initial_parameters(self, n: int) -> tuple[Array, Array]:
+        """(phi_H(0) (N, n_H, 2), phi_G(0) (N, n_G, 2, 2))."""
+        dtype = jnp.asarray(self.P).dtype
+        phi_H = jnp.zeros((n, self.h_basis.n_rules, 2), dtype)
+        phi_G = nominal_phi_G(self.g_basis, self.m_guess, self.J_guess, self.L).astype(dtype)
+        return phi_H, phi_G * jnp.broadcast_to(self.g_margin, (2,))
+
+    def init(self, meas: Measurement, signals: Signals) -> AdaptiveState:
+        n = meas.z.shape[0]
+        phi_H, phi_G = self.initial_parameters(n)
+        return AdaptiveState(init_error_state(meas, self.error_start), phi_H, phi_G, phi_G)
+
+    def input_scale(self) -> Array:
+        """S = diag(m_guess, J_guess / L) per robot, (N, 2); ones when g_scaling is off."""
+        S = jnp.stack([self.m_guess, self.J_guess / self.L], axis=1)
+        return jnp.where(self.g_scaling, S, jnp.ones_like(S))
+
+    def step(self, t, state: AdaptiveState, meas: Measurement, signals: Signals):
+        e, edot = formation_error(state.error, meas, signals)
+        BtP = jnp.asarray(self.P)[jnp.array([1, 3]), :]  # B^T P, (2, 4)
+
+        def one(z, zd, th, ei, edi, fdi, pH, pG, pG0, Sd):
+            E = jnp.stack([ei[0], edi[0], ei[1], edi[1]])
+            s = BtP @ E
+            u_a = -s / self.r                                                        # (42)
+            zH = basis_vector(self.h_basis, h_inputs(z, zd, th))
+            zG = basis_vector(self.g_basis, th[None])
+            H_hat = pH.T @ zH                                                        # (29)
+            G_hat = ghat(zG, pG)                                                     # (30)
+            v = H_hat - fdi - self.k1 * edi - self.k2 * ei + u_a
+            u = damped_solve(G_hat, v)                                               # (31)
+            # dead-zone: the adaptation sees s shrunk by s_deadzone (0: unchanged)
+            ns = jnp.sqrt(jnp.sum(s**2))
+            sa = s * jnp.maximum(1.0 - self.s_deadzone / jnp.maximum(ns, 1e-300), 0.0)
+            dpH = -self.gamma1 * jnp.outer(zH, sa) - self.leak_H * pH                # (43)
+            us = u / Sd                                # S^-1 u [m/s^2] (u when unscaled)
+            norm = jnp.where(self.normalize_g_update, 1.0 + jnp.sum(us**2), 1.0)
+            psi = pG * Sd                              # phi_G S (phi_G when unscaled)
+            dpsi = (self.gamma2 * zG[:, None, None] * jnp.outer(sa, us)[None] / norm  # (44)
+                    - self.leak_G * (psi - pG0 * Sd))
+            dpH_p = project_ball(pH, dpH, self.D_H, self.pull)
+            dpG_p = project_det(pG, project_ball(psi, dpsi, self.D_G, self.pull) / Sd, zG, self.eps)
+            dpH = jnp.where(self.projection, dpH_p, dpH)
+            dpG = jnp.where(self.projection, dpG_p, dpsi / Sd)
+            aux = {
+                "BtPE": s, "u_a": u_a, "detG": det2(G_hat), "Hhat": H_hat, "Ghat": G_hat,
+                "phi_H_norm": jnp.sqrt(jnp.sum(pH**2)), "phi_G_norm": jnp.sqrt(jnp.sum(psi**2)),
+            }
+            return u, dpH, dpG, aux
+
+        u, dpH, dpG, aux = jax.vmap(one)(
+            meas.z, meas.zdot, meas.theta, e, edot, signals.fdot, state.phi_H, state.phi_G,
+            state.phi_G0, self.input_scale(),
+        )
+        derr = ErrorState(integral=signals.f, z_ref=jnp.zeros_like(state.error.z_ref))
+        aux = {"e": e, "edot": edot, "integral": state.error.integral, **aux}
+        return u, AdaptiveState(derr, dpH, dpG, jnp.zeros_like(state.phi_G0)), aux
+
+
+jax.tree_util.register_dataclass(
+    AdaptiveFuzzy,
+    data_fields=["k1", "k2", "gamma1", "gamma2", "r", "P", "m_guess", "J_guess", "L",
+                 "g_margin", "D_H", "D_G", "eps", "pull", "leak_H", "leak_G", "s_deadzone",
+                 "normalize_g_update", "projection", "g_scaling", "h_basis", "g_basis"],
+    meta_fields=["error_start"],
+)
+
+
+def adaptive_fuzzy(
+    m_guess, J_guess, L, *, n: int | None = None,
+    k1: float = 15.0, k2: float = 4.0, gamma1: float = 15.0, gamma2: float = 15.0,
+    Q=None, r: float = 0.05, rho: float = 0.2,
+    law: str = "robust", g_start: str | None = None, g_margin=2.0,
+    normalize_g_update: bool | None = None, projection: bool | None = None,
+    g_scaling: bool | None = None, leak_H: float | None = None, leak_G: float | None = None,
+    s_deadzone: float = 0.0, D_H: float = 20.0, D_G: float | None = None,
+    eps: float | None = None, pull: float = 10.0, error_start: str = "paper",
+    h_basis: FuzzyBasis | None = None, g_basis: FuzzyBasis | None = None,
+    dtype=jnp.float64,
+) -> AdaptiveFuzzy:
+    """Build :class:`AdaptiveFuzzy`, solving (45) for P (SciPy, once).
+
+    m_guess, J_guess, L: the controller's model, scalars or (N,) (``n`` gives N for scalars).
+    k1, k2, gamma1, gamma2: the paper's 15, 4, 15, 15. Q (default I4), r = 0.05, rho = 0.2:
+    (45) (the paper gives none; 2 rho^2 >= r is checked).
+
+    law: ``"robust"`` (default) or ``"literal"`` (the paper as printed: zero start, W = I,
+    no normalisation, no leakage, no projection). Each of g_start (``"nominal"`` /
+    ``"zero"``), normalize_g_update, projection, g_scaling, leak_H, leak_G overrides the
+    law's choice. Robust defaults: g_margin = 2 for both columns, leak_H = leak_G = 1 1/s,
+    scaled and normalised G update, projection on (module docstring: why, with numbers).
+
+    D_H = 20: |Hhat| <= D_H |zeta_H| <= 20 sqrt(2) m/s^2, above the H of the transients
+    (|phi_H| peaks at about 10 in Example II without leakage), and it holds the offline
+    optimum of H (|phi_H*| = 2.7 over |z'| <= 0.5 m/s, 10.7 over |z'| <= 1 m/s). D_G: default 4 |psi(0)| of the largest
+    nominal start (psi = phi_G S; it then holds the true psi* for guesses off by up to 4x).
+    eps: default a quarter of the smallest det Ghat(theta) of the nominal start over the
+    theta grid (the adaptation may not make Ghat more singular than that at the heading it
+    is at). pull = 10 1/s: radial return into a ball after a discrete step overshoots.
+    """
+    if law not in LAWS:
+        raise ValueError(f"law={law!r}: use one of {LAWS}")
+    if error_start not in ERROR_STARTS:
+        raise ValueError(f"error_start={error_start!r}: use one of {ERROR_STARTS}")
+    literal = law == "literal"
+    g_start = ("zero" if literal else "nominal") if g_start is None else g_start
+    if g_start not in G_STARTS:
+        raise ValueError(f"g_start={g_start!r}: use one of {G_STARTS}")
+
+    def pick(val, robust_default, literal_default):
+        return (literal_default if literal else robust_default) if val is None else val
+
+    normalize_g_update = bool(pick(normalize_g_update, True, False))
+    projection = bool(pick(projection, True, False))
+    g_scaling = bool(pick(g_scaling, True, False))
+    leak_H = float(pick(leak_H, 1.0, 0.0))
+    leak_G = float(pick(leak_G, 1.0, 0.0))
+
+    h_basis = paper_h_basis() if h_basis is None else h_basis
+    g_basis = paper_g_basis() if g_basis is None else g_basis
+    if tuple(g_basis.variables) != ("theta",):
+        raise ValueError(f"g_basis must have the single input ('theta',), got {g_basis.variables}")
+    if tuple(h_basis.variables) != ("z_x", "z_y", "zdot_x", "zdot_y", "theta"):
+        raise ValueError(
+            "h_basis inputs must be ('z_x', 'z_y', 'zdot_x', 'zdot_y', 'theta'), "
+            f"got {h_basis.variables}"
+        )
+    arrs = [np.asarray(a, float) for a in (m_guess, J_guess, L)]
+    if n is None:
+        n = max(a.size for a in arrs)
+    try:
+        m_guess, J_guess, L = (np.broadcast_to(a, (n,)).copy() for a in arrs)
+    except ValueError:
+        raise ValueError(
+            f"m_guess, J_guess, L have sizes {[a.size for a in arrs]}: give scalars or {n} values"
+        ) from None
+    for name, a in (("m_guess", m_guess), ("J_guess", J_guess), ("L", L)):
+        if np.any(~np.isfinite(a)) or np.any(a <= 0):
+            raise ValueError(f"{name}={a.tolist()} must be positive and finite")
+    margin = np.broadcast_to(np.asarray(g_margin, float), (2,)).copy()
+    if np.any(~np.isfinite(margin)) or np.any(margin <= 0):
+        raise ValueError(f"g_margin={g_margin} must be positive (1: the plain fit, 2: the default)")
+    for name, val in (("gamma1", gamma1), ("gamma2", gamma2), ("D_H", D_H), ("pull", pull),
+                      ("leak_H", leak_H), ("leak_G", leak_G), ("s_deadzone", s_deadzone)):
+        if not (np.isfinite(val) and val >= 0):
+            raise ValueError(f"{name}={val} must be finite and >= 0")
+    P = solve_riccati(k1, k2, Q, r, rho)
+
+    phi0 = np.asarray(nominal_phi_G(g_basis, m_guess, J_guess, L)) * margin  # (N, n_G, 2, 2)
+    if D_G is None:
+        S = np.stack([m_guess, J_guess / L], 1) if g_scaling else np.ones((n, 2))
+        D_G = 4.0 * float(np.sqrt(np.sum((phi0 * S[:, None, None, :]) ** 2, axis=(1, 2, 3))).max())
+    if eps is None:
+        Z = np.asarray(basis_matrix(g_basis, jnp.asarray(theta_grid())[:, None]))
+        G = np.einsum("tk,nkab->ntab", Z, phi0)
+        eps = 0.25 * float(np.min(G[..., 0, 0] * G[..., 1, 1] - G[..., 0, 1] * G[..., 1, 0]))
+    if not (np.isfinite(D_G) and D_G > 0):
+        raise ValueError(f"D_G={D_G} must be positive")
+    if not (np.isfinite(eps) and eps >= 0):
+        raise ValueError(f"eps={eps} must be >= 0 (the nominal start is singular somewhere)")
+    if g_start == "zero":
+        margin = np.zeros(2)
+
+    def a(x):
+        return jnp.asarray(x, dtype)
+
+    return AdaptiveFuzzy(
+        k1=a(k1), k2=a(k2), gamma1=a(gamma1), gamma2=a(gamma2), r=a(r), P=a(P),
+        m_guess=a(m_guess), J_guess=a(J_guess), L=a(L), g_margin=a(margin), D_H=a(D_H),
+        D_G=a(D_G), eps=a(eps), pull=a(pull), leak_H=a(leak_H), leak_G=a(leak_G),
+        s_deadzone=a(s_deadzone), normalize_g_update=jnp.asarray(normalize_g_update),
+        projection=jnp.asarray(projection), g_scaling=jnp.asarray(g_scaling),
+        h_basis=h_basis, g_basis=g_basis, error_start=error_start,
+    )
