@@ -134,7 +134,7 @@ def test_specialised_loop_matches_the_general_loop(loop, case):
         kw["failures"] = Failures(jnp.array([np.inf, np.inf, 0.0, np.inf, 1.0, np.inf]))
     system, plant0 = _example1(**kw)
     dt = 0.01 if loop == "continuous" else 0.002
-    cfg = sim.SimConfig(dt=dt, n_records=40, record_every=3, substeps=2, loop=loop)
+    cfg = sim.SimConfig(dt=dt, n_records=50, record_every=3, substeps=2, loop=loop)  # 2 chunks
     key = jax.random.PRNGKey(3)
     fast = sim.simulate_jit(system, plant0, key, cfg)
     general = sim.simulate_jit(system, plant0, key, cfg, features=sim.ALL_FEATURES)

@@ -435,10 +435,16 @@ def _dot_as_reduce(lhs, rhs, dimension_numbers, dtype):
 # --- One step ------------------------------------------------------------------
 
 
-def _step_inputs(system: System, feats: Features, key: Array, step: Array, t: Array, dtype):
-    """What is held over one step: the noise source (None, draws or a key) and d (N, 2) or None."""
+def _step_inputs(system: System, feats: Features, key: Array, step: Array, t: Array, dtype,
+                 drawn=None):
+    """What is held over one step: the noise source (None, draws or a key) and d (N, 2) or None.
+
+    drawn: this step's (noise, d) from :func:`_draw_steps`, when they were drawn ahead.
+    """
     noise = d = None
-    if feats.noise or feats.random_disturbance:
+    if drawn is not None:
+        noise, d = drawn
+    elif feats.noise or feats.random_disturbance:
         k_noise, k_dist = jax.random.split(jax.random.fold_in(key, step))
         if feats.noise:
             noise = _draw_noise(k_noise, system.robots.L.shape[0], dtype) if feats.noise_draws else k_noise
@@ -448,6 +454,38 @@ def _step_inputs(system: System, feats: Features, key: Array, step: Array, t: Ar
         dist = system.disturbance  # disturbance_at without its (zero) random part
         d = dist.constant + dist.amplitude * jnp.sin(2.0 * jnp.pi * dist.frequency * t + dist.phase)
     return noise, d
+
+
+def _draw_steps(system: System, feats: Features, key: Array, step0: Array, t0: Array, m: int,
+                dt: float, dtype):
+    """The random inputs of m consecutive steps from step0 (at t0), drawn at once.
+
+    The same keys (``fold_in(key, step)``) and the same functions as one step at a time,
+    vectorised over the steps: a PRNG call per step costs several microseconds in the loop.
+    Returns (noise, d) with leading axis m (None where the run has none).
+    """
+    steps = step0 + jnp.arange(m, dtype=step0.dtype)
+    kk = jax.vmap(lambda s: jax.random.split(jax.random.fold_in(key, s)))(steps)
+    k_noise, k_dist = kk[:, 0], kk[:, 1]
+    noise = d = None
+    if feats.noise:
+        n = system.robots.L.shape[0]
+        noise = jax.vmap(lambda k: _draw_noise(k, n, dtype))(k_noise) if feats.noise_draws else k_noise
+    if feats.random_disturbance:
+        ts = jax.lax.scan(lambda t, _: (t + dt, t), t0, None, length=m)[1]  # as the loop adds dt
+        d = jax.vmap(lambda t, k: disturbance_at(system.disturbance, t, k))(ts, k_dist)
+    return noise, d
+
+
+def _chunk_records(n_rec: int, record_every: int, max_steps: int = 128) -> int:
+    """Records per chunk of drawn-ahead steps: the largest divisor of n_rec within max_steps."""
+    best = 1
+    for c in range(1, n_rec + 1):
+        if c * record_every > max_steps:
+            break
+        if n_rec % c == 0:
+            best = c
+    return best
 
 
 def _draw_noise(k_noise: Array, n: int, dtype) -> _NoiseDraws:
@@ -575,8 +613,9 @@ def _accept(cfg: SimConfig, c: _Carry, plant, cstate) -> _Carry:
     )
 
 
-def _full_step(system: System, feats: Features, cfg: SimConfig, key: Array, c: _Carry) -> _Carry:
-    noise, d = _step_inputs(system, feats, key, c.step, c.t, c.plant.dtype)
+def _full_step(system: System, feats: Features, cfg: SimConfig, key: Array, c: _Carry,
+               inputs=None) -> _Carry:
+    noise, d = _step_inputs(system, feats, key, c.step, c.t, c.plant.dtype, inputs)
     first, _ = _first_stage(system, feats, cfg, c, noise, d)
     return _accept(cfg, c, *_finish_step(system, feats, cfg, c, noise, d, first))
 
@@ -626,9 +665,9 @@ def simulate(
     n_rec = cfg.n_records
     R = n_rec + 1
 
-    def outputs(c: _Carry):
+    def outputs(c: _Carry, drawn=None):
         """Inputs held over the step from c, its first stage, and the record of c."""
-        noise, d = _step_inputs(system, feats, key, c.step, c.t, dtype)
+        noise, d = _step_inputs(system, feats, key, c.step, c.t, dtype, drawn)
         first, (u_cmd, u, aux) = _first_stage(system, feats, cfg, c, noise, d)
         rec = (c.t, c.plant, u_cmd, u, aux) + ((d,) if feats.disturbance else ())
         return (noise, d, first), rec
@@ -636,21 +675,48 @@ def simulate(
     # preallocated record buffers (R, ...), written in place
     rec_shapes = jax.eval_shape(lambda c: outputs(c)[1], carry)
     bufs = jax.tree.map(lambda s: jnp.zeros((R,) + s.shape, s.dtype), rec_shapes)
+    re = cfg.record_every
 
-    def body(state, i):
+    def record(state, i, drawn=None):
+        """Record the state, then advance it record_every steps; drawn: their inputs (re, ...)."""
         c, bufs = state
-        (noise, d, first), rec = outputs(c)
+
+        def at(j):
+            return None if drawn is None else jax.tree.map(lambda a: a[j], drawn)
+
+        (noise, d, first), rec = outputs(c, at(0))
         bufs = jax.tree.map(lambda b, r: jax.lax.dynamic_update_index_in_dim(b, r, i, 0), bufs, rec)
         c = _accept(cfg, c, *_finish_step(system, feats, cfg, c, noise, d, first))
-        if cfg.record_every > 1:
+        if re > 1:
             c = jax.lax.fori_loop(
-                1, cfg.record_every, lambda _, cc: _full_step(system, feats, cfg, key, cc), c
+                1, re, lambda j, cc: _full_step(system, feats, cfg, key, cc, at(j)), c
             )
-        return (c, bufs), None
+        return c, bufs
 
-    (carry, bufs), _ = jax.lax.scan(
-        body, (carry, bufs), jnp.arange(n_rec, dtype=jnp.int32), unroll=max(1, cfg.unroll)
-    )
+    unroll = max(1, cfg.unroll)
+    if feats.noise or feats.random_disturbance:
+        # random inputs drawn ahead, a chunk of records at a time (bounded memory)
+        per = _chunk_records(n_rec, re)
+
+        def chunk(state, ci):
+            c = state[0]
+            drawn = _draw_steps(system, feats, key, c.step, c.t, per * re, cfg.dt, dtype)
+            drawn = jax.tree.map(lambda a: a.reshape((per, re) + a.shape[1:]), drawn)
+
+            def one(st, x):
+                return record(st, x[0], x[1]), None
+
+            idx = ci * per + jnp.arange(per, dtype=jnp.int32)
+            return jax.lax.scan(one, state, (idx, drawn), unroll=unroll)[0], None
+
+        (carry, bufs), _ = jax.lax.scan(
+            chunk, (carry, bufs), jnp.arange(n_rec // per, dtype=jnp.int32)
+        )
+    else:
+        (carry, bufs), _ = jax.lax.scan(
+            lambda st, i: (record(st, i), None), (carry, bufs),
+            jnp.arange(n_rec, dtype=jnp.int32), unroll=unroll,
+        )
     # the final state's record
     _, rec = outputs(carry)
     bufs = jax.tree.map(lambda b, r: b.at[n_rec].set(r), bufs, rec)
