@@ -94,7 +94,7 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     lhs_i = np.array([_trapz(np.einsum("ta,ab,tb->t", E[:, i], Q, E[:, i]), t) for i in range(n)])
     w2_i = np.array([_trapz(np.sum(w[:, i] ** 2, axis=-1), t) for i in range(n)])
     phi_H0, phi_G0 = (np.asarray(a) for a in ctrl.initial_parameters(n))
-    S = np.stack([np.asarray(ctrl.m_guess), np.asarray(ctrl.J_guess) / np.asarray(ctrl.L)], 1) if ctrl.g_scaling else np.ones((n, 2))
+    S = np.asarray(ctrl.input_scale())
     tH = np.sum((phi_H0 - phi_H_star) ** 2, axis=(1, 2)) / float(cfg.gamma1) if cfg.gamma1 > 0 else np.zeros(n)
     tG = np.sum(((phi_G0 - phi_G_star) * S[:, None, None, :]) ** 2, axis=(1, 2, 3)) / float(cfg.gamma2) if cfg.gamma2 > 0 else np.zeros(n)
     e0 = np.einsum("na,ab,nb->n", E[0], P, E[0])

@@ -12,6 +12,8 @@ Example (the defaults, i.e. Example II)::
     rho = 0.2          # (45), (46); needs 2 rho^2 >= r
     Q = [1, 1, 1, 1]   # diagonal of Q in (45), or a full 4 x 4 table
     law = "robust"     # or "literal": the paper as printed (zero start; it cannot move)
+    g_margin = 2.0     # phi_G(0) fits Gamma of (m/2, J/2) of the guess: a cautious start
+    leak_H = 1.0       # leakage [1/s] of phi_H to 0 and of phi_G to its start (default 1)
     [controller.model] # the controller's rough guess of the robots (never the truth)
     m_error = 0.5      # guess = 1.5 x the true mass
     J_error = -0.5     # guess = 0.5 x the true inertia
@@ -79,13 +81,18 @@ class AdaptiveFuzzyConfig(ControllerConfig):
     r: Gain = 0.05
     rho: Gain = 0.2
     Q: list[float] | list[list[float]] | None = None
-    D_H: Gain = 50.0
+    D_H: Gain = 20.0
     D_G: Gain | None = None
     eps: NonNeg | None = None
+    pull: NonNeg = 10.0
     law: Literal["robust", "literal"] = "robust"
+    g_margin: Gain = 2.0
+    g_start: Literal["nominal", "zero"] | None = None
+    leak_H: NonNeg | None = None
+    leak_G: NonNeg | None = None
     normalize_g_update: bool | None = None
     projection: bool | None = None
-    g_start: Literal["nominal", "zero"] | None = None
+    g_scaling: bool | None = None
     error_start: Literal["paper", "zero"] = "paper"
     model: ModelGuess = ModelGuess(m_error=0.5, J_error=-0.5)
     fuzzy_h: FuzzyBasisSpec | None = None
@@ -120,8 +127,9 @@ class AdaptiveFuzzyConfig(ControllerConfig):
         return adaptive_fuzzy(
             m, J, L, n=n, k1=self.k1, k2=self.k2, gamma1=self.gamma1, gamma2=self.gamma2,
             Q=self.Q_matrix(), r=self.r, rho=self.rho, D_H=self.D_H, D_G=self.D_G, eps=self.eps,
-            law=self.law, normalize_g_update=self.normalize_g_update, projection=self.projection,
-            g_start=self.g_start, error_start=self.error_start,
+            pull=self.pull, law=self.law, g_margin=self.g_margin, g_start=self.g_start,
+            leak_H=self.leak_H, leak_G=self.leak_G, normalize_g_update=self.normalize_g_update,
+            projection=self.projection, g_scaling=self.g_scaling, error_start=self.error_start,
             h_basis=self.fuzzy_h.build(H_VARIABLES) if self.fuzzy_h else None,
             g_basis=self.fuzzy_g.build(G_VARIABLES) if self.fuzzy_g else None,
             dtype=dtype,
