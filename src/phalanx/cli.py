@@ -218,11 +218,12 @@ def reproduce(
     examples: Annotated[Path | None, typer.Option(help="Folder of scenario files (default: the paper's examples).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout (and nothing else).")] = False,
+    adaptation: Annotated[bool, typer.Option(help="Also compare Example II's adaptive controller with feedback linearization given the same wrong model (OUT/adaptation).")] = True,
 ):
     """Run every example of the paper; write summary.md, summary.json and report.html.
 
     Each example goes into OUT/NAME as with 'phalanx run'; report.html compares every
-    example with the paper's claims.
+    example with the paper's claims; OUT/adaptation shows what adaptation buys.
     """
     from .report import compare_with_paper, write_reproduce_report
     from .scenario import load_scenario
@@ -269,6 +270,12 @@ def reproduce(
         if bar is not None:
             bar.__exit__(None, None, None)
     write_summary(rows, out)
+    ex2 = [s for s in scenarios if s.name == "example2" and s.controller_config().kind == "adaptive_fuzzy_hinf"]
+    if adaptation and ex2:
+        from .adaptation_study import adaptation_study
+
+        _say("running the adaptation study (example2 against feedback linearization, same guess) ...", quiet)
+        adaptation_study(ex2[0], out / "adaptation")
     wall = time.perf_counter() - t0
     if runs:
         write_reproduce_report(runs, out, wall_s=wall)
