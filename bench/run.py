@@ -200,22 +200,29 @@ def bench_example1(args):
     for _ in range(3):
         run_phalanx()
         run_c()
-    tp, tc = [], []
+    tp, tc, cp, cc = [], [], [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run_phalanx()
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         run_c()
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         tp.append(t1 - t0)
         tc.append(t2 - t1)
-    put("example1_steady_s", tp, "s", "one 30 s run after compilation (simulate_jit)")
-    put("example1_c_loop_s", tc, "s", "the same maths as a plain C loop (gcc -O2), same process")
-    put("example1_vs_c_ratio", float(np.median(tp) / np.median(tc)), "x", "target <= 2")
-    put("example1_vs_c_ratio_per_pair", [a / b for a, b in zip(tp, tc)], "x",
-        "ratio of each alternate pair")
+        cp.append(c1 - c0)
+        cc.append(c2 - c1)
+    put("example1_steady_s", tp, "s", "one 30 s run after compilation (simulate_jit), wall clock")
+    put("example1_c_loop_s", tc, "s", "the same maths as a plain C loop (gcc -O2), same process, wall")
+    put("example1_steady_cpu_s", cp, "s", "CPU time of the process for one run (all threads)")
+    put("example1_c_loop_cpu_s", cc, "s", "CPU time of one C run")
+    put("example1_vs_c_ratio", float(np.median(cp) / np.median(cc)), "x",
+        "CPU time, phalanx / C (target <= 2); wall-clock time is skewed by other processes")
+    put("example1_vs_c_ratio_wall", float(np.median(tp) / np.median(tc)), "x",
+        "wall clock, phalanx / C")
+    put("example1_vs_c_ratio_per_pair", [a / b for a, b in zip(cp, cc)], "x",
+        "CPU-time ratio of each alternate pair")
     put("example1_robot_steps_per_s", 6 * STEPS / float(np.median(tp)), "robot-steps/s")
-    put("example1_us_per_step", 1e6 * float(np.median(tp)) / STEPS, "us")
+    put("example1_us_per_step", 1e6 * float(np.median(cp)) / STEPS, "us", "CPU time per step")
 
 
 COLD_SCRIPT = r"""

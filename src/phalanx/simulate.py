@@ -42,6 +42,7 @@ Speed (see ``bench/README.md`` for the figures):
 
 from __future__ import annotations
 
+import contextvars
 import inspect
 import os
 import warnings
@@ -347,6 +348,8 @@ def _rk4_from_k1(field, t, y, h, k1):
 #   which XLA fuses with its neighbours. Same sums, possibly another order: round-off.
 
 _SMALL_CONTRACTION = 16
+# True while simulate() is traced under vmap: then every dot of the field gets batch dims
+_TRACING_BATCH = contextvars.ContextVar("phalanx_tracing_batch", default=False)
 
 
 def _share_trig(fn):
@@ -414,7 +417,8 @@ def _small_batched_dot(eqn) -> bool:
     (lc, _), (lb, _) = eqn.params["dimension_numbers"]
     a = eqn.invars[0].aval
     size = int(np.prod([a.shape[i] for i in lc])) if lc else 1
-    del lb  # batched or not: under vmap every dot of the field gets batch dimensions
+    if not (lb or _TRACING_BATCH.get()):
+        return False  # a plain small matrix product: XLA:CPU's own dot is faster
     return size <= _SMALL_CONTRACTION and eqn.params.get("precision") is None
 
 
@@ -592,32 +596,49 @@ def _check(plant, cstate, bound):
     return ~finite, finite & ~inside
 
 
-def _accept(cfg: SimConfig, c: _Carry, plant, cstate) -> _Carry:
-    """Advance the carry to the new state, or freeze it and mark the run if it diverged."""
-    nonfinite, outside = _check(plant, cstate, cfg.bound)
-    bad = nonfinite | outside
-    newly = (c.status == STATUS_OK) & jnp.any(bad)
-    status = jnp.where(
-        newly, jnp.where(jnp.any(nonfinite), STATUS_NONFINITE, STATUS_BOUND), c.status
-    )
+def _accept(cfg: SimConfig, c: _Carry, plant, cstate, lazy: bool = True) -> _Carry:
+    """Advance the carry to the new state, or freeze it and mark the run if it diverged.
+
+    lazy: find out which robot failed and why only when a test says something did (a
+    branch); under vmap a branch computes both sides, so batches check eagerly.
+    """
     t_next = c.t + cfg.dt
-    ok = status == STATUS_OK
-    return _Carry(
-        t=t_next,
-        plant=jnp.where(ok, plant, c.plant),
-        cstate=jax.tree.map(lambda a, b: jnp.where(ok, a, b), cstate, c.cstate),
-        status=status,
-        t_fail=jnp.where(newly, t_next, c.t_fail),
-        robot_fail=jnp.where(newly, jnp.argmax(bad).astype(jnp.int32), c.robot_fail),
-        step=c.step + 1,
-    )
+
+    def good(_):
+        return c._replace(t=t_next, plant=plant, cstate=cstate, step=c.step + 1)
+
+    def check(_):
+        nonfinite, outside = _check(plant, cstate, cfg.bound)
+        bad = nonfinite | outside
+        newly = (c.status == STATUS_OK) & jnp.any(bad)
+        status = jnp.where(
+            newly, jnp.where(jnp.any(nonfinite), STATUS_NONFINITE, STATUS_BOUND), c.status
+        )
+        ok = status == STATUS_OK
+        return _Carry(
+            t=t_next,
+            plant=jnp.where(ok, plant, c.plant),
+            cstate=jax.tree.map(lambda a, b: jnp.where(ok, a, b), cstate, c.cstate),
+            status=status,
+            t_fail=jnp.where(newly, t_next, c.t_fail),
+            robot_fail=jnp.where(newly, jnp.argmax(bad).astype(jnp.int32), c.robot_fail),
+            step=c.step + 1,
+        )
+
+    if not lazy:
+        return check(None)
+    # the common case in one test (|x| < bound is False for NaN), the details only when needed
+    fine = (c.status == STATUS_OK) & jnp.all(jnp.abs(plant) < cfg.bound)
+    for leaf in jax.tree.leaves(cstate):
+        fine = fine & jnp.all(jnp.isfinite(leaf))
+    return jax.lax.cond(fine, good, check, None)
 
 
 def _full_step(system: System, feats: Features, cfg: SimConfig, key: Array, c: _Carry,
-               inputs=None) -> _Carry:
+               inputs=None, lazy: bool = True) -> _Carry:
     noise, d = _step_inputs(system, feats, key, c.step, c.t, c.plant.dtype, inputs)
     first, _ = _first_stage(system, feats, cfg, c, noise, d)
-    return _accept(cfg, c, *_finish_step(system, feats, cfg, c, noise, d, first))
+    return _accept(cfg, c, *_finish_step(system, feats, cfg, c, noise, d, first), lazy=lazy)
 
 
 def initial_carry(system: System, plant0: Array) -> _Carry:
@@ -660,8 +681,19 @@ def simulate(
     feats = system_features(system) if features is None else features
     if cfg.loop not in LOOPS:
         raise ValueError(f"loop={cfg.loop!r}: use one of {LOOPS}")
+    batched = _under_vmap(plant0)
+    token = _TRACING_BATCH.set(batched)
+    try:
+        return _simulate(system, plant0, key, cfg, feats, lazy=not batched)
+    finally:
+        _TRACING_BATCH.reset(token)
+
+
+def _simulate(system: System, plant0: Array, key: Array, cfg: SimConfig, feats: Features,
+              lazy: bool) -> Trajectory:
     dtype = plant0.dtype
     carry = initial_carry(system, plant0)
+    t0 = carry.t
     n_rec = cfg.n_records
     R = n_rec + 1
 
@@ -669,7 +701,9 @@ def simulate(
         """Inputs held over the step from c, its first stage, and the record of c."""
         noise, d = _step_inputs(system, feats, key, c.step, c.t, dtype, drawn)
         first, (u_cmd, u, aux) = _first_stage(system, feats, cfg, c, noise, d)
-        rec = (c.t, c.plant, u_cmd, u, aux) + ((d,) if feats.disturbance else ())
+        # u is u_cmd without an actuator model, and t follows from the steps: not recorded
+        rec = (c.plant, u_cmd, aux) + ((u,) if feats.actuators else ()) + (
+            (d,) if feats.disturbance else ())
         return (noise, d, first), rec
 
     # preallocated record buffers (R, ...), written in place
@@ -686,10 +720,10 @@ def simulate(
 
         (noise, d, first), rec = outputs(c, at(0))
         bufs = jax.tree.map(lambda b, r: jax.lax.dynamic_update_index_in_dim(b, r, i, 0), bufs, rec)
-        c = _accept(cfg, c, *_finish_step(system, feats, cfg, c, noise, d, first))
+        c = _accept(cfg, c, *_finish_step(system, feats, cfg, c, noise, d, first), lazy=lazy)
         if re > 1:
             c = jax.lax.fori_loop(
-                1, re, lambda j, cc: _full_step(system, feats, cfg, key, cc, at(j)), c
+                1, re, lambda j, cc: _full_step(system, feats, cfg, key, cc, at(j), lazy), c
             )
         return c, bufs
 
@@ -720,17 +754,27 @@ def simulate(
     # the final state's record
     _, rec = outputs(carry)
     bufs = jax.tree.map(lambda b, r: b.at[n_rec].set(r), bufs, rec)
-    if feats.disturbance:
-        t, plant, u_cmd, u, aux, d = bufs
-    else:
-        t, plant, u_cmd, u, aux = bufs
-        d = jnp.zeros(u.shape, u.dtype)
+    plant, u_cmd, aux = bufs[:3]
+    rest = list(bufs[3:])
+    u = rest.pop(0) if feats.actuators else u_cmd
+    d = rest.pop(0) if feats.disturbance else jnp.zeros(u.shape, u.dtype)
+    # the recorded times: the loop's own sums t + dt, step by step, from the first carry
+    t_steps = jax.lax.scan(lambda tt, _: (tt + cfg.dt, tt), t0, None, length=cfg.n_steps + 1)[1]
+    t = t_steps[::re]
     pot = _record_potentials(system, plant)
     n_valid = jnp.sum(t < carry.t_fail).astype(jnp.int32)
     return Trajectory(
         t=t, plant=plant, u_cmd=u_cmd, u=u, d=d, potential=pot, aux=aux, cstate=carry.cstate,
         status=carry.status, t_fail=carry.t_fail, robot_fail=carry.robot_fail, n_valid=n_valid,
     )
+
+
+def _under_vmap(x) -> bool:
+    try:
+        from jax._src.interpreters import batching
+    except ImportError:  # pragma: no cover - private module moved: assume not batched
+        return False
+    return isinstance(x, batching.BatchTracer)
 
 
 def _batched(system: System, plant0: Array, keys: Array, cfg: SimConfig, features: Features):
