@@ -11,29 +11,23 @@ from phalanx.sensing import measure, sensing_from_snr, true_measurement
 @pytest.mark.parametrize("snr_db", [10.0, 20.0, 30.0])
 def test_measured_snr_matches_the_setting(snr_db):
     rng = np.random.default_rng(3)
-    n = 6
+    n, k = 6, 400
     L = jnp.full(n, 0.1)
-    sig = {"z": [], "zdot": [], "heading": []}
-    err = {"z": [], "zdot": [], "heading": []}
-    for k in range(400):
-        plant = jnp.asarray(np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(-np.pi, np.pi, n), rng.normal(0, 0.3, (n, 2))])
-        true = true_measurement(plant, L)
-        noisy = measure(plant, L, sensing_from_snr(snr_db), jax.random.PRNGKey(k))
-        h_true = np.c_[np.cos(true.theta), np.sin(true.theta)]
-        for name, a, b in (("z", true.z, noisy.z), ("zdot", true.zdot, noisy.zdot)):
-            sig[name].append(np.asarray(a) ** 2)
-            err[name].append((np.asarray(b) - np.asarray(a)) ** 2)
-        # the heading's noise is added to its unit vector; its angle is what is measured, so
-        # compare the unit vector of the measured angle (the radial part of the noise is lost
-        # by the normalisation: half the noise power for small noise)
-        h_noisy = np.c_[np.cos(noisy.theta), np.sin(noisy.theta)]
-        sig["heading"].append(h_true**2)
-        err["heading"].append((h_noisy - h_true) ** 2)
-    for name in ("z", "zdot"):
-        snr = 10 * np.log10(np.mean(sig[name]) / np.mean(err[name]))
-        assert abs(snr - snr_db) < 0.5, (name, snr)
-    snr_h = 10 * np.log10(np.mean(sig["heading"]) / (2 * np.mean(err["heading"])))
-    assert abs(snr_h - snr_db) < 0.5 + (1.0 if snr_db == 10 else 0.0), snr_h
+    plants = jnp.asarray(np.concatenate(
+        [rng.uniform(-1, 1, (k, n, 2)), rng.uniform(-np.pi, np.pi, (k, n, 1)), rng.normal(0, 0.3, (k, n, 2))], axis=2))
+    keys = jax.random.split(jax.random.PRNGKey(0), k)
+    sensing = sensing_from_snr(snr_db)
+    true = jax.vmap(lambda p: true_measurement(p, L))(plants)
+    noisy = jax.jit(jax.vmap(lambda p, key: measure(p, L, sensing, key)))(plants, keys)
+    for a, b in ((true.z, noisy.z), (true.zdot, noisy.zdot)):
+        snr = 10 * np.log10(np.mean(np.asarray(a) ** 2) / np.mean((np.asarray(b) - np.asarray(a)) ** 2))
+        assert abs(snr - snr_db) < 0.5, snr
+    # the heading's noise is added to its unit vector and its angle is what is measured, so the
+    # unit vector of the measured angle keeps the tangential half of the noise power
+    h_true = np.stack([np.cos(true.theta), np.sin(true.theta)], -1)
+    h_noisy = np.stack([np.cos(noisy.theta), np.sin(noisy.theta)], -1)
+    snr_h = 10 * np.log10(np.mean(h_true**2) / (2 * np.mean((h_noisy - h_true) ** 2)))
+    assert abs(snr_h - snr_db) < (1.5 if snr_db == 10 else 0.5), snr_h
 
 
 def test_no_noise_is_exact():
