@@ -19,7 +19,8 @@ Controllers are named. Built-in names (:data:`BUILTIN_CONTROLLERS`):
 =====================  =================================================================
 
 A controller starts from the scenario's own ``[controller]`` table when the kinds match
-(so Example I's gains carry over to ``fl_*``); a study file may add its own
+(so Example I's gains carry over to ``fl_*``), and ``kinematic`` takes the velocity limits
+of the scenario's robot preset (``limits = preset``); a study file may add its own
 ``[controllers.NAME]`` tables. The *nominal model* is one guess of m and J shared by every
 model-based controller (its ``model`` table): the study's ``[nominal]`` table, else the
 scenario's ``[controller.model]`` table, else the scenario's robot parameters.
@@ -251,7 +252,8 @@ def resolve_controllers(
     return specs
 
 
-def _controller_table(spec: ControllerSpec, scenario_ctrl: dict, nominal: dict | None) -> dict:
+def _controller_table(spec: ControllerSpec, scenario_ctrl: dict, nominal: dict | None,
+                      preset: str | None = None) -> dict:
     """The [controller] table of one run: the scenario's own (same kind), the spec, the model."""
     from .controllers.registry import ALIASES, CONFIGS
 
@@ -262,6 +264,11 @@ def _controller_table(spec: ControllerSpec, scenario_ctrl: dict, nominal: dict |
     table = deep_merge(table, spec.table)
     table["kind"] = kind
     cls = CONFIGS.get(kind)
+    if kind == "kinematic" and "limits" not in table and preset:
+        from .robots import PRESETS
+
+        if PRESETS[preset].max_speed is not None:
+            table["limits"] = preset  # velocity commands within the robot's own limits
     if cls is not None and "model" in cls.model_fields:
         if spec.oracle:
             table["model"] = {}
@@ -295,7 +302,8 @@ def build_run(case: Case, spec: ControllerSpec, nominal: dict):
     from .scenario import build, scenario_from_dict
 
     data = copy.deepcopy(case.data)
-    data["controller"] = _controller_table(spec, case.data.get("controller") or {}, nominal)
+    data["controller"] = _controller_table(spec, case.data.get("controller") or {}, nominal,
+                                           (case.data.get("robots") or {}).get("preset"))
     s = scenario_from_dict(data, f"{case.name} / {spec.name}")
     built = build(s)
     act = built.system.actuators

@@ -209,7 +209,7 @@ def parse_controller(data: dict) -> ControllerConfig:
         raise ScenarioError(pydantic_one_line(e, loc_prefix="controller")) from None
 
 
-from .adaptive_config import AdaptiveFuzzyConfig  # noqa: E402
+from .adaptive_config import AdaptiveFuzzyConfig  # after CONFIGS: it imports from here
 
 CONFIGS["adaptive_fuzzy_hinf"] = AdaptiveFuzzyConfig
 ALIASES["adaptive"] = "adaptive_fuzzy_hinf"
