@@ -12,8 +12,8 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def compare(
         scenario: Annotated[Path, typer.Argument(
-            help="Scenario TOML file, or a study file with a [study] table "
-                 "(examples/studies/compare_*.toml).")],
+            help="Scenario TOML file, or a study file (one with a 'study' table, "
+                 "e.g. examples/studies/compare_paper.toml).")],
         controllers: Annotated[str | None, typer.Option(
             "--controllers", "-c",
             help="Comma-separated controller names: kinematic, pd_gradient, fl_nominal, "
@@ -23,7 +23,7 @@ def register(app: typer.Typer) -> None:
             help="Variant set for a scenario file: 'none' or 'robustness' (+-50 % m and J, "
                  "constant and sinusoidal disturbance, 30/20/10 dB noise).")] = "none",
         duration: Annotated[float | None, typer.Option(
-            help="Override the simulated duration [s] (a multiple of dt).")] = None,
+            help="Override the simulated duration in seconds (a multiple of dt).")] = None,
         mass_error: Annotated[float | None, typer.Option(
             help="Nominal model: relative mass error of every model-based controller "
                  "(0.5: 50 % heavier than the truth).")] = None,
