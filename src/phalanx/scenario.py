@@ -280,7 +280,8 @@ class DisturbanceEvent(_Strict):
 
 class Actuators(_Strict):
     """Input nonlinearity: saturation (limits) and dead-zone on F [N] and tau [N m];
-    ``wheels = true`` maps to wheel torques of the robot preset and saturates there."""
+    ``wheels = true`` maps to wheel torques of the robot preset and saturates there, inside the
+    motors' speed-torque envelope (stall torque, no-load wheel speed) of the preset."""
 
     force_limit: PositiveFloat | None = None
     torque_limit: PositiveFloat | None = None
@@ -442,6 +443,9 @@ def build(s: Scenario) -> BuiltRun:
         track=jnp.full((n,), p.track if a.wheels else 0.0, dtype),
         wheel_torque_limit=jnp.full(
             (n,), p.max_wheel_torque if (a.wheels and p.max_wheel_torque) else np.inf, dtype
+        ),
+        max_wheel_speed=(
+            jnp.full((n,), p.max_wheel_speed, dtype) if (a.wheels and p.max_wheel_speed) else None
         ),
     )
     system = System(
