@@ -173,11 +173,17 @@ def swept(tmp_path_factory, compile_cache):
     d = sweep_dict(batch_size=2, outputs={"trajectories": True, "trajectory_points": 11})
     d["axes"][0]["values"] = [20, 40]  # a numeric axis (plotted against)
     plan = plan_sweep(d, source="inline")
+    from distributed import LocalCluster
+
     os.environ[HOOK_KILL] = str(marker)
-    try:
-        outcome = run_sweep(plan, out, workers=2, quiet=True, cache_dir=compile_cache)
-    finally:
-        del os.environ[HOOK_KILL]
+    # a cluster of our own, reached through its address as --scheduler does (the CLI's
+    # default LocalCluster is exercised by the SIGKILL test)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        try:
+            outcome = run_sweep(plan, out, scheduler=cluster.scheduler_address, quiet=True,
+                                cache_dir=compile_cache)
+        finally:
+            del os.environ[HOOK_KILL]
     return plan, out, outcome, marker, d
 
 

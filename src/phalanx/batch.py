@@ -31,6 +31,7 @@ float64 scenarios, as :func:`phalanx.run` does.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -222,6 +223,38 @@ def compiled_batch(stacked: StackedRuns, cfg, features=None):
     return exe, time.perf_counter() - t0
 
 
+EXTRA_POLICIES = ("ok", "all", "none")
+_EXTRAS_LOCK = threading.Lock()
+
+
+def member_metrics(built, traj, extra_metrics: str = "ok") -> dict:
+    """:func:`phalanx.runner.metrics_of` of one run, with the controller's extra metrics
+    (``runner.EXTRA_METRICS``, e.g. the H-infinity criterion (46) of the adaptive
+    controller) for every run (``"all"``), for runs that did not diverge (``"ok"``, the
+    default) or for none (``"none"``).
+
+    Why not always: the extra metrics may be far dearer than a run. The H-infinity
+    criterion runs JAX op by op on the run's valid records, so every diverged run (its own
+    length) compiles afresh: about 8 s per diverged run against 0.2-0.5 s for the run
+    itself on this 2-core machine, and its bound says little about a run that diverged.
+    """
+    from . import runner
+    from .simulate import STATUS_OK
+
+    if extra_metrics not in EXTRA_POLICIES:
+        raise ValueError(f"extra_metrics = {extra_metrics!r}: use one of {', '.join(EXTRA_POLICIES)}")
+    if extra_metrics == "all" or (extra_metrics == "ok" and int(traj.status) == STATUS_OK):
+        return runner.metrics_of(built, traj)
+    kind = built.scenario.controller_config().kind
+    with _EXTRAS_LOCK:  # metrics_of without this kind's extras
+        fn = runner.EXTRA_METRICS.pop(kind, None)
+        try:
+            return runner.metrics_of(built, traj)
+        finally:
+            if fn is not None:
+                runner.EXTRA_METRICS[kind] = fn
+
+
 def _status_name(traj) -> str:
     from .simulate import STATUS_NAMES
 
@@ -234,6 +267,7 @@ def run_batch(
     pad_to: int | None = None,
     keep_trajectories: bool = False,
     features_hint: dict | None = None,
+    extra_metrics: str = "ok",
 ) -> BatchResult:
     """Run built runs of one signature in one compiled call; metrics per member.
 
@@ -241,10 +275,9 @@ def run_batch(
     different lengths share one compilation. features_hint: loop features to switch on
     in any case (name -> bool, e.g. :func:`features_hint` of the whole group), so that the
     batches of a group share one compilation even when one needs less (no noise, no failure).
+    extra_metrics: which members get the controller's extra metrics, see :func:`member_metrics`.
     """
     import jax
-
-    from .runner import metrics_of
 
     builts = list(builts)
     n = len(builts)
@@ -258,7 +291,7 @@ def run_batch(
     metrics, trajs = [], []
     for i, b in enumerate(builts):
         tr = member(traj, i)
-        m = metrics_of(b, tr)
+        m = member_metrics(b, tr, extra_metrics)
         m["status"] = _status_name(tr)
         m["wall_time_s"] = wall / n
         metrics.append(m)
@@ -268,11 +301,15 @@ def run_batch(
                        static_signature(builts[0]))
 
 
-def run_many(scenarios: Sequence, *, batch_size: int = 32, keep_trajectories: bool = False) -> list:
+def run_many(
+    scenarios: Sequence, *, batch_size: int = 32, keep_trajectories: bool = False,
+    extra_metrics: str = "ok",
+) -> list:
     """Simulate many scenarios, batched by signature; one metrics dict per scenario, in order.
 
     With ``keep_trajectories`` returns ``(metrics, trajectories)``. Batches are padded to
-    ``min(batch_size, group size)`` so that each signature compiles once.
+    ``min(batch_size, group size)`` so that each signature compiles once. extra_metrics:
+    see :func:`member_metrics`.
     """
     from .scenario import Scenario, build, scenario_from_dict
 
@@ -286,7 +323,7 @@ def run_many(scenarios: Sequence, *, batch_size: int = 32, keep_trajectories: bo
         for k in range(0, len(idx), size):
             chunk = idx[k:k + size]
             r = run_batch([builts[i] for i in chunk], pad_to=size, keep_trajectories=keep_trajectories,
-                          features_hint=hint)
+                          features_hint=hint, extra_metrics=extra_metrics)
             for j, i in enumerate(chunk):
                 metrics[i] = r.metrics[j]
                 if keep_trajectories:

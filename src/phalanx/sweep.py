@@ -177,11 +177,15 @@ def _tidy(x: float) -> float:
 
 class SweepOutputs(_Strict):
     """trajectories: also store downsampled trajectories per task (NetCDF), with
-    ``trajectory_points`` samples per run; report: write the report at the end."""
+    ``trajectory_points`` samples per run; report: write the report at the end;
+    extra_metrics: the controller's extra metrics (e.g. the H-infinity criterion) for runs
+    that did not diverge (``ok``), for ``all`` or for ``none``
+    (:func:`phalanx.batch.member_metrics` says why)."""
 
     trajectories: bool = False
     trajectory_points: Annotated[int, Field(ge=2, le=100_000)] = 101
     report: bool = True
+    extra_metrics: Literal["ok", "all", "none"] = "ok"
 
 
 class SweepFile(_Strict):
@@ -386,6 +390,7 @@ class RunSpec:
     scenario: dict
     group: str
     features: dict = field(default_factory=dict)
+    record_bytes: int = 0
 
 
 @dataclass
@@ -406,6 +411,10 @@ class Plan:
     @property
     def size(self) -> int:
         return len(self.runs)
+
+    def auto_batch_size(self, n_workers: int) -> int:
+        """:func:`auto_batch_size` for this sweep on ``n_workers`` workers."""
+        return auto_batch_size(self.size, n_workers, max((r.record_bytes for r in self.runs), default=0))
 
 
 def _hash(obj, n: int = 16) -> str:
@@ -604,7 +613,7 @@ def plan_sweep(data: dict | SweepFile, *, source: str = "sweep", root: str | Pat
             seen[rid] = coords
             g = _static_group(s)
             groups.setdefault(g, []).append(len(runs))
-            runs.append(RunSpec(rid, dict(coords), seed, d, g, scenario_features(s)))
+            runs.append(RunSpec(rid, dict(coords), seed, d, g, scenario_features(s), record_bytes(s)))
     base_hash = _hash({"base": base_s.model_dump(mode="json"), "seed_fields": seed_fields})
     return Plan(sw, source, base, base_hash, [a.label for a in axes], values, seeds, runs, text, groups)
 
@@ -612,10 +621,29 @@ def plan_sweep(data: dict | SweepFile, *, source: str = "sweep", root: str | Pat
 # --- Tasks ------------------------------------------------------------------------------
 
 
-def auto_batch_size(n_runs: int, n_workers: int) -> int:
-    """Runs per task: about four tasks per worker, between 8 and 64 runs (compilation is
-    amortised over a task; more tasks balance the workers and make resume finer)."""
-    return int(min(64, max(8, math.ceil(n_runs / (4 * max(1, n_workers))))))
+BATCH_MEMORY_BYTES = 512 * 2**20
+
+
+def record_bytes(s) -> int:
+    """A generous estimate of the memory one run's records take [bytes] (R x N x 64 floats)."""
+    sim = s.simulation
+    width = 8 if sim.dtype == "float64" else 4
+    return (sim.n_steps // sim.record_every + 1) * s.robots.count * 64 * width
+
+
+def auto_batch_size(n_runs: int, n_workers: int, bytes_per_run: int = 0) -> int:
+    """Runs per task: about eight tasks per worker, between 4 and 32 runs, and at most
+    what keeps a batch's records under :data:`BATCH_MEMORY_BYTES`.
+
+    Each worker compiles once per shape whatever the number of tasks, so tasks need not be
+    large: on CPU a batched run costs about as much as a single one (vmap buys little for
+    a few robots; measured 0.22 s per 90 s Example III run at 16 per batch, 0.3 s at 53),
+    and more tasks balance the workers, show progress sooner and make resume finer.
+    """
+    b = min(32, max(4, math.ceil(n_runs / (8 * max(1, n_workers)))))
+    if bytes_per_run > 0:
+        b = min(b, max(1, BATCH_MEMORY_BYTES // bytes_per_run))
+    return int(b)
 
 
 def group_batch_size(n_group: int, batch_size: int) -> int:
@@ -740,7 +768,8 @@ def run_task(task: dict) -> dict:
         sub = [builts[i] for i in idx]
         try:
             res = batch.run_batch(sub, pad_to=task.get("pad_to"), keep_trajectories=bool(points),
-                                  features_hint=task.get("features"))
+                                  features_hint=task.get("features"),
+                                  extra_metrics=task.get("extra_metrics", "ok"))
         except Exception as e:  # noqa: BLE001
             for i in idx:
                 rows[ids[i]] = {"status": "error", "error": _one_line(e)}
@@ -1194,7 +1223,7 @@ def run_sweep(
     todo = plan.size - len(done)
     if todo == 0:
         progress.say(f"sweep: all {plan.size} runs are done in {out}")
-        bs = batch_size or old_bs or plan.sweep.batch_size or auto_batch_size(plan.size, workers or 1)
+        bs = batch_size or old_bs or plan.sweep.batch_size or plan.auto_batch_size(workers or 1)
         _write_text(out / "sweep.json", json.dumps(_manifest(plan, bs, {"complete": True}), indent=2) + "\n")
     else:
         progress.say(
@@ -1205,7 +1234,7 @@ def run_sweep(
         )
         with _Engine(scheduler, workers, quiet) as eng:
             n_workers = eng.n_workers()
-            bs = batch_size or old_bs or plan.sweep.batch_size or auto_batch_size(plan.size, n_workers)
+            bs = batch_size or old_bs or plan.sweep.batch_size or plan.auto_batch_size(n_workers)
             _write_text(out / "sweep.json", json.dumps(_manifest(plan, bs, {"complete": False}), indent=2) + "\n")
             tasks = make_tasks(plan, bs, set(done))
             progress.say(f"sweep: {len(tasks)} tasks of up to {bs} runs on {n_workers} workers")
@@ -1213,7 +1242,8 @@ def run_sweep(
             points = plan.sweep.outputs.trajectory_points if plan.sweep.outputs.trajectories else None
             futures = []
             for i, t in enumerate(tasks):
-                t.update({"cache_dir": cache_dir, "hooks": hooks, "trajectory_points": points})
+                t.update({"cache_dir": cache_dir, "hooks": hooks, "trajectory_points": points,
+                          "extra_metrics": plan.sweep.outputs.extra_metrics})
                 futures.append(
                     eng.client.submit(run_task, t, key=f"phalanx-sweep-{t['task_id']}-{nonce}",
                                       pure=False, priority=-i)

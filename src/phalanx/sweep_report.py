@@ -159,8 +159,8 @@ def _plot_metric_vs(df, axis: str, other: str | None, metric: str, path: Path) -
         ax.set_yscale("log")
     ax.set_xlabel(axis)
     ax.set_ylabel(f"final {metric}" + (" [m]" if metric == "shape_error" else ""))
-    ax.set_title(f"{metric} against {axis} (runs that did not diverge; bands: "
-                 + ("25-75 % and 10-90 %)" if other is None else "25-75 %)"))
+    ax.set_title(f"final {metric} against {axis}\n(runs that did not diverge; median, bands "
+                 + ("25-75 % and 10-90 %)" if other is None else "25-75 %)"), fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, ncol=2 if len(groups) > 4 else 1)
     fig.tight_layout()

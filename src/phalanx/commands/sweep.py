@@ -38,13 +38,13 @@ def sweep(
     OUT gets sweep.json, plan.parquet, metrics/part-*.parquet (a row per run), optional
     trajectories/*.nc and report/ (summary table and plots).
     """
-    from ..sweep import auto_batch_size, load_sweep_file, make_tasks, run_sweep
+    from ..sweep import load_sweep_file, make_tasks, run_sweep
 
     plan = load_sweep_file(sweep_file)  # every variant validated before anything runs
     if dry_run:
         import os
 
-        bs = batch_size or plan.sweep.batch_size or auto_batch_size(plan.size, workers or os.cpu_count() or 1)
+        bs = batch_size or plan.sweep.batch_size or plan.auto_batch_size(workers or os.cpu_count() or 1)
         tasks = make_tasks(plan, bs)
         typer.echo(
             f"{sweep_file}: ok ({plan.sweep.name}: {plan.size} runs = "
