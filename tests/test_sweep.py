@@ -163,6 +163,26 @@ def test_base_file_is_relative_to_the_sweep_file_and_overrides_apply(tmp_path):
         load_sweep_file(f)
 
 
+def test_progress_rate_leaves_out_the_first_task():
+    import io
+
+    from phalanx.sweep import Progress
+
+    out = io.StringIO()
+    p = Progress(100, 20, quiet=False, stream=out)
+    time.sleep(1.0)  # the cluster's start and the compilation
+    p.update(10)
+    time.sleep(0.05)
+    p.update(10, issues=1)
+    assert p.rate() > 25  # 10 runs in about 0.05 s, not 20 in 1.05 s (19 runs/s)
+    lines = out.getvalue().splitlines()
+    assert lines[-1].startswith("sweep: 40/100 runs (40 %)") and "ETA" in lines[-1]
+    assert "1 diverged or failed" in lines[-1]
+    quiet = io.StringIO()
+    Progress(10, 0, quiet=True, stream=quiet).update(5)
+    assert quiet.getvalue() == ""
+
+
 # --- a real local cluster: results, trajectories, report, a worker killed mid-task -------
 
 
@@ -293,6 +313,7 @@ def test_sigkill_half_way_then_resume(tmp_path, compile_cache):
 
     r = subprocess.run(cmd + ["--resume", "--quiet"], check=False, capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stderr
+    assert "sweep:" not in r.stderr and not r.stdout  # --quiet
     df = load_sweep(out)
     plan = plan_sweep(__import__("tomllib").loads(TINY.read_text()), source=str(TINY), root=TINY.parent)
     assert len(df) == plan.size == 12

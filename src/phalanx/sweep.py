@@ -1048,24 +1048,40 @@ def prepare_output(out: Path, plan: Plan, *, resume: bool) -> dict[str, str]:
 
 
 class Progress:
-    """Runs done, rate and ETA on stderr: one line per finished task (rewritten on a TTY)."""
+    """Runs done, rate and ETA on stderr: one line per finished task (rewritten on a TTY).
+
+    The rate is measured from the first finished task on (the first tasks carry the
+    cluster's start and the compilation), so the ETA is not inflated by them.
+    """
 
     def __init__(self, total: int, done: int, quiet: bool, stream=None):
         self.total, self.done, self.new = total, done, 0
         self.quiet = quiet
         self.stream = stream or sys.stderr
         self.t0 = time.perf_counter()
+        self.t_first: float | None = None
+        self.n_first = 0
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         self.issues = 0
+
+    def rate(self) -> float:
+        """Runs per second: since the first finished task, else since the start."""
+        now = time.perf_counter()
+        if self.t_first is not None and self.new > self.n_first and now - self.t_first > 1e-3:
+            return (self.new - self.n_first) / (now - self.t_first)
+        el = now - self.t0
+        return self.new / el if el > 0 else float("nan")
 
     def update(self, n: int, issues: int = 0) -> None:
         self.done += n
         self.new += n
         self.issues += issues
+        if self.t_first is None:
+            self.t_first, self.n_first = time.perf_counter(), self.new
         if self.quiet:
             return
         el = time.perf_counter() - self.t0
-        rate = self.new / el if el > 0 else float("nan")
+        rate = self.rate()
         left = self.total - self.done
         eta = left / rate if rate > 0 else float("inf")
         line = (
