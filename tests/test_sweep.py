@@ -163,20 +163,18 @@ def test_base_file_is_relative_to_the_sweep_file_and_overrides_apply(tmp_path):
         load_sweep_file(f)
 
 
-def test_progress_rate_leaves_out_the_first_task():
+def test_progress_rate_is_the_workers_throughput():
     import io
 
     from phalanx.sweep import Progress
 
     out = io.StringIO()
-    p = Progress(100, 20, quiet=False, stream=out)
-    time.sleep(1.0)  # the cluster's start and the compilation
-    p.update(10)
-    time.sleep(0.05)
-    p.update(10, issues=1)
-    assert p.rate() > 25  # 10 runs in about 0.05 s, not 20 in 1.05 s (19 runs/s)
+    p = Progress(100, 20, quiet=False, stream=out, workers=2)
+    p.update(10, busy_s=5.0)  # a task of 10 runs that computed for 5 s (after compiling)
+    p.update(10, issues=1, busy_s=5.0)
+    assert p.rate() == pytest.approx(4.0)  # two workers at 2 runs/s each
     lines = out.getvalue().splitlines()
-    assert lines[-1].startswith("sweep: 40/100 runs (40 %)") and "ETA" in lines[-1]
+    assert lines[-1].startswith("sweep: 40/100 runs (40 %), 4.00 runs/s") and "ETA 15 s" in lines[-1]
     assert "1 diverged or failed" in lines[-1]
     quiet = io.StringIO()
     Progress(10, 0, quiet=True, stream=quiet).update(5)

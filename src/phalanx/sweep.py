@@ -1050,32 +1050,44 @@ def prepare_output(out: Path, plan: Plan, *, resume: bool) -> dict[str, str]:
 class Progress:
     """Runs done, rate and ETA on stderr: one line per finished task (rewritten on a TTY).
 
-    The rate is measured from the first finished task on (the first tasks carry the
-    cluster's start and the compilation), so the ETA is not inflated by them.
+    The rate is the workers' throughput: ``workers`` x runs / busy seconds of the finished
+    tasks, compilation left out (the first tasks carry it, and tasks finish in bursts, so
+    the plain rate since the start is far off early on); without busy times, the rate
+    since the first finished task.
     """
 
-    def __init__(self, total: int, done: int, quiet: bool, stream=None):
+    def __init__(self, total: int, done: int, quiet: bool, stream=None, workers: int = 1):
         self.total, self.done, self.new = total, done, 0
         self.quiet = quiet
         self.stream = stream or sys.stderr
+        self.workers = workers
         self.t0 = time.perf_counter()
         self.t_first: float | None = None
         self.n_first = 0
+        self.busy_runs = 0
+        self.busy_s = 0.0
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         self.issues = 0
 
     def rate(self) -> float:
-        """Runs per second: since the first finished task, else since the start."""
+        """Runs per second expected from here on."""
+        if self.busy_s > 0:
+            return self.workers * self.busy_runs / self.busy_s
         now = time.perf_counter()
         if self.t_first is not None and self.new > self.n_first and now - self.t_first > 1e-3:
             return (self.new - self.n_first) / (now - self.t_first)
         el = now - self.t0
         return self.new / el if el > 0 else float("nan")
 
-    def update(self, n: int, issues: int = 0) -> None:
+    def update(self, n: int, issues: int = 0, busy_s: float | None = None) -> None:
+        """n runs finished (issues of them diverged or failed), in a task that computed for
+        busy_s seconds (compilation excluded)."""
         self.done += n
         self.new += n
         self.issues += issues
+        if busy_s is not None and busy_s > 0:
+            self.busy_runs += n
+            self.busy_s += busy_s
         if self.t_first is None:
             self.t_first, self.n_first = time.perf_counter(), self.new
         if self.quiet:
@@ -1250,6 +1262,7 @@ def run_sweep(
         )
         with _Engine(scheduler, workers, quiet) as eng:
             n_workers = eng.n_workers()
+            progress.workers = n_workers
             bs = batch_size or old_bs or plan.sweep.batch_size or plan.auto_batch_size(n_workers)
             _write_text(out / "sweep.json", json.dumps(_manifest(plan, bs, {"complete": False}), indent=2) + "\n")
             tasks = make_tasks(plan, bs, set(done))
@@ -1280,7 +1293,7 @@ def run_sweep(
                     write_part(out, res, plan, by_id)
                     written += 1
                     bad = sum(1 for r in res["rows"] if r.get("status") != "ok")
-                    progress.update(len(res["rows"]), bad)
+                    progress.update(len(res["rows"]), bad, res["wall_s"] - res["compile_s"])
                     if pause_after and written >= pause_after:
                         sys.stderr.write(f"phalanx-test-hook: paused after {written} parts\n")
                         sys.stderr.flush()
