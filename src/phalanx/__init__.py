@@ -18,6 +18,30 @@ from .results import Result, load_result  # noqa: E402
 from .runner import run  # noqa: E402
 from .scenario import Scenario, build, load_scenario, scenario_from_dict  # noqa: E402
 
+# Heavier parts of the API, imported on first use (keeps ``import phalanx`` and the CLI fast).
+_LAZY = {
+    "plot_trajectory": "phalanx.plotting",
+    "plot_potential": "phalanx.plotting",
+    "write_all_figures": "phalanx.plotting",
+    "animate": "phalanx.animation",
+    "write_report": "phalanx.report",
+    "run_many": "phalanx.batch",
+    "run_sweep": "phalanx.sweep",
+    "load_sweep": "phalanx.sweep",
+    "compare_scenario": "phalanx.compare",
+    "write_comparison": "phalanx.compare",
+    "adaptation_study": "phalanx.adaptation_study",
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'phalanx' has no attribute {name!r}")
+
+
 __all__ = [
     "PhalanxError",
     "Result",
