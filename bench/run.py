@@ -178,7 +178,14 @@ def bench_example1(args):
     system, plant0 = build_example1()
     cfg = sim.SimConfig(dt=DT, n_records=STEPS)
     key = jax.random.PRNGKey(0)
-    so = c_library()
+    try:
+        so = c_library()
+    except (OSError, RuntimeError, subprocess.CalledProcessError) as e:
+        NOTES["example1_c_loop_s"] = f"C loop not built ({e}): no comparison"
+        log(NOTES["example1_c_loop_s"])
+        ts = timed(lambda: block(sim.simulate_jit(system, plant0, key, cfg)), 10 if args.quick else 40, 3)
+        put("example1_steady_s", ts, "s", "one 30 s run after compilation (simulate_jit), wall clock")
+        return
     rec_plant = np.empty((STEPS + 1, 6, 5))
     rec_u = np.empty((STEPS + 1, 6, 2))
     y_end = np.empty(6 * 7)
@@ -376,9 +383,13 @@ def batch_two_devices(sizes, reps):
     return {"table": table, "best": best}
 
 
+def _sizes(text, default):
+    return [int(x) for x in text.split(",")] if text else list(default)
+
+
 def bench_batch(args):
     """Batches of N = 6 runs (vmap), 30 s each; robot-steps per second per batch size."""
-    sizes = BATCH_SIZES[:-1] if args.quick else BATCH_SIZES
+    sizes = _sizes(args.batch_sizes, BATCH_SIZES[:-1] if args.quick else BATCH_SIZES)
     reps = 2 if args.quick else 3
     system, _ = build_example1()
     plant_b = _batch_poses(max(sizes))
@@ -387,28 +398,30 @@ def bench_batch(args):
     put("batch_best_size", b)
     FIGURES["example1_batch_table"] = table
     # the same split over two CPU devices (one per core), in a process that has two
+    if jax.default_backend() != "cpu":
+        NOTES["batch_2dev"] = "not run: the backend is " + jax.default_backend()
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
-    big = [s for s in sizes if s >= 16]
+    big = [s for s in sizes if s >= 16] if jax.default_backend() == "cpu" else []
     r = subprocess.run(
         [sys.executable, "-c", BATCH2_SCRIPT.format(here=str(HERE), sizes=big, reps=reps)],
         capture_output=True, text=True, env=env, cwd=ROOT, check=False,
     )
-    if r.returncode == 0:
+    if r.returncode == 0 and big:
         res = json.loads(r.stdout.strip().splitlines()[-1])
         FIGURES["example1_batch_2dev_table"] = res["table"]
         put("batch_2dev_robot_steps_per_s", res["best"][0], "robot-steps/s",
             f"Example I, best batch ({res['best'][1]}) split over 2 CPU devices")
         put("batch_robot_steps_per_s_best", max(rate, res["best"][0]), "robot-steps/s",
             "best of one and two devices")
-    else:
+    elif big:
         NOTES["batch_2dev"] = f"two-device run failed: {r.stderr.strip()[-400:]}"
     ex = example2_or_skip()
     if ex is None:
         return
     system2, plant0, _, cfg2 = ex
     cfg2 = cfg2._replace(n_records=30, record_every=100)
-    sizes2 = [s for s in sizes if s <= (256 if args.quick else 1024)]
+    sizes2 = [s for s in sizes if s <= args.example2_max_batch]
     p2 = np.asarray(plant0)[None] + (_batch_poses(max(sizes2)) - np.concatenate([PAPER_POSES, np.zeros((6, 2))], 1)[None])
     table2, (rate2, b2) = _batch_throughput(system2, p2, cfg2, sizes2, reps, "example2")
     put("example2_batch_robot_steps_per_s", rate2, "robot-steps/s", f"Example II, best batch ({b2})")
@@ -446,8 +459,8 @@ def _start(points, seed, spread):
 
 def bench_scaling(args):
     """Time per step against N: all pairs (N^2) and a sparse k-neighbour graph (N k)."""
-    dense_ns = [6, 16, 64, 256, 1024] if args.quick else [6, 16, 64, 256, 1024, 4096]
-    sparse_ns = [100, 1000, 10000] if args.quick else [100, 1000, 10000, 100000]
+    dense_ns = _sizes(args.dense_sizes, [6, 16, 64, 256, 1024] if args.quick else [6, 16, 64, 256, 1024, 4096])
+    sparse_ns = _sizes(args.sparse_sizes, [100, 1000, 10000] if args.quick else [100, 1000, 10000, 100000])
     k = 6
     reps = 3
     dense = {}
@@ -615,6 +628,11 @@ def main(argv=None):
     ap.add_argument("--only", help=f"comma-separated benchmarks: {', '.join(BENCHES)}")
     ap.add_argument("--json", action="store_true", help="print one JSON object with every figure")
     ap.add_argument("--quick", action="store_true", help="fewer repeats and smaller sizes")
+    ap.add_argument("--batch-sizes", help="batch sizes of the batch benchmark, e.g. 1,64,4096")
+    ap.add_argument("--example2-max-batch", type=int, default=1024, help="largest Example II batch")
+    ap.add_argument("--dense-sizes", help="N of the all-pairs scaling runs, e.g. 6,64,4096")
+    ap.add_argument("--sparse-sizes", help="N of the sparse scaling runs, e.g. 1000,100000")
+    ap.add_argument("--out", help="also write the JSON object to this file")
     args = ap.parse_args(argv)
     names = list(BENCHES) if not args.only else [n.strip() for n in args.only.split(",")]
     for n in names:
@@ -629,8 +647,11 @@ def main(argv=None):
         log(f"[{n}] done in {time.perf_counter() - t:.0f} s")
     info["load_average_end"] = list(os.getloadavg())
     info["bench_wall_s"] = time.perf_counter() - t0
+    result = {**FIGURES, "spread": SPREAD, "units": UNITS, "notes": NOTES, "machine": info}
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=1))
     if args.json:
-        print(json.dumps({**FIGURES, "spread": SPREAD, "units": UNITS, "notes": NOTES, "machine": info}, indent=1))
+        print(json.dumps(result, indent=1))
     else:
         print(f"machine: {info['cpu']}, {info['cores']} cores, jax {info['jax']}, "
               f"load {info['load_average_start'][0]:.1f} -> {info['load_average_end'][0]:.1f}")

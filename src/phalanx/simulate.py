@@ -393,9 +393,8 @@ def _eval_sharing_trig(jaxpr, consts, args):
             name in ("sin", "cos") and eqn.params.get("accuracy") is None
             and jnp.issubdtype(eqn.invars[0].aval.dtype, jnp.floating)
         ):
-            x = invals[0]
-            y = jax.lax.sin(x) if name == "sin" else jax.lax.cos(x)
-            ans = jnp.sum(jnp.stack([y, jnp.full_like(y, -0.0)]), axis=0)
+            y = jax.lax.sin(invals[0]) if name == "sin" else jax.lax.cos(invals[0])
+            ans = _shared(y)
         elif name == "dot_general" and _small_batched_dot(eqn):
             ans = _dot_as_reduce(*invals, eqn.params["dimension_numbers"],
                                  eqn.outvars[0].aval.dtype)
@@ -411,6 +410,15 @@ def _eval_sharing_trig(jaxpr, consts, args):
         else:
             env[eqn.outvars[0]] = ans
     return [read(v) for v in jaxpr.outvars]
+
+
+def _shared(y):
+    """y as a reduction, ``sum([y, -0.0])`` (-0.0 is the additive identity: y exactly).
+
+    XLA's CSE merges the reductions of the same value wherever the field computes them,
+    and does not copy a reduction into the kernels that use it.
+    """
+    return jnp.sum(jnp.stack([y, jnp.full_like(y, -0.0)]), axis=0)
 
 
 def _small_batched_dot(eqn) -> bool:
