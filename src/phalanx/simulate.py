@@ -43,6 +43,7 @@ Speed (see ``bench/README.md`` for the figures):
 from __future__ import annotations
 
 import contextvars
+import functools
 import inspect
 import os
 import warnings
@@ -54,6 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from . import fastmath
 from .actuators import Actuators, apply_actuators
 from .controllers.base import Signals
 from .events import Disturbance, Failures, disturbance_at, failed_mask
@@ -393,8 +395,7 @@ def _eval_sharing_trig(jaxpr, consts, args):
             name in ("sin", "cos") and eqn.params.get("accuracy") is None
             and jnp.issubdtype(eqn.invars[0].aval.dtype, jnp.floating)
         ):
-            y = jax.lax.sin(invals[0]) if name == "sin" else jax.lax.cos(invals[0])
-            ans = _shared(y)
+            ans = _shared(_trig(name, invals[0]))
         elif name == "dot_general" and _small_batched_dot(eqn):
             ans = _dot_as_reduce(*invals, eqn.params["dimension_numbers"],
                                  eqn.outvars[0].aval.dtype)
@@ -410,6 +411,13 @@ def _eval_sharing_trig(jaxpr, consts, args):
         else:
             env[eqn.outvars[0]] = ans
     return [read(v) for v in jaxpr.outvars]
+
+
+def _trig(name: str, x):
+    """sin or cos of x: the vectorisable polynomial in float64 (see fastmath), else XLA's."""
+    if x.dtype == jnp.float64 and os.environ.get("PHALANX_FAST_TRIG", "1") != "0":
+        return fastmath.sin(x) if name == "sin" else fastmath.cos(x)
+    return jax.lax.sin(x) if name == "sin" else jax.lax.cos(x)
 
 
 def _shared(y):
@@ -800,15 +808,40 @@ class _Specialized:
     def __init__(self, fn, doc: str, batched: bool = False):
         self._jit = jax.jit(fn, static_argnames=("cfg", "features"))
         self._batched = batched
+        self._not_laneable: set = set()
         self.__doc__ = doc
         self.__name__ = fn.__name__
 
     def __call__(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
         if features is None:
             features = system_features(system)
+        if self._batched and _lanes_supported(features):
+            out = self._lanes(system, plant0, cfg, features)
+            if out is not None:
+                return out
         if self._batched:
             system, plant0, keys = _split_over_devices((system, plant0, keys))
         return self._jit(system, plant0, keys, cfg=cfg, features=features)
+
+    def _lanes(self, system, plant0, cfg, features):
+        """The batch on lanes (:mod:`phalanx.lanes`), or None where that path cannot run it."""
+        from .lanes import NotLaneable
+
+        flags = _lane_flags(system)
+        if flags is None:
+            return None
+        leaves, tree = jax.tree.flatten(system)
+        key = (tree, tuple((np.shape(x), np.result_type(x)) for x in leaves), np.shape(plant0),
+               cfg, features, flags)
+        if key in self._not_laneable:
+            return None
+        shared = jax.tree.unflatten(
+            tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags)])
+        try:
+            return _lanes_call(shared, plant0, cfg, features, flags)
+        except NotLaneable:
+            self._not_laneable.add(key)
+            return None
 
     def lower(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
         return self._jit.lower(system, plant0, keys, cfg=cfg, features=features or ALL_FEATURES)
@@ -854,3 +887,172 @@ simulate_batch = _Specialized(
     starts) the batch is split over them, one part per core.""",
     batched=True,
 )
+
+
+# --- Batches on lanes (members on the minor axis, see phalanx.lanes) ------------------
+
+
+def _lane_flags(system: System) -> tuple[bool, ...] | None:
+    """Per leaf of a batched System: does it differ between members? None if traced."""
+    flags = []
+    for leaf in jax.tree.leaves(system):
+        if isinstance(leaf, jax.core.Tracer):
+            return None
+        a = np.asarray(leaf)
+        flags.append(bool(a.ndim == 0 or not np.array_equal(a, a[:1].repeat(a.shape[0], 0),
+                                                             equal_nan=True)))
+    return tuple(flags)
+
+
+def _lanes_supported(features: Features) -> bool:
+    return (
+        not features.noise and not features.random_disturbance
+        and os.environ.get("PHALANX_LANES", "1") != "0" and jax.default_backend() == "cpu"
+    )
+
+
+def _simulate_lanes(system: System, plant0: Array, cfg: SimConfig, features: Features,
+                    flags: tuple[bool, ...]) -> Trajectory:
+    """:func:`simulate` of a batch with the members on the minor axis of every array.
+
+    system: leaves flagged in ``flags`` carry a leading batch axis B, the others are one
+    member's (shared by all). plant0: (B, N, 5). Same result as vmap of simulate (eager
+    divergence checks), to round-off.
+    """
+    from .lanes import lane_function
+
+    feats = features
+    B = plant0.shape[0]
+    dtype = plant0.dtype
+    leaves, tree = jax.tree.flatten(system)
+    bflags = jax.tree.unflatten(tree, list(flags))
+    in_axes = jax.tree.unflatten(tree, [0 if f else None for f in flags])
+    member = jax.tree.unflatten(
+        tree, [jax.ShapeDtypeStruct(x.shape[1:] if f else x.shape, x.dtype)
+               for x, f in zip(leaves, flags)])
+    lane_sys = jax.tree.unflatten(
+        tree, [jnp.moveaxis(x, 0, -1) if f and x.ndim else x for x, f in zip(leaves, flags)])
+
+    c0 = jax.vmap(initial_carry, in_axes=(in_axes, 0))(system, plant0)
+    to_lanes = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
+    from_lanes = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
+    cs0 = jax.tree.map(to_lanes, c0.cstate)
+    member_cs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), c0.cstate)
+    member_plant = jax.ShapeDtypeStruct(plant0.shape[1:], dtype)
+    t_aval = jax.ShapeDtypeStruct((), dtype)
+
+    def member_step(s, t, plant, cstate):
+        c = _Carry(t=t, plant=plant, cstate=cstate, status=None, t_fail=None, robot_fail=None,
+                   step=jnp.zeros((), jnp.int32))
+        noise, d = _step_inputs(s, feats, None, c.step, t, dtype, None)
+        first, (u_cmd, u, aux) = _first_stage(s, feats, cfg, c, noise, d)
+        plant_n, cstate_n = _finish_step(s, feats, cfg, c, noise, d, first)
+        rec = (plant, u_cmd, aux) + ((u,) if feats.actuators else ()) + (
+            (d,) if feats.disturbance else ())
+        return rec, plant_n, cstate_n
+
+    step_fn = lane_function(
+        member_step, (member, t_aval, member_plant, member_cs),
+        (bflags, False, True, jax.tree.map(lambda _: True, member_cs)), B,
+    )
+
+    def advance(state):
+        t, plant, cstate, status, t_fail, robot_fail = state
+        rec, pn, cn = step_fn((lane_sys, t, plant, cstate))
+        t_next = t + cfg.dt
+
+        def good(_):
+            return (t_next, pn, cn, status, t_fail, robot_fail)
+
+        def check(_):
+            nonfinite = ~jnp.all(jnp.isfinite(pn), axis=1)
+            for leaf in jax.tree.leaves(cn):
+                nonfinite = nonfinite | ~jnp.all(
+                    jnp.isfinite(leaf.reshape(leaf.shape[0], -1, B)), axis=1)
+            outside = ~nonfinite & ~jnp.all(jnp.abs(pn) < cfg.bound, axis=1)
+            bad = nonfinite | outside
+            newly = (status == STATUS_OK) & jnp.any(bad, axis=0)
+            st = jnp.where(newly, jnp.where(jnp.any(nonfinite, axis=0), STATUS_NONFINITE,
+                                            STATUS_BOUND), status).astype(jnp.int32)
+            ok = st == STATUS_OK
+            return (
+                t_next, jnp.where(ok, pn, plant),
+                jax.tree.map(lambda a, b: jnp.where(ok, a, b), cn, cstate), st,
+                jnp.where(newly, t_next, t_fail),
+                jnp.where(newly, jnp.argmax(bad, axis=0).astype(jnp.int32), robot_fail),
+            )
+
+        fine = jnp.all(status == STATUS_OK) & jnp.all(jnp.abs(pn) < cfg.bound)
+        for leaf in jax.tree.leaves(cn):
+            fine = fine & jnp.all(jnp.isfinite(leaf))
+        return jax.lax.cond(fine, good, check, None), rec
+
+    state = (c0.t[0], to_lanes(c0.plant), cs0, c0.status, c0.t_fail, c0.robot_fail)
+    rec_shape = jax.eval_shape(lambda st: advance(st)[1], state)
+    R = cfg.n_records + 1
+    bufs = jax.tree.map(lambda s: jnp.zeros((R,) + s.shape, s.dtype), rec_shape)
+    re = cfg.record_every
+
+    def record(carry, i):
+        st, bufs = carry
+        st, rec = advance(st)
+        bufs = jax.tree.map(lambda b, r: jax.lax.dynamic_update_index_in_dim(b, r, i, 0), bufs, rec)
+        if re > 1:
+            st = jax.lax.fori_loop(1, re, lambda j, s: advance(s)[0], st)
+        return (st, bufs), None
+
+    (state, bufs), _ = jax.lax.scan(record, (state, bufs),
+                                    jnp.arange(cfg.n_records, dtype=jnp.int32),
+                                    unroll=max(1, cfg.unroll))
+    _, rec = advance(state)
+    bufs = jax.tree.map(lambda b, r: b.at[cfg.n_records].set(r), bufs, rec)
+    bufs = jax.tree.map(from_lanes, bufs)  # (B, R, ...)
+    plant, u_cmd, aux = bufs[:3]
+    rest = list(bufs[3:])
+    u = rest.pop(0) if feats.actuators else u_cmd
+    d = rest.pop(0) if feats.disturbance else jnp.zeros(u.shape, u.dtype)
+    t0 = c0.t[0]
+    t_steps = jax.lax.scan(lambda tt, _: (tt + cfg.dt, tt), t0, None, length=cfg.n_steps + 1)[1]
+    t = t_steps[::re]
+    pot = jax.vmap(_record_potentials, in_axes=(in_axes, 0))(system, plant)
+    _, _, cstate, status, t_fail, robot_fail = state
+    n_valid = jnp.sum(t[None, :] < t_fail[:, None], axis=1).astype(jnp.int32)
+    return Trajectory(
+        t=jnp.broadcast_to(t, (B,) + t.shape), plant=plant, u_cmd=u_cmd, u=u, d=d,
+        potential=pot, aux=aux, cstate=jax.tree.map(from_lanes, cstate), status=status,
+        t_fail=t_fail, robot_fail=robot_fail, n_valid=n_valid,
+    )
+
+
+_lanes_jit = jax.jit(_simulate_lanes, static_argnames=("cfg", "features", "flags"))
+
+
+def _lanes_call(system: System, plant0, cfg: SimConfig, features: Features, flags):
+    """:func:`_simulate_lanes` compiled, the batch split over the CPU devices when there are
+    several (each device runs its share of the members on its own lanes)."""
+    devices = jax.devices()
+    B = int(np.shape(plant0)[0])
+    if len(devices) < 2 or B % len(devices):
+        return _lanes_jit(system, plant0, cfg=cfg, features=features, flags=flags)
+    return _lanes_sharded(cfg, features, flags, len(devices))(system, plant0)
+
+
+@functools.lru_cache(maxsize=64)
+def _lanes_sharded(cfg: SimConfig, features: Features, flags, n_devices: int):
+    """The lanes simulator with the batch split over the first n CPU devices (shard_map)."""
+    from jax.sharding import Mesh, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()[:n_devices]), ("batch",))
+
+    def run(system, plant0):
+        leaves, tree = jax.tree.flatten(system)
+        spec = jax.tree.unflatten(tree, [PartitionSpec("batch") if f else PartitionSpec()
+                                         for f in flags])
+        inner = jax.shard_map(
+            lambda s, p: _simulate_lanes(s, p, cfg, features, flags), mesh=mesh,
+            in_specs=(spec, PartitionSpec("batch")), out_specs=PartitionSpec("batch"),
+            check_vma=False,
+        )
+        return inner(system, plant0)
+
+    return jax.jit(run)
