@@ -33,6 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from . import lanes
+
 # Table 1 of the paper: d_ij by |i - j| for the hexagon, as printed.
 TABLE1_DISTANCES = {1: 1.0, 2: 1.7, 3: 2.0, 4: 1.7, 5: 1.0}
 
@@ -108,6 +110,14 @@ class PolynomialFormation:
         bx, by = vx[:, None] - vx[None, :], vy[:, None] - vy[None, :]
         s = self.w * (ax * ax + ay * ay - self.d)  # (N, N)
         sd = self.w * (ax * bx + ay * by)
+        if lanes.TRACING.get():  # sums over the pair axis: vectorised across a lane batch
+            g = self.kappa * (zx * zx + zy * zy - self.c)
+            gd = self.kappa * 2.0 * (zx * vx + zy * vy)
+            fx = 4.0 * (jnp.sum(s * ax, axis=1) + g * zx)
+            fy = 4.0 * (jnp.sum(s * ay, axis=1) + g * zy)
+            fdx = 4.0 * (jnp.sum(2.0 * sd * ax + s * bx, axis=1) + gd * zx + g * vx)
+            fdy = 4.0 * (jnp.sum(2.0 * sd * ay + s * by, axis=1) + gd * zy + g * vy)
+            return jnp.stack([fx, fy], axis=1), jnp.stack([fdx, fdy], axis=1)
         rs, rsd = jnp.sum(s, axis=1)[:, None], jnp.sum(sd, axis=1)[:, None]
         m1 = s @ jnp.concatenate([z, zdot], axis=1)  # (N, 4)
         m2 = sd @ z

@@ -25,12 +25,21 @@ small products are the same, possibly in another order; ``tests/test_lanes.py``)
 
 from __future__ import annotations
 
+import contextvars
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.extend.core import Literal
+
+
+# True while a member's step is traced for lane evaluation: code with a choice of
+# formulation picks the one that suits a trailing batch axis (e.g. the polynomial
+# formation sums over the pair axis instead of its Laplacian matrix product)
+TRACING = contextvars.ContextVar("phalanx_lanes_tracing", default=False)
+
+_UNROLL_CONTRACTION = 8  # contractions up to this length are written out as sums
 
 
 class NotLaneable(Exception):
@@ -92,33 +101,39 @@ def _dot_lanes(lhs: _V, rhs: _V, dimension_numbers, out_dtype, B: int):
     rx = jnp.transpose(rx, list(rb) + rf + list(rc) + [nr_dim])
     lx = jax.lax.expand_dims(lx, [nb + nl + i for i in range(nr)])
     rx = jax.lax.expand_dims(rx, [nb + i for i in range(nl)])
-    prod = lx.astype(out_dtype) * rx.astype(out_dtype)
-    out = jnp.sum(prod, axis=tuple(range(nb + nl + nr, nb + nl + nr + nc)))
+    lx, rx = lx.astype(out_dtype), rx.astype(out_dtype)
+    k = nb + nl + nr
+    C = int(np.prod(lx.shape[k:k + nc])) if nc else 1
+    if nc and C <= _UNROLL_CONTRACTION:
+        # a short contraction as a sum of products: elementwise, fused with its neighbours
+        # (a reduction would be a kernel of its own)
+        lx = lx.reshape(lx.shape[:k] + (C,) + lx.shape[k + nc:])
+        rx = rx.reshape(rx.shape[:k] + (int(np.prod(rx.shape[k:k + nc])),) + rx.shape[k + nc:])
+        out = lx[(slice(None),) * k + (0,)] * rx[(slice(None),) * k + (0,)]
+        for c in range(1, C):
+            out = out + lx[(slice(None),) * k + (c,)] * rx[(slice(None),) * k + (c,)]
+    else:
+        out = jnp.sum(lx * rx, axis=tuple(range(k, k + nc)))
     if out.shape[-1] != B:
         out = jnp.broadcast_to(out, out.shape[:-1] + (B,))
     return out
 
 
-def _apply(eqn, vals: list[_V], B: int) -> list[_V]:
-    name = eqn.primitive.name
-    params = dict(eqn.params)
-    outs = eqn.outvars
-    if name in _CALLS:
-        return _call(eqn, vals, B)
+def _plain(prim, params: dict, vals: list[_V], shape, dtype, B: int) -> list[_V]:
+    """One primitive on plain (unsplit) values; shape, dtype: the first output's, per member."""
+    name = prim.name
     if not any(v.b for v in vals):
-        with eqn.ctx.manager:
-            ans = eqn.primitive.bind(*[v.x for v in vals], **eqn.primitive.get_bind_params(params))
-        ans = ans if eqn.primitive.multiple_results else [ans]
+        ans = prim.bind(*[v.x for v in vals], **prim.get_bind_params(params))
+        ans = ans if prim.multiple_results else [ans]
         return [_V(a, False) for a in ans]
-    shape = outs[0].aval.shape
     if name in _ELEMENTWISE:
         xs = [_full(v, shape, B) for v in vals]
-        ans = eqn.primitive.bind(*xs, **params)
+        ans = prim.bind(*xs, **params)
         return [_V(ans, True)]
     if name in _SAME_AXES:
         (v,) = vals
-        ans = eqn.primitive.bind(v.x, **params)
-        ans = ans if eqn.primitive.multiple_results else [ans]
+        ans = prim.bind(v.x, **params)
+        ans = ans if prim.multiple_results else [ans]
         return [_V(a, True) for a in ans]
     if name == "broadcast_in_dim":
         (v,) = vals[:1]
@@ -145,9 +160,9 @@ def _apply(eqn, vals: list[_V], B: int) -> list[_V]:
         xs = [_full(v, v.x.shape[:v.x.ndim - v.b], B) for v in vals]
         return [_V(jax.lax.concatenate(xs, params["dimension"]), True)]
     if name == "stack":
-        member = outs[0].aval.shape[:params["axis"]] + outs[0].aval.shape[params["axis"] + 1:]
+        member = shape[:params["axis"]] + shape[params["axis"] + 1:]
         xs = [_full(v, member, B) for v in vals]
-        return [_V(eqn.primitive.bind(*xs, **params), True)]
+        return [_V(prim.bind(*xs, **params), True)]
     if name == "pad":
         op, pv = vals
         if pv.b:
@@ -156,8 +171,16 @@ def _apply(eqn, vals: list[_V], B: int) -> list[_V]:
         return [_V(jax.lax.pad(_full(op, op.x.shape[:op.x.ndim - op.b], B), pv.x, cfg), True)]
     if name == "dot_general":
         lhs, rhs = vals
-        dt = params.get("preferred_element_type") or outs[0].aval.dtype
+        dt = params.get("preferred_element_type") or dtype
         return [_V(_dot_lanes(lhs, rhs, params["dimension_numbers"], dt, B), True)]
+    if name == "gather":
+        op, idx = vals
+        if idx.b:
+            raise NotLaneable("gather with batched indices")
+        dn = params["dimension_numbers"]
+        dn = dn._replace(offset_dims=tuple(dn.offset_dims) + (len(shape),))
+        pp = dict(params, dimension_numbers=dn, slice_sizes=tuple(params["slice_sizes"]) + (B,))
+        return [_V(prim.bind(op.x, idx.x, **pp), True)]
     if name == "dynamic_slice":
         op, *idx = vals
         if any(i.b for i in idx):
@@ -174,6 +197,14 @@ def _apply(eqn, vals: list[_V], B: int) -> list[_V]:
         zero = jnp.zeros((), idx[0].x.dtype) if idx else 0
         return [_V(jax.lax.dynamic_update_slice(o, u, [i.x for i in idx] + [zero]), True)]
     raise NotLaneable(f"no trailing-batch rule for {name!r}")
+
+
+def _apply(eqn, vals: list[_V], B: int) -> list[_V]:
+    if eqn.primitive.name in _CALLS:
+        return _call(eqn, vals, B)
+    aval = eqn.outvars[0].aval
+    with eqn.ctx.manager:
+        return _plain(eqn.primitive, dict(eqn.params), vals, aval.shape, aval.dtype, B)
 
 
 _CALLS = frozenset({"pjit", "jit", "closed_call", "core_call", "custom_jvp_call",
@@ -224,8 +255,10 @@ def lane_eval(closed_jaxpr, args, batched, B: int):
 def lane_function(fn, member_args, batched, B: int):
     """``fn`` (written for one member) as a function of lane arguments.
 
-    member_args: a pytree of ShapeDtypeStruct (or arrays) with one member's shapes;
-    batched: the same pytree of bools. Returns ``g(lane_args) -> lane outputs`` (pytrees).
+    member_args: the tuple of ``fn``'s positional arguments as ShapeDtypeStructs (or
+    arrays) with one member's shapes; batched: the same pytree of bools. Returns
+    ``g(lane_args) -> lane outputs``: lane_args is the same tuple with a trailing batch
+    axis of size B on every batched leaf.
     """
     flat, tree = jax.tree.flatten(member_args)
     flags = tree.flatten_up_to(batched)

@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from . import fastmath
+from . import fastmath, lanes
 from .actuators import Actuators, apply_actuators
 from .controllers.base import Signals
 from .events import Disturbance, Failures, disturbance_at, failed_mask
@@ -396,7 +396,7 @@ def _eval_sharing_trig(jaxpr, consts, args):
             and jnp.issubdtype(eqn.invars[0].aval.dtype, jnp.floating)
         ):
             ans = _shared(_trig(name, invals[0]))
-        elif name == "dot_general" and _small_batched_dot(eqn):
+        elif name == "dot_general" and _small_batched_dot(eqn) and not lanes.TRACING.get():
             ans = _dot_as_reduce(*invals, eqn.params["dimension_numbers"],
                                  eqn.outvars[0].aval.dtype)
         elif name in ("pjit", "jit") and "jaxpr" in eqn.params:
@@ -825,21 +825,19 @@ class _Specialized:
 
     def _lanes(self, system, plant0, cfg, features):
         """The batch on lanes (:mod:`phalanx.lanes`), or None where that path cannot run it."""
-        from .lanes import NotLaneable
-
         flags = _lane_flags(system)
         if flags is None:
             return None
         leaves, tree = jax.tree.flatten(system)
-        key = (tree, tuple((np.shape(x), np.result_type(x)) for x in leaves), np.shape(plant0),
-               cfg, features, flags)
+        key = (tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
+               np.shape(plant0), cfg, features, flags)
         if key in self._not_laneable:
             return None
         shared = jax.tree.unflatten(
             tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags)])
         try:
             return _lanes_call(shared, plant0, cfg, features, flags)
-        except NotLaneable:
+        except lanes.NotLaneable:
             self._not_laneable.add(key)
             return None
 
@@ -919,8 +917,6 @@ def _simulate_lanes(system: System, plant0: Array, cfg: SimConfig, features: Fea
     member's (shared by all). plant0: (B, N, 5). Same result as vmap of simulate (eager
     divergence checks), to round-off.
     """
-    from .lanes import lane_function
-
     feats = features
     B = plant0.shape[0]
     dtype = plant0.dtype
@@ -951,10 +947,14 @@ def _simulate_lanes(system: System, plant0: Array, cfg: SimConfig, features: Fea
             (d,) if feats.disturbance else ())
         return rec, plant_n, cstate_n
 
-    step_fn = lane_function(
-        member_step, (member, t_aval, member_plant, member_cs),
-        (bflags, False, True, jax.tree.map(lambda _: True, member_cs)), B,
-    )
+    token = lanes.TRACING.set(True)
+    try:
+        step_fn = lanes.lane_function(
+            member_step, (member, t_aval, member_plant, member_cs),
+            (bflags, False, True, jax.tree.map(lambda _: True, member_cs)), B,
+        )
+    finally:
+        lanes.TRACING.reset(token)
 
     def advance(state):
         t, plant, cstate, status, t_fail, robot_fail = state

@@ -1,0 +1,188 @@
+"""Batches on lanes (phalanx.lanes) against vmap, and the float64 sin/cos of phalanx.fastmath."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phalanx.simulate as sim
+from phalanx import fastmath, lanes
+from phalanx.scenario import build, load_scenario
+
+EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples", "paper")
+
+
+# --- fastmath -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fn,ref", [(fastmath.sin, np.sin), (fastmath.cos, np.cos)])
+@pytest.mark.parametrize("scale", [1.0, 40.0, 2000.0, 1e5, 1e8])
+def test_fast_trig_within_two_ulp_of_libm(fn, ref, scale):
+    x = np.random.default_rng(7).uniform(-scale, scale, 200_000)
+    x = np.concatenate([x, np.arange(-8, 9) * np.pi / 4, [0.0, 1e-300, -1e-300, 5e-9]])
+    got = np.asarray(jax.jit(fn)(jnp.asarray(x)))
+    want = ref(x)
+    ulp = np.abs(got - want) / np.spacing(np.maximum(np.abs(want), 1e-300))
+    # near the zeros of sin/cos the relative measure is meaningless: compare absolutely there
+    small = np.abs(want) < 1e-8
+    assert np.max(ulp[~small]) <= 2.0
+    assert np.max(np.abs(got - want)) <= 2.3e-16
+
+
+def test_fast_trig_identities_and_non_finite():
+    x = jnp.asarray(np.random.default_rng(3).uniform(-50, 50, 10_000))
+    s, c = fastmath.sin(x), fastmath.cos(x)
+    np.testing.assert_allclose(np.asarray(s**2 + c**2), 1.0, atol=5e-16)
+    np.testing.assert_allclose(np.asarray(fastmath.sin(-x)), -np.asarray(s), atol=0)
+    np.testing.assert_allclose(np.asarray(fastmath.cos(-x)), np.asarray(c), atol=0)
+    bad = jnp.asarray([np.inf, -np.inf, np.nan])
+    assert np.all(np.isnan(np.asarray(fastmath.sin(bad))))
+    assert np.all(np.isnan(np.asarray(fastmath.cos(bad))))
+
+
+def test_fast_trig_derivative():
+    # the polynomial is differentiable: its derivative is cos (sin) to a few ulp
+    x = jnp.linspace(-7.0, 7.0, 301)
+    ds = jax.vmap(jax.grad(fastmath.sin))(x)
+    dc = jax.vmap(jax.grad(fastmath.cos))(x)
+    np.testing.assert_allclose(np.asarray(ds), np.cos(np.asarray(x)), atol=1e-15)
+    np.testing.assert_allclose(np.asarray(dc), -np.sin(np.asarray(x)), atol=1e-15)
+
+
+# --- lane evaluation of a jaxpr --------------------------------------------------------
+
+
+def _member_fn(a, m, k):
+    """Uses the rules lanes has: elementwise, broadcasts, dots, reductions, slices, ..."""
+    x = a[:, 0] * jnp.cos(a[:, 1]) + m @ a[:, 1]
+    y = jnp.stack([x, jnp.sin(x)], axis=1)  # (N, 2)
+    z = jnp.concatenate([y, a], axis=1)  # (N, 5)
+    g = jnp.einsum("ij,jk->ik", m, z) + k[:, None]
+    r = jnp.transpose(g)[1:3].reshape(-1)
+    s = jnp.where(r > 0, r, -2.0 * r) + jnp.max(g, axis=0).sum()
+    t = jax.lax.dynamic_slice_in_dim(z, 1, 3, axis=0)
+    return s, jnp.sum(t * t, axis=1), jnp.argmax(g, axis=1), jnp.take(z, jnp.array([2, 0, 1]), axis=0)
+
+
+def test_lane_eval_matches_vmap():
+    rng = np.random.default_rng(11)
+    B, N = 5, 4
+    a = jnp.asarray(rng.normal(size=(B, N, 3)))
+    m = jnp.asarray(rng.normal(size=(N, N)))  # shared by every member
+    k = jnp.asarray(rng.normal(size=(B, N)))
+    want = jax.vmap(_member_fn, in_axes=(0, None, 0))(a, m, k)
+    member = (jax.ShapeDtypeStruct((N, 3), a.dtype), jax.ShapeDtypeStruct((N, N), m.dtype),
+              jax.ShapeDtypeStruct((N,), k.dtype))
+    g = lanes.lane_function(_member_fn, member, (True, False, True), B)
+    got = g((jnp.moveaxis(a, 0, -1), m, jnp.moveaxis(k, 0, -1)))
+    for w, o in zip(want, got):
+        np.testing.assert_allclose(np.moveaxis(np.asarray(o), -1, 0), np.asarray(w), rtol=1e-13,
+                                   atol=1e-13)
+
+
+def test_lane_eval_refuses_what_it_cannot_do():
+    def fn(x):
+        return jax.lax.fori_loop(0, 3, lambda i, v: v * 2.0, x)
+
+    g = lanes.lane_function(fn, (jax.ShapeDtypeStruct((3,), jnp.float64),), (True,), 4)
+    with pytest.raises(lanes.NotLaneable):
+        g((jnp.ones((3, 4)),))
+
+
+# --- batches: lanes against vmap ---------------------------------------------------------
+
+
+def _example1_batch(B, seed=0, vary_params=True):
+    built = build(load_scenario(os.path.join(EXAMPLES, "example1.toml")))
+    system, plant0 = built.system, np.asarray(built.plant0)
+    rng = np.random.default_rng(seed)
+    sb = jax.tree.map(lambda a: np.broadcast_to(np.asarray(a), (B,) + np.shape(a)).copy(), system)
+    if vary_params:  # per-member gains and masses: batched leaves
+        ctrl = sb.controller
+        sb = sb._replace(
+            controller=type(ctrl)(
+                k1=ctrl.k1 * rng.uniform(0.8, 1.2, B), k2=ctrl.k2, m_model=ctrl.m_model,
+                J_model=ctrl.J_model, L=ctrl.L, error_start=ctrl.error_start),
+            robots=sb.robots._replace(m=sb.robots.m * rng.uniform(0.9, 1.1, (B, 1))),
+        )
+    p = plant0[None].repeat(B, 0)
+    p[:, :, :3] += rng.uniform(-0.05, 0.05, (B, p.shape[1], 3))
+    return sb, jnp.asarray(p)
+
+
+def _both(sb, pb, cfg):
+    keys = jax.random.split(jax.random.PRNGKey(0), pb.shape[0])
+    feats = sim.system_features(sb)
+    assert sim._lanes_supported(feats)
+    flags = sim._lane_flags(sb)
+    leaves, tree = jax.tree.flatten(sb)
+    shared = jax.tree.unflatten(tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags)])
+    got = sim._lanes_call(shared, pb, cfg, feats, flags)
+    want = sim.simulate_batch._jit(sb, pb, keys, cfg=cfg, features=feats)  # the vmap path
+    return got, want
+
+
+@pytest.mark.parametrize("loop", ["continuous", "sampled"])
+def test_lanes_batch_matches_vmap(loop):
+    sb, pb = _example1_batch(6)
+    cfg = sim.SimConfig(dt=0.005, n_records=20, record_every=25, loop=loop)  # 2.5 s
+    got, want = _both(sb, pb, cfg)
+    assert sum(_lane_flags_true(sb)) >= 2  # the varied gains and masses are batched
+    for name in ("t", "plant", "u_cmd", "u", "d", "potential", "status", "n_valid"):
+        g, w = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
+        assert g.shape == w.shape, name
+        np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-11, err_msg=name)
+    for g, w in zip(jax.tree.leaves(got.aux), jax.tree.leaves(want.aux)):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-9, atol=1e-10)
+    for g, w in zip(jax.tree.leaves(got.cstate), jax.tree.leaves(want.cstate)):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-9, atol=1e-11)
+    # and the runs did something: the formation error fell by orders of magnitude
+    pot = np.asarray(got.potential)
+    assert np.all(pot[:, -1] < 1e-2 * pot[:, 0])
+
+
+def _lane_flags_true(sb):
+    return [f for f in sim._lane_flags(sb) if f]
+
+
+def test_lanes_divergence_matches_vmap():
+    # one member with a gain that makes RK4 at 0.01 s unstable diverges, the others do not
+    sb, pb = _example1_batch(4, vary_params=False)
+    k1 = np.array(sb.controller.k1)
+    k1[2] = 400.0
+    sb = sb._replace(controller=type(sb.controller)(
+        k1=jnp.asarray(k1), k2=sb.controller.k2, m_model=sb.controller.m_model,
+        J_model=sb.controller.J_model, L=sb.controller.L, error_start=sb.controller.error_start))
+    cfg = sim.SimConfig(dt=0.01, n_records=20, record_every=10, bound=1e4)
+    got, want = _both(sb, pb, cfg)
+    status = np.asarray(got.status)
+    assert status[2] != sim.STATUS_OK and np.all(status[[0, 1, 3]] == sim.STATUS_OK)
+    for name in ("status", "t_fail", "robot_fail", "n_valid"):
+        np.testing.assert_array_equal(np.asarray(getattr(got, name)),
+                                      np.asarray(getattr(want, name)), err_msg=name)
+    n = int(got.n_valid[2])
+    np.testing.assert_allclose(np.asarray(got.plant[2, :n]), np.asarray(want.plant[2, :n]),
+                               rtol=1e-9, atol=1e-9)
+
+
+def test_simulate_batch_falls_back_where_lanes_cannot_run(monkeypatch):
+    # a failure event uses an indexed update that lanes has no rule for: vmap runs it
+    built = build(load_scenario(os.path.join(EXAMPLES, "example1.toml")))
+    system = built.system._replace(
+        failures=built.system.failures._replace(
+            fail_time=jnp.asarray(np.where(np.arange(6) == 3, 0.5, np.inf))))
+    B = 2
+    sb = jax.tree.map(lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)), system)
+    pb = jnp.asarray(np.asarray(built.plant0)[None].repeat(B, 0))
+    keys = jax.random.split(jax.random.PRNGKey(0), B)
+    cfg = sim.SimConfig(dt=0.01, n_records=10, record_every=10)
+    out = sim.simulate_batch(sb, pb, keys, cfg)
+    monkeypatch.setenv("PHALANX_LANES", "0")
+    ref = sim.simulate_batch(sb, pb, keys, cfg)
+    np.testing.assert_array_equal(np.asarray(out.plant), np.asarray(ref.plant))
+    # the failed robot stops
+    assert np.allclose(np.asarray(out.plant[:, -1, 3, 3:]), 0.0)
