@@ -114,6 +114,7 @@ class FrameRenderer:
         t_end = float(self.t[-1]) if len(self.t) else 0.0
         self.trail = max(t_end / 4, 1e-9) if trail is None else float(trail)
         self.rsize = 1.4 * P.robot_size(ds)  # a little larger than in still figures
+        self._rgb = np.array([P.robot_color(i)[:3] for i in range(self.n)], float)
         self.size = size
         self._P = P
         with P.style():
@@ -195,7 +196,6 @@ class FrameRenderer:
         P = self._P
         t = float(self.t[k])
         failed = self.fail_time <= t
-        segs, cols = [], []
         k0 = int(np.searchsorted(self.t, t - self.trail))
         idx = np.arange(k0, k + 1)
         if len(idx) > 80:
@@ -203,13 +203,16 @@ class FrameRenderer:
         if len(idx) >= 2:
             age = (t - self.t[idx[1:]]) / max(self.trail, 1e-12)
             alpha = np.clip(1.0 - age, 0.05, 1.0) * 0.9
-            for i in range(self.n):
-                p = np.stack([self.x[idx, i], self.y[idx, i]], 1)
-                segs.extend(np.stack([p[:-1], p[1:]], 1))
-                rgb = np.asarray(P.robot_color(i))
-                cols.extend(np.c_[np.tile(rgb, (len(alpha), 1)), alpha])
-        self.trails.set_segments(segs)
-        self.trails.set_color(cols if cols else "none")
+            # (robot, segment, end, xy) -> one segment list; colours as one (n, 4) array
+            p = np.stack([self.x[idx].T, self.y[idx].T], -1)
+            segs = np.stack([p[:, :-1], p[:, 1:]], 2).reshape(-1, 2, 2)
+            cols = np.concatenate([np.repeat(self._rgb, len(alpha), 0),
+                                   np.tile(alpha, self.n)[:, None]], 1)
+            self.trails.set_segments(segs)
+            self.trails.set_color(cols)
+        else:
+            self.trails.set_segments([])
+            self.trails.set_color("none")
         for i in range(self.n):
             xi, yi, ti = self.x[k, i], self.y[k, i], self.th[k, i]
             self.bodies[i].set_xy(P.robot_outline(xi, yi, ti, self.rsize))

@@ -107,11 +107,10 @@ def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png", 
         stage("writing animation.gif")
         animate(result, out / "animation.gif")
     if scenario.outputs.report:
-        from .animation import render_animation
-        from .report import REPORT_ANIMATION, write_report
+        from .report import report_animation, write_report
 
         stage("writing report.html")
-        anim, _ = render_animation(result, "gif", **REPORT_ANIMATION)
+        anim = report_animation(result)
         write_report(result, out, figures=figures, animation=anim, source=source)
     if artifacts is not None:
         artifacts.update(result=result, figures=figures, animation=anim, source=source)

@@ -32,6 +32,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.layout_engine import TightLayoutEngine
 from matplotlib.patches import Polygon
 
 from .formations import fit_similarity
@@ -160,6 +161,13 @@ def fitted_target_ring(ds, z: np.ndarray) -> np.ndarray:
     return target[np.r_[order, order[:1]]]
 
 
+def _tight(fig) -> None:
+    """Lay the figure out as ``fig.tight_layout()`` does, but when it is drawn, at the
+    resolution it is drawn at: saving it then draws it once, not three times (a layout at
+    the screen's dpi, then a draw to measure and one to write at the file's)."""
+    fig.set_layout_engine("tight")
+
+
 def _title(ds, what: str, title: str | None) -> str:
     return title or f"{ds.attrs.get('title', 'run')}: {what}"
 
@@ -202,7 +210,7 @@ def plot_trajectory(ds, ax=None, title: str | None = None):
         ax.set_title(_title(ds, "paths (start hollow, end filled)", title))
         if n <= MAX_ROBOT_LINES:
             ax.legend(loc="best", fontsize=8)
-        fig.tight_layout()
+        _tight(fig)
         return fig
 
 
@@ -242,7 +250,7 @@ def plot_potential(ds, ax=None, title: str | None = None):
         ax.set_ylabel("potential F [m$^4$]")
         ax.set_title(_title(ds, "formation potential", title))
         ax.legend(loc="best")
-        fig.tight_layout()
+        _tight(fig)
         return fig
 
 
@@ -268,7 +276,7 @@ def plot_shape_error(ds, ax=None, title: str | None = None):
         ax.set_ylabel("shape error [m]")
         ax.set_title(_title(ds, "shape error", title))
         ax.legend(loc="best")
-        fig.tight_layout()
+        _tight(fig)
         return fig
 
 
@@ -301,7 +309,7 @@ def plot_distances(ds, ax=None, title: str | None = None):
         ax.set_title(_title(ds, "pair distances of the look-ahead points", title))
         if len(levels) <= 8:
             ax.legend(loc="best")
-        fig.tight_layout()
+        _tight(fig)
         return fig
 
 
@@ -337,7 +345,7 @@ def plot_inputs(ds, title: str | None = None):
         a2.set_xlabel("time [s]")
         a1.set_title(_title(ds, "inputs (solid: applied, dashed: commanded)", title))
         a1.legend(loc="upper right", ncol=2, fontsize=7)
-        fig.tight_layout()
+        _tight(fig)
         return fig
 
 
@@ -353,7 +361,7 @@ def plot_speeds(ds, title: str | None = None):
         a2.set_xlabel("time [s]")
         a1.set_title(_title(ds, "robot speeds", title))
         a1.legend(loc="upper right", ncol=2, fontsize=7)
-        fig.tight_layout()
+        _tight(fig)
         return fig
 
 
@@ -382,7 +390,7 @@ def plot_controller(ds, title: str | None = None):
         axes[-1, 0].set_xlabel("time [s]")
         axes[0, 0].set_title(_title(ds, "controller diagnostics (norm per robot)", title))
         axes[0, 0].legend(loc="upper right", ncol=3, fontsize=7)
-        fig.tight_layout()
+        _tight(fig)
         return fig
 
 
@@ -404,7 +412,11 @@ FORMATS = ("png", "svg", "pdf")
 
 
 def save_figure(fig, path: str | Path) -> Path:
-    """Save a figure (format from the suffix) without a timestamp, and close it."""
+    """Save a figure (format from the suffix) without a timestamp, and close it.
+
+    A figure of this module (tight layout, see :func:`_tight`) saved as PNG is laid out
+    once at the file's resolution and then drawn once, the whole figure; other figures
+    and formats are cropped to what they show (``bbox_inches="tight"``)."""
     path = Path(path)
     fmt = path.suffix.lstrip(".").lower()
     metadata = {"Date": None} if fmt in ("svg", "pdf") else None
@@ -412,7 +424,14 @@ def save_figure(fig, path: str | Path) -> Path:
         metadata["CreationDate"] = None
         del metadata["Date"]
     with style():
-        fig.savefig(path, bbox_inches="tight", metadata=metadata)
+        if fmt == "png" and isinstance(fig.get_layout_engine(), TightLayoutEngine):
+            dpi = plt.rcParams["savefig.dpi"]
+            fig.set_dpi(fig.dpi if dpi == "figure" else dpi)
+            fig.get_layout_engine().execute(fig)  # on the canvas the draw below reuses
+            fig.set_layout_engine(None)  # (a "none" engine would make savefig draw twice)
+            fig.savefig(path, bbox_inches=None, metadata=metadata)
+        else:
+            fig.savefig(path, bbox_inches="tight", metadata=metadata)
     plt.close(fig)
     return path
 

@@ -30,8 +30,11 @@ import numpy as np
 
 from . import __version__
 
-#: settings of the animation embedded in reports (small: a report is mailed around)
-REPORT_ANIMATION = {"size": 480, "fps": 12.0, "max_frames": 90}
+#: settings of the animation embedded in reports: a preview, small and quick to make (a
+#: report is mailed around, and ``phalanx run`` makes one every time); ``phalanx animate``
+#: makes the full animation. At most :data:`REPORT_ANIMATION_MAX_S` seconds long.
+REPORT_ANIMATION = {"size": 400, "fps": 8.0, "max_frames": 48}
+REPORT_ANIMATION_MAX_S = 6.0
 #: fraction of its range within which the potential counts as stabilised
 POTENTIAL_SETTLING_FRACTION = 0.01
 
@@ -277,7 +280,8 @@ def _png_bytes(fig) -> bytes:
 
     buf = io.BytesIO()
     with style():
-        fig.savefig(buf, format="png", bbox_inches="tight", dpi=110)
+        fig.savefig(buf, format="png", bbox_inches=None if fig.get_layout_engine() else "tight",
+                    dpi=110)
     plt.close(fig)
     return buf.getvalue()
 
@@ -392,7 +396,10 @@ def _run_section(run, *, figures=None, animation=True, source=None, level: int =
                      + _image(anim, "image/gif", f"animation of {scen.get('name', 'the run')}", "anim")
                      + "<figcaption>Robots as differential-drive bodies with their look-ahead points "
                        "(dots), fading trails, the target shape fitted to the current positions "
-                       "(dashed), and the potential F(t) below.</figcaption></figure>")
+                       "(dashed), and the potential F(t) below. A preview (at most "
+                       f"{REPORT_ANIMATION['max_frames']} frames, {REPORT_ANIMATION['size']} px); "
+                       "<code>phalanx animate result.nc</code> makes the full animation."
+                       "</figcaption></figure>")
     figs = "".join(
         f"<figure>{_image(data, mime, name)}<figcaption><b>{esc(name)}</b>: {esc(cap)}</figcaption></figure>"
         for name, data, mime, cap in _figure_images(ds, figures)
@@ -412,9 +419,19 @@ def _animation_bytes(run, animation) -> bytes | None:
         return bytes(animation)
     if isinstance(animation, (str, Path)):
         return Path(animation).read_bytes()
-    from .animation import render_animation
+    return report_animation(run)
 
-    data, _ = render_animation(run, "gif", **REPORT_ANIMATION)
+
+def report_animation(run) -> bytes:
+    """The GIF embedded in a run's report (:data:`REPORT_ANIMATION`): the whole run in at
+    most :data:`REPORT_ANIMATION_MAX_S` seconds."""
+    from .animation import render_animation
+    from .plotting import as_dataset
+
+    t = as_dataset(run)["time"].values
+    span = float(t[-1] - t[0]) if len(t) else 0.0
+    duration = min(max(span, 1.0 / REPORT_ANIMATION["fps"]), REPORT_ANIMATION_MAX_S)
+    data, _ = render_animation(run, "gif", duration=duration, **REPORT_ANIMATION)
     return data
 
 

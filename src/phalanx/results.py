@@ -62,7 +62,7 @@ class Result:
         path = Path(path)
         ds = self.dataset.copy()
         ds.attrs["metrics"] = json.dumps(_clean(self.metrics))
-        ds.to_netcdf(path, engine="h5netcdf")
+        _write_netcdf(ds, path)
         return path
 
     def write_metrics(self, path: str | Path) -> Path:
@@ -73,6 +73,38 @@ class Result:
     @property
     def scenario(self) -> dict:
         return json.loads(self.dataset.attrs.get("scenario", "{}"))
+
+
+def _write_netcdf(ds: xr.Dataset, path: Path) -> None:
+    """``ds.to_netcdf(path, engine="h5netcdf")``, the same file, without the ~0.4 s that
+    ``to_netcdf`` spends importing dask.distributed (an optional dependency) to find out
+    which lock a dask scheduler needs: the data here are NumPy arrays, written under
+    xarray's HDF5 lock. Falls back to ``to_netcdf`` if xarray's store API changes."""
+    try:
+        from xarray.backends import H5NetCDFStore
+        from xarray.backends.locks import HDF5_LOCK
+
+        store = H5NetCDFStore.open(str(path), mode="w", lock=HDF5_LOCK)
+    except Exception:  # noqa: BLE001 - any problem: the documented way
+        ds.to_netcdf(path, engine="h5netcdf")
+        return
+    try:
+        ds.dump_to_store(store)
+    except Exception:  # noqa: BLE001 - the documented way, which raises what is wrong
+        store.close()
+        path.unlink(missing_ok=True)
+        ds.to_netcdf(path, engine="h5netcdf")
+        return
+    store.close()
+
+
+def _variable(dims, data, attrs=None) -> xr.Variable:
+    """A Variable of a NumPy array as it is (``fastpath``): the checks xarray would make
+    (is it a dask array? a masked array? a pandas object?) import dask.array (~0.5 s)."""
+    data = np.asarray(data)
+    if data.dtype.kind in "OMm":  # objects, dates: let xarray convert them
+        return xr.Variable(dims, data, attrs)
+    return xr.Variable(dims, data, attrs, fastpath=True)
 
 
 def load_result(path: str | Path) -> Result:
@@ -140,7 +172,8 @@ def trajectory_to_dataset(traj, built, metrics: dict, extra_attrs: dict | None =
         if a.ndim >= 3 and a.shape[2] == 2 and a.ndim == 3:
             dims = ("time", "robot", "axis")
         data[f"ctrl_{k}"] = (dims, a)
-    ds = xr.Dataset(data, coords=coords)
+    ds = xr.Dataset({k: _variable(*v) for k, v in data.items()},
+                    coords={k: _variable((k,), v) for k, v in coords.items()})
     cfg = built.cfg
     ds.attrs.update(
         {
