@@ -380,7 +380,21 @@ def batch_two_devices(sizes, reps):
     system, _ = build_example1()
     plant_b = _batch_poses(max(sizes))
     table, best = _batch_throughput(system, plant_b, BATCH_CFG, sizes, reps, "example1_2dev")
-    return {"table": table, "best": best}
+    return {"table": table, "best": best, "spread": {k: v for k, v in SPREAD.items() if "2dev" in k}}
+
+
+class _vmap_path:
+    """simulate_batch with the lanes path switched off (PHALANX_LANES=0): plain vmap."""
+
+    def __enter__(self):
+        self.old = os.environ.get("PHALANX_LANES")
+        os.environ["PHALANX_LANES"] = "0"
+
+    def __exit__(self, *exc):
+        if self.old is None:
+            os.environ.pop("PHALANX_LANES", None)
+        else:
+            os.environ["PHALANX_LANES"] = self.old
 
 
 def _sizes(text, default):
@@ -394,9 +408,19 @@ def bench_batch(args):
     system, _ = build_example1()
     plant_b = _batch_poses(max(sizes))
     table, (rate, b) = _batch_throughput(system, plant_b, BATCH_CFG, sizes, reps, "example1")
-    put("batch_robot_steps_per_s", rate, "robot-steps/s", f"Example I, best batch ({b}), one device")
+    put("batch_1dev_robot_steps_per_s", rate, "robot-steps/s",
+        f"Example I, best batch ({b}), one device, lanes (the default path)")
     put("batch_best_size", b)
     FIGURES["example1_batch_table"] = table
+    # the same with vmap (batch on the leading axis), the path before lanes, in this run
+    with _vmap_path():
+        vsizes = [x for x in sizes if x <= 1024]
+        vtable, (vrate, vb) = _batch_throughput(system, plant_b, BATCH_CFG, vsizes, reps,
+                                                "example1_vmap")
+    put("batch_vmap_robot_steps_per_s", vrate, "robot-steps/s",
+        f"Example I, best batch ({vb}), one device, vmap (PHALANX_LANES=0)")
+    put("lanes_speedup_vs_vmap", rate / vrate, "x", "best lanes batch / best vmap batch, one device")
+    FIGURES["example1_batch_vmap_table"] = vtable
     # the same split over two CPU devices (one per core), in a process that has two
     if jax.default_backend() != "cpu":
         NOTES["batch_2dev"] = "not run: the backend is " + jax.default_backend()
@@ -407,15 +431,19 @@ def bench_batch(args):
         [sys.executable, "-c", BATCH2_SCRIPT.format(here=str(HERE), sizes=big, reps=reps)],
         capture_output=True, text=True, env=env, cwd=ROOT, check=False,
     )
+    best, where = rate, "one device"
     if r.returncode == 0 and big:
         res = json.loads(r.stdout.strip().splitlines()[-1])
         FIGURES["example1_batch_2dev_table"] = res["table"]
+        SPREAD.update(res.get("spread", {}))
         put("batch_2dev_robot_steps_per_s", res["best"][0], "robot-steps/s",
-            f"Example I, best batch ({res['best'][1]}) split over 2 CPU devices")
-        put("batch_robot_steps_per_s_best", max(rate, res["best"][0]), "robot-steps/s",
-            "best of one and two devices")
+            f"Example I, best batch ({res['best'][1]}) split over 2 CPU devices (one per core)")
+        if res["best"][0] > best:
+            best, where = res["best"][0], f"2 CPU devices, batch {res['best'][1]}"
     elif big:
         NOTES["batch_2dev"] = f"two-device run failed: {r.stderr.strip()[-400:]}"
+    put("batch_robot_steps_per_s", best, "robot-steps/s",
+        f"Example I, best batch on this machine ({where}); target >= 20 M")
     ex = example2_or_skip()
     if ex is None:
         return
