@@ -296,18 +296,36 @@ def bench_cold(args):
         NOTES["phalanx_run_cold_s"] = "no phalanx executable on PATH"
         return
     toml = ROOT / "examples" / "paper" / "example1.toml"
-    runs = []
-    for _ in range(reps):
-        with tempfile.TemporaryDirectory() as out:
-            t0 = time.perf_counter()
-            r = subprocess.run([exe, "run", str(toml), "-q", "-o", out], capture_output=True,
-                               text=True, env=_cold_env(), cwd=ROOT, check=False)
-            runs.append(time.perf_counter() - t0)
-            if r.returncode != 0:
-                NOTES["phalanx_run_cold_s"] = f"phalanx run failed: {r.stderr.strip()[-300:]}"
-                return
+
+    def cli_runs(env, n):
+        runs = []
+        for _ in range(n):
+            with tempfile.TemporaryDirectory() as out:
+                t0 = time.perf_counter()
+                r = subprocess.run([exe, "run", str(toml), "-q", "-o", out], capture_output=True,
+                                   text=True, env=env, cwd=ROOT, check=False)
+                runs.append(time.perf_counter() - t0)
+                if r.returncode != 0:
+                    NOTES["phalanx_run_cold_s"] = f"phalanx run failed: {r.stderr.strip()[-300:]}"
+                    return None
+        return runs
+
+    # first run ever: no compilation cache (the CLI's own cache switched off)
+    runs = cli_runs(dict(_cold_env(), PHALANX_COMPILE_CACHE="0"), reps)
+    if runs is None:
+        return
     put("phalanx_run_cold_s", runs, "s",
-        "`phalanx run examples/paper/example1.toml` (writes result.nc, metrics, figures); target < 5")
+        "`phalanx run examples/paper/example1.toml` in a new process, no compilation cache "
+        "(writes result.nc, metrics, 7 figures, animation preview, report); target < 5")
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(_cold_env(), PHALANX_CACHE_DIR=cache)
+        if cli_runs(env, 1) is None:  # fills the CLI's compilation cache
+            return
+        runs = cli_runs(env, reps)
+    if runs is not None:
+        put("phalanx_run_cached_s", runs, "s",
+            "the same with the CLI's persistent compilation cache warm (any run after the "
+            "first with the same shapes)")
 
 
 def bench_example2(args):

@@ -1,8 +1,14 @@
 """Tests run in float64 (as the CLI and scenario runner do)."""
 
-import jax
-import numpy as np
-import pytest
+import os
+
+# the CLI's persistent compilation cache stays off in tests (test_compile_cache turns it on
+# in its own processes): no files outside the test folders, no test depends on another's
+os.environ.setdefault("PHALANX_COMPILE_CACHE", "0")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import threading
 import time
 from importlib import resources
 from pathlib import Path
@@ -42,6 +43,9 @@ def _main(
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks of errors.")] = False,
 ):
     STATE["debug"] = STATE["debug"] or debug
+    from . import compile_cache
+
+    compile_cache.enable()  # before anything compiles
 
 
 def _enable_x64():
@@ -76,6 +80,18 @@ def show_progress(quiet: bool = False, as_json: bool = False) -> bool:
         return False
 
 
+def _import_outputs(outputs) -> None:
+    try:
+        if outputs.plots or outputs.report or outputs.animation:
+            from . import plotting  # noqa: F401
+        if outputs.animation or outputs.report:
+            from . import animation  # noqa: F401
+        if outputs.report:
+            from . import report  # noqa: F401
+    except Exception:  # noqa: BLE001 - imported again (and reported) where they are used
+        pass
+
+
 def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png", on_progress=None,
                   source: str | None = None, artifacts: dict | None = None, on_stage=None) -> dict:
     """Run one scenario and write result.nc, metrics.json, figures (``scenario.outputs.plots``),
@@ -87,8 +103,11 @@ def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png", 
     animation, for a report over several runs. Returns the metrics.
     """
     from . import runner
-    from .plotting import write_all_figures
 
+    # the output modules (matplotlib, Pillow) import while XLA compiles the run, which
+    # releases the interpreter: about half a second less on two free cores
+    warm = threading.Thread(target=_import_outputs, args=(scenario.outputs,), daemon=True)
+    warm.start()
     if on_progress is None:
         result = runner.run(scenario)
     else:
@@ -96,6 +115,9 @@ def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png", 
 
         result = progress.run(scenario, on_progress)
     stage = on_stage or (lambda text: None)
+    warm.join()
+    from .plotting import write_all_figures
+
     stage("writing result.nc and figures")
     result.save(out / "result.nc")
     result.write_metrics(out / "metrics.json")

@@ -352,14 +352,18 @@ def _rk4_from_k1(field, t, y, h, k1):
 _SMALL_CONTRACTION = 16
 # True while simulate() is traced under vmap: then every dot of the field gets batch dims
 _TRACING_BATCH = contextvars.ContextVar("phalanx_tracing_batch", default=False)
+# True while a function wrapped by _share_trig is traced: inner wrapped functions run as
+# they are (the outer evaluation rewrites their operations too)
+_IN_REWRITE = contextvars.ContextVar("phalanx_in_rewrite", default=False)
 
 
 def _share_trig(fn):
     """``fn`` with its sin/cos shared and its small batched dots fused (CPU only)."""
 
     def wrapped(*args):
-        if jax.default_backend() != "cpu" or os.environ.get("PHALANX_SHARE_TRIG", "1") == "0":
-            return fn(*args)
+        if (jax.default_backend() != "cpu" or os.environ.get("PHALANX_SHARE_TRIG", "1") == "0"
+                or _IN_REWRITE.get()):
+            return fn(*args)  # (inside another rewritten function: that one rewrites it all)
         flat, tree = jax.tree.flatten(args)
         dyn = [i for i, a in enumerate(flat) if isinstance(a, (jax.Array, np.ndarray))]
 
@@ -369,7 +373,11 @@ def _share_trig(fn):
                 leaves[i] = x
             return fn(*jax.tree.unflatten(tree, leaves))
 
-        closed, out_shape = jax.make_jaxpr(traced, return_shape=True)(*[flat[i] for i in dyn])
+        token = _IN_REWRITE.set(True)
+        try:
+            closed, out_shape = jax.make_jaxpr(traced, return_shape=True)(*[flat[i] for i in dyn])
+        finally:
+            _IN_REWRITE.reset(token)
         out = _eval_sharing_trig(closed.jaxpr, closed.consts, [flat[i] for i in dyn])
         return jax.tree.unflatten(jax.tree.structure(out_shape), out)
 

@@ -1,0 +1,50 @@
+"""The CLI's persistent compilation cache: filled by a first run, used by the next."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper" / "example1.toml"
+
+
+def _run(out: Path, env: dict) -> tuple[dict, str]:
+    r = subprocess.run(
+        [sys.executable, "-m", "phalanx.cli", "run", str(EXAMPLE), "-q", "--json", "-o", str(out)],
+        capture_output=True, text=True, env=env, check=False,
+    )
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout), r.stderr
+
+
+def test_second_run_uses_the_cache_and_gives_the_same_result(tmp_path):
+    cache = tmp_path / "cache"
+    env = dict(os.environ, PHALANX_COMPILE_CACHE="1", PHALANX_CACHE_DIR=str(cache),
+               JAX_LOG_COMPILES="1")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    first, log1 = _run(tmp_path / "a", env)
+    assert any(cache.iterdir()), "the first run wrote no cache entry"
+    assert "cache hit for 'jit__single'" not in log1
+    second, log2 = _run(tmp_path / "b", env)
+    assert "cache hit for 'jit__single'" in log2  # the simulation loop was not compiled again
+    for key in ("final_potential", "shape_error", "settling_time_s", "min_distance"):
+        assert first[key] == second[key], key
+
+
+def test_switched_off_and_users_own_cache_respected(tmp_path, monkeypatch):
+    from phalanx import compile_cache
+
+    monkeypatch.setenv("PHALANX_COMPILE_CACHE", "0")
+    assert compile_cache.enable() is None
+    monkeypatch.setenv("PHALANX_COMPILE_CACHE", "1")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path))
+    assert compile_cache.enable() is None  # the user's setting wins
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+    monkeypatch.setenv("PHALANX_CACHE_DIR", str(tmp_path / "c"))
+    assert compile_cache.cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("PHALANX_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
+    assert compile_cache.cache_dir() == tmp_path / "x" / "phalanx" / "xla"
