@@ -47,4 +47,4 @@ def test_switched_off_and_users_own_cache_respected(tmp_path, monkeypatch):
     assert compile_cache.cache_dir() == tmp_path / "c"
     monkeypatch.delenv("PHALANX_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
-    assert compile_cache.cache_dir() == tmp_path / "x" / "phalanx" / "xla"
+    assert compile_cache.cache_dir() == tmp_path / "x" / "phalanx" / "jax"

@@ -7,7 +7,7 @@ one with the same robots) finds its program on disk. The commands turn the cache
 the library does not (``phalanx.run`` from Python follows the user's JAX settings).
 
 Location: ``$PHALANX_CACHE_DIR``, else ``$XDG_CACHE_HOME/phalanx/xla``, else
-``~/.cache/phalanx/xla`` (an entry is a few hundred kB per scenario shape; delete the
+``~/.cache/phalanx/jax`` (shared with ``phalanx sweep``'s workers; an entry is a few hundred kB per scenario shape; delete the
 folder to clear it).
 ``PHALANX_COMPILE_CACHE=0`` turns it off, and a cache the user configured for JAX
 (``JAX_COMPILATION_CACHE_DIR``) is left as it is.
@@ -19,11 +19,22 @@ import os
 import sys
 from pathlib import Path
 
+_SET_IN_ENV: list[str] = []  # the JAX variables enable() put into the environment
+
+
 def cache_dir() -> Path:
+    """The cache folder (the same one ``phalanx sweep`` gives its workers by default)."""
     if os.environ.get("PHALANX_CACHE_DIR"):
         return Path(os.environ["PHALANX_CACHE_DIR"])
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "phalanx" / "xla"
+    return Path(base) / "phalanx" / "jax"
+
+
+def keep_from_children() -> None:
+    """Remove what :func:`enable` put into the environment, so that processes started
+    from here (a sweep's workers with ``--compile-cache none``) do not inherit it."""
+    while _SET_IN_ENV:
+        os.environ.pop(_SET_IN_ENV.pop(), None)
 
 
 def enable() -> Path | None:
@@ -53,7 +64,9 @@ def enable() -> Path | None:
     }
     if jax is None:
         for k, v in settings.items():
-            os.environ.setdefault(k.upper(), str(v))
+            if k.upper() not in os.environ:
+                os.environ[k.upper()] = str(v)
+                _SET_IN_ENV.append(k.upper())
     else:
         for k, v in settings.items():
             jax.config.update(k, v)

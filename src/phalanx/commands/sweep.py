@@ -55,6 +55,10 @@ def sweep(
         return
     target = out or Path("runs") / plan.sweep.name
     cache = None if compile_cache.lower() in ("none", "off", "") else compile_cache
+    if cache is None:
+        from .. import compile_cache as cc
+
+        cc.keep_from_children()
     outcome = run_sweep(
         plan, target, scheduler=scheduler, workers=workers, batch_size=batch_size, resume=resume,
         quiet=quiet, report=False if no_report else None, cache_dir=cache,
