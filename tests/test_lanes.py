@@ -121,7 +121,7 @@ def _both(sb, pb, cfg):
     flags = sim._lane_flags(sb)
     leaves, tree = jax.tree.flatten(sb)
     shared = jax.tree.unflatten(tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags)])
-    got = sim._lanes_call(shared, pb, cfg, feats, flags)
+    got = sim._lanes_call(shared, pb, keys, cfg, feats, flags)
     want = sim.simulate_batch._jit(sb, pb, keys, cfg=cfg, features=feats)  # the vmap path
     return got, want
 
@@ -143,6 +143,27 @@ def test_lanes_batch_matches_vmap(loop):
     # and the runs did something: the formation error fell by orders of magnitude
     pot = np.asarray(got.potential)
     assert np.all(pot[:, -1] < 1e-2 * pot[:, 0])
+
+
+def test_lanes_noise_and_random_disturbance_match_vmap():
+    # measurement noise at 20 dB and a random disturbance: the same draws on both paths
+    from phalanx.sensing import sensing_from_snr
+
+    sb, pb = _example1_batch(4)
+    sens = sensing_from_snr(20.0)
+    sb = sb._replace(
+        sensing=jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + jnp.shape(a)), sens),
+        disturbance=sb.disturbance._replace(std=jnp.full(sb.disturbance.std.shape, 0.3)),
+    )
+    cfg = sim.SimConfig(dt=0.005, n_records=12, record_every=20)
+    got, want = _both(sb, pb, cfg)
+    feats = sim.system_features(sb)
+    assert feats.noise and feats.noise_draws and feats.random_disturbance
+    np.testing.assert_allclose(np.asarray(got.d), np.asarray(want.d), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(got.plant), np.asarray(want.plant), rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(got.u_cmd), np.asarray(want.u_cmd), rtol=1e-7, atol=1e-7)
+    # the members differ (their own keys), so the draws are not shared by mistake
+    assert np.max(np.abs(np.asarray(got.d[0]) - np.asarray(got.d[1]))) > 1e-3
 
 
 def _lane_flags_true(sb):

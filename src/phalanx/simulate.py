@@ -824,14 +824,14 @@ class _Specialized:
         if features is None:
             features = system_features(system)
         if self._batched and _lanes_supported(features):
-            out = self._lanes(system, plant0, cfg, features)
+            out = self._lanes(system, plant0, keys, cfg, features)
             if out is not None:
                 return out
         if self._batched:
             system, plant0, keys = _split_over_devices((system, plant0, keys))
         return self._jit(system, plant0, keys, cfg=cfg, features=features)
 
-    def _lanes(self, system, plant0, cfg, features):
+    def _lanes(self, system, plant0, keys, cfg, features):
         """The batch on lanes (:mod:`phalanx.lanes`), or None where that path cannot run it."""
         flags = _lane_flags(system)
         if flags is None:
@@ -844,7 +844,7 @@ class _Specialized:
         shared = jax.tree.unflatten(
             tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags)])
         try:
-            return _lanes_call(shared, plant0, cfg, features, flags)
+            return _lanes_call(shared, plant0, keys, cfg, features, flags)
         except lanes.NotLaneable:
             self._not_laneable.add(key)
             return None
@@ -911,23 +911,28 @@ def _lane_flags(system: System) -> tuple[bool, ...] | None:
 
 
 def _lanes_supported(features: Features) -> bool:
+    """Lanes run batches whose random inputs can be drawn ahead (noise with the known
+    Sensing, random disturbances) or that have none; on CPU."""
     return (
-        not features.noise and not features.random_disturbance
+        (not features.noise or features.noise_draws)
         and os.environ.get("PHALANX_LANES", "1") != "0" and jax.default_backend() == "cpu"
     )
 
 
-def _simulate_lanes(system: System, plant0: Array, cfg: SimConfig, features: Features,
-                    flags: tuple[bool, ...]) -> Trajectory:
+def _simulate_lanes(system: System, plant0: Array, keys: Array, cfg: SimConfig,
+                    features: Features, flags: tuple[bool, ...]) -> Trajectory:
     """:func:`simulate` of a batch with the members on the minor axis of every array.
 
     system: leaves flagged in ``flags`` carry a leading batch axis B, the others are one
-    member's (shared by all). plant0: (B, N, 5). Same result as vmap of simulate (eager
-    divergence checks), to round-off.
+    member's (shared by all). plant0: (B, N, 5); keys: (B, ...) one PRNG key per member.
+    Same result as vmap of simulate (eager divergence checks), to round-off: the random
+    inputs are the same draws (the same keys and functions, drawn ahead a chunk of steps
+    at a time as :func:`_simulate` does).
     """
     feats = features
     B = plant0.shape[0]
     dtype = plant0.dtype
+    random = feats.noise or feats.random_disturbance
     leaves, tree = jax.tree.flatten(system)
     bflags = jax.tree.unflatten(tree, list(flags))
     in_axes = jax.tree.unflatten(tree, [0 if f else None for f in flags])
@@ -945,10 +950,21 @@ def _simulate_lanes(system: System, plant0: Array, cfg: SimConfig, features: Fea
     member_plant = jax.ShapeDtypeStruct(plant0.shape[1:], dtype)
     t_aval = jax.ShapeDtypeStruct((), dtype)
 
-    def member_step(s, t, plant, cstate):
+    def draw(step0, t0, m):
+        """The random inputs of m steps from step0 for every member: leaves (m, ..., B)."""
+        d = jax.vmap(lambda sm, k: _draw_steps(sm, feats, k, step0, t0, m, cfg.dt, dtype),
+                     in_axes=(in_axes, 0))(system, keys)
+        return jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), d)
+
+    member_drawn = None
+    if random:
+        shapes = jax.eval_shape(lambda: draw(jnp.zeros((), jnp.int32), jnp.zeros((), dtype), 1))
+        member_drawn = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:-1], x.dtype), shapes)
+
+    def member_step(s, t, plant, cstate, drawn):
         c = _Carry(t=t, plant=plant, cstate=cstate, status=None, t_fail=None, robot_fail=None,
                    step=jnp.zeros((), jnp.int32))
-        noise, d = _step_inputs(s, feats, None, c.step, t, dtype, None)
+        noise, d = _step_inputs(s, feats, None, c.step, t, dtype, drawn)
         first, (u_cmd, u, aux) = _first_stage(s, feats, cfg, c, noise, d)
         plant_n, cstate_n = _finish_step(s, feats, cfg, c, noise, d, first)
         rec = (plant, u_cmd, aux) + ((u,) if feats.actuators else ()) + (
@@ -958,15 +974,16 @@ def _simulate_lanes(system: System, plant0: Array, cfg: SimConfig, features: Fea
     token = lanes.TRACING.set(True)
     try:
         step_fn = lanes.lane_function(
-            member_step, (member, t_aval, member_plant, member_cs),
-            (bflags, False, True, jax.tree.map(lambda _: True, member_cs)), B,
+            member_step, (member, t_aval, member_plant, member_cs, member_drawn),
+            (bflags, False, True, jax.tree.map(lambda _: True, member_cs),
+             jax.tree.map(lambda _: True, member_drawn)), B,
         )
     finally:
         lanes.TRACING.reset(token)
 
-    def advance(state):
+    def advance(state, drawn=None):
         t, plant, cstate, status, t_fail, robot_fail = state
-        rec, pn, cn = step_fn((lane_sys, t, plant, cstate))
+        rec, pn, cn = step_fn((lane_sys, t, plant, cstate, drawn))
         t_next = t + cfg.dt
 
         def good(_):
@@ -996,23 +1013,47 @@ def _simulate_lanes(system: System, plant0: Array, cfg: SimConfig, features: Fea
         return jax.lax.cond(fine, good, check, None), rec
 
     state = (c0.t[0], to_lanes(c0.plant), cs0, c0.status, c0.t_fail, c0.robot_fail)
-    rec_shape = jax.eval_shape(lambda st: advance(st)[1], state)
+    one = None if not random else jax.tree.map(lambda x: x[0], draw(
+        jnp.zeros((), jnp.int32), c0.t[0], 1))
+    rec_shape = jax.eval_shape(lambda st, dr: advance(st, dr)[1], state, one)
     R = cfg.n_records + 1
     bufs = jax.tree.map(lambda s: jnp.zeros((R,) + s.shape, s.dtype), rec_shape)
     re = cfg.record_every
 
-    def record(carry, i):
+    def record(carry, i, drawn=None):
+        """Record, then advance record_every steps; drawn: their inputs, leaves (re, ..., B)."""
         st, bufs = carry
-        st, rec = advance(st)
+
+        def at(j):
+            return None if drawn is None else jax.tree.map(lambda a: a[j], drawn)
+
+        st, rec = advance(st, at(0))
         bufs = jax.tree.map(lambda b, r: jax.lax.dynamic_update_index_in_dim(b, r, i, 0), bufs, rec)
         if re > 1:
-            st = jax.lax.fori_loop(1, re, lambda j, s: advance(s)[0], st)
-        return (st, bufs), None
+            st = jax.lax.fori_loop(1, re, lambda j, s: advance(s, at(j))[0], st)
+        return st, bufs
 
-    (state, bufs), _ = jax.lax.scan(record, (state, bufs),
-                                    jnp.arange(cfg.n_records, dtype=jnp.int32),
-                                    unroll=max(1, cfg.unroll))
-    _, rec = advance(state)
+    unroll = max(1, cfg.unroll)
+    if random:
+        per = _chunk_records(cfg.n_records, re)
+
+        def chunk(carry, ci):
+            st = carry[0]
+            drawn = draw(ci * (per * re), st[0], per * re)
+            drawn = jax.tree.map(lambda a: a.reshape((per, re) + a.shape[1:]), drawn)
+            idx = ci * per + jnp.arange(per, dtype=jnp.int32)
+            return jax.lax.scan(lambda c, x: (record(c, x[0], x[1]), None), carry,
+                                (idx, drawn), unroll=unroll)[0], None
+
+        (state, bufs), _ = jax.lax.scan(
+            chunk, (state, bufs), jnp.arange(cfg.n_records // per, dtype=jnp.int32))
+        last = jax.tree.map(lambda x: x[0], draw(jnp.asarray(cfg.n_steps, jnp.int32), state[0], 1))
+    else:
+        (state, bufs), _ = jax.lax.scan(lambda c, i: (record(c, i), None), (state, bufs),
+                                        jnp.arange(cfg.n_records, dtype=jnp.int32),
+                                        unroll=unroll)
+        last = None
+    _, rec = advance(state, last)
     bufs = jax.tree.map(lambda b, r: b.at[cfg.n_records].set(r), bufs, rec)
     bufs = jax.tree.map(from_lanes, bufs)  # (B, R, ...)
     plant, u_cmd, aux = bufs[:3]
@@ -1035,14 +1076,14 @@ def _simulate_lanes(system: System, plant0: Array, cfg: SimConfig, features: Fea
 _lanes_jit = jax.jit(_simulate_lanes, static_argnames=("cfg", "features", "flags"))
 
 
-def _lanes_call(system: System, plant0, cfg: SimConfig, features: Features, flags):
+def _lanes_call(system: System, plant0, keys, cfg: SimConfig, features: Features, flags):
     """:func:`_simulate_lanes` compiled, the batch split over the CPU devices when there are
     several (each device runs its share of the members on its own lanes)."""
     devices = jax.devices()
     B = int(np.shape(plant0)[0])
     if len(devices) < 2 or B % len(devices):
-        return _lanes_jit(system, plant0, cfg=cfg, features=features, flags=flags)
-    return _lanes_sharded(cfg, features, flags, len(devices))(system, plant0)
+        return _lanes_jit(system, plant0, keys, cfg=cfg, features=features, flags=flags)
+    return _lanes_sharded(cfg, features, flags, len(devices))(system, plant0, keys)
 
 
 @functools.lru_cache(maxsize=64)
@@ -1052,15 +1093,15 @@ def _lanes_sharded(cfg: SimConfig, features: Features, flags, n_devices: int):
 
     mesh = Mesh(np.array(jax.devices()[:n_devices]), ("batch",))
 
-    def run(system, plant0):
+    def run(system, plant0, keys):
         leaves, tree = jax.tree.flatten(system)
         spec = jax.tree.unflatten(tree, [PartitionSpec("batch") if f else PartitionSpec()
                                          for f in flags])
         inner = jax.shard_map(
-            lambda s, p: _simulate_lanes(s, p, cfg, features, flags), mesh=mesh,
-            in_specs=(spec, PartitionSpec("batch")), out_specs=PartitionSpec("batch"),
-            check_vma=False,
+            lambda s, p, k: _simulate_lanes(s, p, k, cfg, features, flags), mesh=mesh,
+            in_specs=(spec, PartitionSpec("batch"), PartitionSpec("batch")),
+            out_specs=PartitionSpec("batch"), check_vma=False,
         )
-        return inner(system, plant0)
+        return inner(system, plant0, keys)
 
     return jax.jit(run)
