@@ -196,12 +196,14 @@ def test_simulate_batch_falls_back_where_lanes_cannot_run(monkeypatch):
     system = built.system._replace(
         failures=built.system.failures._replace(
             fail_time=jnp.asarray(np.where(np.arange(6) == 3, 0.5, np.inf))))
-    B = 2
+    B = sim.LANES_MIN_BATCH
     sb = jax.tree.map(lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)), system)
     pb = jnp.asarray(np.asarray(built.plant0)[None].repeat(B, 0))
     keys = jax.random.split(jax.random.PRNGKey(0), B)
     cfg = sim.SimConfig(dt=0.01, n_records=10, record_every=10)
+    sim.simulate_batch._not_laneable.clear()
     out = sim.simulate_batch(sb, pb, keys, cfg)
+    assert len(sim.simulate_batch._not_laneable) == 1  # lanes tried, refused, vmap ran it
     monkeypatch.setenv("PHALANX_LANES", "0")
     ref = sim.simulate_batch(sb, pb, keys, cfg)
     np.testing.assert_array_equal(np.asarray(out.plant), np.asarray(ref.plant))

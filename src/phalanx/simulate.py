@@ -823,7 +823,8 @@ class _Specialized:
     def __call__(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
         if features is None:
             features = system_features(system)
-        if self._batched and _lanes_supported(features):
+        if (self._batched and _lanes_supported(features)
+                and np.shape(plant0)[0] >= LANES_MIN_BATCH):
             out = self._lanes(system, plant0, keys, cfg, features)
             if out is not None:
                 return out
@@ -908,6 +909,11 @@ def _lane_flags(system: System) -> tuple[bool, ...] | None:
         flags.append(bool(a.ndim == 0 or not np.array_equal(a, a[:1].repeat(a.shape[0], 0),
                                                              equal_nan=True)))
     return tuple(flags)
+
+
+# below this many members a batch runs with vmap: lanes are slower for tiny batches
+# (bench: Example I at B = 1 and 4, 0.8x; at 16, 2.2x)
+LANES_MIN_BATCH = 8
 
 
 def _lanes_supported(features: Features) -> bool:
