@@ -14,12 +14,13 @@ Float64 is used when a scenario asks for it (the default): :func:`run` enables
 __version__ = "0.1.0"
 
 from .errors import PhalanxError, ResultFileError, ScenarioError  # noqa: E402
-from .results import Result, load_result  # noqa: E402
 from .runner import run  # noqa: E402
 from .scenario import Scenario, build, load_scenario, scenario_from_dict  # noqa: E402
 
 # Heavier parts of the API, imported on first use (keeps ``import phalanx`` and the CLI fast).
 _LAZY = {
+    "Result": "phalanx.results",  # xarray: the command line imports it while XLA compiles
+    "load_result": "phalanx.results",
     "plot_trajectory": "phalanx.plotting",
     "plot_potential": "phalanx.plotting",
     "write_all_figures": "phalanx.plotting",

@@ -82,6 +82,7 @@ def show_progress(quiet: bool = False, as_json: bool = False) -> bool:
 
 def _import_outputs(outputs) -> None:
     try:
+        from . import results  # noqa: F401 - xarray
         if outputs.plots or outputs.report or outputs.animation:
             from . import plotting  # noqa: F401
         if outputs.animation or outputs.report:

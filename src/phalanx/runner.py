@@ -6,8 +6,10 @@ import time
 
 import numpy as np
 
-from .results import Result, trajectory_to_dataset
 from .scenario import BuiltRun, Scenario, build, load_scenario
+
+# (phalanx.results, and with it xarray, is imported when a run ends: the command line
+# imports it while XLA compiles the run)
 
 # Extra metrics by controller kind: fn(built, traj) -> dict (e.g. the H-infinity criterion (46)).
 EXTRA_METRICS: dict[str, object] = {}
@@ -61,6 +63,8 @@ def run(scenario: Scenario | str) -> Result:
     traj, wall = simulate_built(built)
     metrics = metrics_of(built, traj)
     metrics["wall_time_s"] = wall
+    from .results import Result, trajectory_to_dataset
+
     ds = trajectory_to_dataset(traj, built, metrics)
     return Result(ds, metrics)
 
