@@ -16,11 +16,13 @@ primitive without a rule raises :class:`NotLaneable` and :func:`phalanx.simulate
 falls back to vmap. Values that do not depend on a batched input (for instance a
 formation's target distances shared by every member) stay unbatched.
 
-Which runs: batches without random inputs (no measurement noise, no random
-disturbance), either loop. The result is the same :class:`~phalanx.simulate.Trajectory`
-as the vmap path, with the batch leading; it agrees with it to round-off (the sums of the
-small products are the same, possibly in another order; ``tests/test_lanes.py``).
-``PHALANX_LANES=0`` switches the path off.
+Which runs: batches of at least ``simulate.LANES_MIN_BATCH`` members on CPU, either
+loop, with or without measurement noise and random disturbances (drawn ahead per member
+with the same keys as the vmap path), whose step uses only primitives with a rule here
+(Examples I and II do; robot failures, an indexed update, do not and run with vmap). The
+result is the same :class:`~phalanx.simulate.Trajectory` as the vmap path, with the batch
+leading; it agrees with it to round-off (sums of small products possibly in another
+order; ``tests/test_lanes.py``). ``PHALANX_LANES=0`` switches the path off.
 """
 
 from __future__ import annotations
