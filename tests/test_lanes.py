@@ -190,12 +190,39 @@ def test_lanes_divergence_matches_vmap():
                                rtol=1e-9, atol=1e-9)
 
 
-def test_simulate_batch_falls_back_where_lanes_cannot_run(monkeypatch):
-    # a failure event uses an indexed update that lanes has no rule for: vmap runs it
+def test_lanes_failure_event_matches_vmap():
+    # a robot that fails at 0.5 s (an indexed update of its velocities: the scatter rule)
     built = build(load_scenario(os.path.join(EXAMPLES, "example1.toml")))
     system = built.system._replace(
         failures=built.system.failures._replace(
             fail_time=jnp.asarray(np.where(np.arange(6) == 3, 0.5, np.inf))))
+    B = sim.LANES_MIN_BATCH
+    sb = jax.tree.map(lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)), system)
+    rng = np.random.default_rng(5)
+    p = np.asarray(built.plant0)[None].repeat(B, 0)
+    p[:, :, :3] += rng.uniform(-0.05, 0.05, (B, 6, 3))
+    got, want = _both(sb, jnp.asarray(p), sim.SimConfig(dt=0.01, n_records=10, record_every=10))
+    np.testing.assert_allclose(np.asarray(got.plant), np.asarray(want.plant), rtol=1e-9, atol=1e-11)
+    # the failed robot stops and stays where it was at 0.5 s
+    assert np.all(np.asarray(got.plant[:, -1, 3, 3:]) == 0.0)
+    np.testing.assert_allclose(np.asarray(got.plant[:, 6:, 3, :3]),
+                               np.asarray(got.plant[:, -1:, 3, :3]).repeat(5, 1), atol=1e-12)
+
+
+def _sorted_potential(z, d):
+    """A user potential whose gradient sorts (sort and data-dependent gathers: no lane rule)."""
+    r = jnp.sort(jnp.sum((z[:, None, :] - z[None, :, :]) ** 2, axis=-1).reshape(-1))
+    return 0.05 * jnp.sum((r - d) ** 2)
+
+
+def test_simulate_batch_falls_back_where_lanes_cannot_run(monkeypatch):
+    from phalanx.formations import PotentialFormation
+
+    built = build(load_scenario(os.path.join(EXAMPLES, "example1.toml")))
+    form = built.system.formation
+    d = jnp.sort(jnp.asarray(form.target_distance).reshape(-1) ** 2)
+    system = built.system._replace(
+        formation=PotentialFormation(_sorted_potential, d, form.target_distance))
     B = sim.LANES_MIN_BATCH
     sb = jax.tree.map(lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)), system)
     pb = jnp.asarray(np.asarray(built.plant0)[None].repeat(B, 0))
@@ -207,5 +234,4 @@ def test_simulate_batch_falls_back_where_lanes_cannot_run(monkeypatch):
     monkeypatch.setenv("PHALANX_LANES", "0")
     ref = sim.simulate_batch(sb, pb, keys, cfg)
     np.testing.assert_array_equal(np.asarray(out.plant), np.asarray(ref.plant))
-    # the failed robot stops
-    assert np.allclose(np.asarray(out.plant[:, -1, 3, 3:]), 0.0)
+    assert np.all(np.asarray(out.status) == sim.STATUS_OK)

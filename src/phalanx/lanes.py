@@ -19,7 +19,7 @@ formation's target distances shared by every member) stay unbatched.
 Which runs: batches of at least ``simulate.LANES_MIN_BATCH`` members on CPU, either
 loop, with or without measurement noise and random disturbances (drawn ahead per member
 with the same keys as the vmap path), whose step uses only primitives with a rule here
-(Examples I and II do; robot failures, an indexed update, do not and run with vmap). The
+(Examples I, II and III do). The
 result is the same :class:`~phalanx.simulate.Trajectory` as the vmap path, with the batch
 leading; it agrees with it to round-off (sums of small products possibly in another
 order; ``tests/test_lanes.py``). ``PHALANX_LANES=0`` switches the path off.
@@ -183,6 +183,16 @@ def _plain(prim, params: dict, vals: list[_V], shape, dtype, B: int) -> list[_V]
         dn = dn._replace(offset_dims=tuple(dn.offset_dims) + (len(shape),))
         pp = dict(params, dimension_numbers=dn, slice_sizes=tuple(params["slice_sizes"]) + (B,))
         return [_V(prim.bind(op.x, idx.x, **pp), True)]
+    if name in _SCATTERS:
+        op, idx, upd = vals
+        if idx.b:
+            raise NotLaneable(f"{name} with batched indices")
+        o = _full(op, op.x.shape[:op.x.ndim - op.b], B)
+        u = _full(upd, upd.x.shape[:upd.x.ndim - upd.b], B)
+        dn = params["dimension_numbers"]
+        # the batch axis, last in the operand and in the updates, is one more window axis
+        dn = dn._replace(update_window_dims=tuple(dn.update_window_dims) + (u.ndim - 1,))
+        return [_V(prim.bind(o, idx.x, u, **dict(params, dimension_numbers=dn)), True)]
     if name == "dynamic_slice":
         op, *idx = vals
         if any(i.b for i in idx):
@@ -209,6 +219,8 @@ def _apply(eqn, vals: list[_V], B: int) -> list[_V]:
         return _plain(eqn.primitive, dict(eqn.params), vals, aval.shape, aval.dtype, B)
 
 
+_SCATTERS = frozenset({"scatter", "scatter-add", "scatter_add", "scatter-mul", "scatter_mul",
+                       "scatter-min", "scatter_min", "scatter-max", "scatter_max"})
 _CALLS = frozenset({"pjit", "jit", "closed_call", "core_call", "custom_jvp_call",
                     "custom_vjp_call", "custom_vjp_call_jaxpr", "remat", "checkpoint"})
 
