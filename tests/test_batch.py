@@ -54,6 +54,30 @@ def batch_and_singles():
     return scen, metrics, trajs, singles, compiled
 
 
+@pytest.fixture(scope="module")
+def lane_batch(batch_and_singles):
+    """The same five variants as one batch padded to 8: it runs on lanes."""
+    scen = batch_and_singles[0]
+    before = dict(batch._STATS)
+    r = batch.run_batch([build(s) for s in scen], pad_to=8, keep_trajectories=True)
+    return r.metrics, r.trajectories, {k: batch._STATS[k] - before[k] for k in before}
+
+
+def test_lane_batch_matches_single_runs(batch_and_singles, lane_batch):
+    _, _, _, singles, _ = batch_and_singles
+    metrics, trajs, stats = lane_batch
+    assert stats == {"compilations": 1, "lanes": 1}
+    assert metrics[2]["diverged"] and metrics[2]["status"] != "ok"
+    assert singles[2]["divergence"]["time_s"] == metrics[2]["divergence"]["time_s"]
+    keys = ("final_potential", "shape_error", "min_distance", "peak_force", "control_effort")
+    for i, (m, s) in enumerate(zip(metrics, singles)):
+        assert m["diverged"] == s["diverged"]
+        if i == 2:
+            continue
+        for k in keys:
+            assert m[k] == pytest.approx(s[k], rel=1e-9, abs=1e-12), k
+
+
 def test_one_compilation_for_padded_batches(batch_and_singles):
     _, metrics, _, _, compiled = batch_and_singles
     assert len(metrics) == 5

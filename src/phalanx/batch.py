@@ -1,4 +1,4 @@
-"""Batched runs: many variants of a scenario in one compiled call (``jax.vmap``).
+"""Batched runs: many variants of a scenario in one compiled call (lanes or ``jax.vmap``).
 
 Variants that share a *static signature* (the System pytree's structure and leaf shapes
 and dtypes, the initial state's shape and the :class:`~phalanx.simulate.SimConfig`: in
@@ -11,6 +11,10 @@ does (here over the System's flat leaves, see :class:`StackedRuns`). Numeric dif
 shape, so they share one compilation. The loop's features (noise, failures, actuators:
 :class:`phalanx.simulate.Features`) are those any member of the group needs, so a batch
 that happens to need less does not compile another loop.
+
+Batches of 8 or more members run on lanes where they can (the batch on the minor axis of
+every array, vectorised across members: :mod:`phalanx.lanes`, the same results to
+round-off), else with vmap.
 
 Each member has its own status: a member that diverges is frozen at its last good state
 and marked in its metrics; the others run on as if alone (they match their single runs).
@@ -41,7 +45,7 @@ import numpy as np
 
 # (signature, batch size, config, features) -> compiled batched simulator, per process
 _EXECUTABLES: dict[tuple, Any] = {}
-_STATS = {"compilations": 0}
+_STATS = {"compilations": 0, "lanes": 0}  # compilations; of those on lanes
 
 
 @dataclass
@@ -202,6 +206,34 @@ def batched_simulator(treedef, cfg, features=None):
     return jax.vmap(one)
 
 
+def _lanes_executable(stacked: StackedRuns, cfg, features):
+    """The batch on lanes (:mod:`phalanx.lanes`: members on the minor axis, vectorised
+    across them), compiled; None where that path does not apply (then vmap).
+
+    Every leaf counts as batched, so that one executable serves every batch of a group.
+    """
+    import jax
+
+    from . import lanes
+    from . import simulate as sim
+
+    if (features is None or not sim._lanes_supported(features)
+            or stacked.plant0.shape[0] < sim.LANES_MIN_BATCH):
+        return None
+    flags = tuple(True for _ in stacked.leaves)
+    treedef = stacked.treedef
+
+    def fn(leaves, plant0, keys):
+        return sim.simulate_lanes_flat(leaves, treedef, plant0, keys, cfg, features, flags)
+
+    try:
+        exe = jax.jit(fn).lower(stacked.leaves, stacked.plant0, stacked.keys).compile()
+    except lanes.NotLaneable:
+        return None
+    _STATS["lanes"] += 1
+    return exe
+
+
 def compiled_batch(stacked: StackedRuns, cfg, features=None):
     """The compiled batched simulator for this stack's signature, size and features.
 
@@ -216,8 +248,10 @@ def compiled_batch(stacked: StackedRuns, cfg, features=None):
     if exe is not None:
         return exe, 0.0
     t0 = time.perf_counter()
-    fn = jax.jit(batched_simulator(stacked.treedef, cfg, features))
-    exe = fn.lower(stacked.leaves, stacked.plant0, stacked.keys).compile()
+    exe = _lanes_executable(stacked, cfg, features)
+    if exe is None:
+        fn = jax.jit(batched_simulator(stacked.treedef, cfg, features))
+        exe = fn.lower(stacked.leaves, stacked.plant0, stacked.keys).compile()
     _EXECUTABLES[key] = exe
     _STATS["compilations"] += 1
     return exe, time.perf_counter() - t0

@@ -935,20 +935,32 @@ def _simulate_lanes(system: System, plant0: Array, keys: Array, cfg: SimConfig,
     inputs are the same draws (the same keys and functions, drawn ahead a chunk of steps
     at a time as :func:`_simulate` does).
     """
+    leaves, tree = jax.tree.flatten(system)
+    return simulate_lanes_flat(leaves, tree, plant0, keys, cfg, features, flags)
+
+
+def simulate_lanes_flat(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
+                        features: Features, flags: tuple[bool, ...]) -> Trajectory:
+    """:func:`_simulate_lanes` with the System given as its flat leaves and structure.
+
+    The System is only rebuilt with one member's leaves (some pytrees check their leaves'
+    shapes when built), as :mod:`phalanx.batch` needs.
+    """
     feats = features
     B = plant0.shape[0]
     dtype = plant0.dtype
     random = feats.noise or feats.random_disturbance
-    leaves, tree = jax.tree.flatten(system)
-    bflags = jax.tree.unflatten(tree, list(flags))
-    in_axes = jax.tree.unflatten(tree, [0 if f else None for f in flags])
-    member = jax.tree.unflatten(
-        tree, [jax.ShapeDtypeStruct(x.shape[1:] if f else x.shape, x.dtype)
-               for x, f in zip(leaves, flags)])
-    lane_sys = jax.tree.unflatten(
-        tree, [jnp.moveaxis(x, 0, -1) if f and x.ndim else x for x, f in zip(leaves, flags)])
+    leaf_axes = [0 if f else None for f in flags]
+    member = [jax.ShapeDtypeStruct(x.shape[1:] if f else x.shape, x.dtype)
+              for x, f in zip(leaves, flags)]
+    lane_leaves = [jnp.moveaxis(x, 0, -1) if f and x.ndim else x for x, f in zip(leaves, flags)]
 
-    c0 = jax.vmap(initial_carry, in_axes=(in_axes, 0))(system, plant0)
+    def per_member(fn, *rest_axes):
+        """vmap of fn(system, *rest) over the members, the System rebuilt inside."""
+        return jax.vmap(lambda lv, *r: fn(jax.tree.unflatten(tree, lv), *r),
+                        in_axes=(leaf_axes,) + rest_axes)
+
+    c0 = per_member(initial_carry, 0)(leaves, plant0)
     to_lanes = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
     from_lanes = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
     cs0 = jax.tree.map(to_lanes, c0.cstate)
@@ -958,8 +970,8 @@ def _simulate_lanes(system: System, plant0: Array, keys: Array, cfg: SimConfig,
 
     def draw(step0, t0, m):
         """The random inputs of m steps from step0 for every member: leaves (m, ..., B)."""
-        d = jax.vmap(lambda sm, k: _draw_steps(sm, feats, k, step0, t0, m, cfg.dt, dtype),
-                     in_axes=(in_axes, 0))(system, keys)
+        d = per_member(lambda sm, k: _draw_steps(sm, feats, k, step0, t0, m, cfg.dt, dtype),
+                       0)(leaves, keys)
         return jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), d)
 
     member_drawn = None
@@ -967,7 +979,8 @@ def _simulate_lanes(system: System, plant0: Array, keys: Array, cfg: SimConfig,
         shapes = jax.eval_shape(lambda: draw(jnp.zeros((), jnp.int32), jnp.zeros((), dtype), 1))
         member_drawn = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:-1], x.dtype), shapes)
 
-    def member_step(s, t, plant, cstate, drawn):
+    def member_step(s_leaves, t, plant, cstate, drawn):
+        s = jax.tree.unflatten(tree, s_leaves)
         c = _Carry(t=t, plant=plant, cstate=cstate, status=None, t_fail=None, robot_fail=None,
                    step=jnp.zeros((), jnp.int32))
         noise, d = _step_inputs(s, feats, None, c.step, t, dtype, drawn)
@@ -981,7 +994,7 @@ def _simulate_lanes(system: System, plant0: Array, keys: Array, cfg: SimConfig,
     try:
         step_fn = lanes.lane_function(
             member_step, (member, t_aval, member_plant, member_cs, member_drawn),
-            (bflags, False, True, jax.tree.map(lambda _: True, member_cs),
+            (list(flags), False, True, jax.tree.map(lambda _: True, member_cs),
              jax.tree.map(lambda _: True, member_drawn)), B,
         )
     finally:
@@ -989,7 +1002,7 @@ def _simulate_lanes(system: System, plant0: Array, keys: Array, cfg: SimConfig,
 
     def advance(state, drawn=None):
         t, plant, cstate, status, t_fail, robot_fail = state
-        rec, pn, cn = step_fn((lane_sys, t, plant, cstate, drawn))
+        rec, pn, cn = step_fn((lane_leaves, t, plant, cstate, drawn))
         t_next = t + cfg.dt
 
         def good(_):
@@ -1069,7 +1082,7 @@ def _simulate_lanes(system: System, plant0: Array, keys: Array, cfg: SimConfig,
     t0 = c0.t[0]
     t_steps = jax.lax.scan(lambda tt, _: (tt + cfg.dt, tt), t0, None, length=cfg.n_steps + 1)[1]
     t = t_steps[::re]
-    pot = jax.vmap(_record_potentials, in_axes=(in_axes, 0))(system, plant)
+    pot = per_member(_record_potentials, 0)(leaves, plant)
     _, _, cstate, status, t_fail, robot_fail = state
     n_valid = jnp.sum(t[None, :] < t_fail[:, None], axis=1).astype(jnp.int32)
     return Trajectory(
