@@ -35,7 +35,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax.extend.core import Literal
 
-
 # True while a member's step is traced for lane evaluation: code with a choice of
 # formulation picks the one that suits a trailing batch axis (e.g. the polynomial
 # formation sums over the pair axis instead of its Laplacian matrix product)

@@ -713,6 +713,45 @@ def simulate(
         _TRACING_BATCH.reset(token)
 
 
+def _record_loop(cfg: SimConfig, state, bufs, step_recorded, step, draw=None):
+    """The time loop of a run: n_records times, record the state into ``bufs`` (leading
+    axis R, written in place at the record's index), then advance record_every steps.
+
+    step_recorded(state, drawn) -> (state, record); step(state, drawn) -> state; drawn is a
+    step's random inputs or None. draw(state, step0, m): the random inputs of the m steps
+    from step index step0 (leading axis m), drawn ahead a chunk of records at a time
+    (bounded memory); None when the run has none. Returns (state, bufs).
+    """
+    re, n_rec = cfg.record_every, cfg.n_records
+    unroll = max(1, cfg.unroll)
+
+    def record(carry, i, drawn=None):
+        st, bufs = carry
+
+        def at(j):
+            return None if drawn is None else jax.tree.map(lambda a: a[j], drawn)
+
+        st, rec = step_recorded(st, at(0))
+        bufs = jax.tree.map(lambda b, r: jax.lax.dynamic_update_index_in_dim(b, r, i, 0), bufs, rec)
+        if re > 1:
+            st = jax.lax.fori_loop(1, re, lambda j, s: step(s, at(j)), st)
+        return st, bufs
+
+    if draw is None:
+        return jax.lax.scan(lambda c, i: (record(c, i), None), (state, bufs),
+                            jnp.arange(n_rec, dtype=jnp.int32), unroll=unroll)[0]
+    per = _chunk_records(n_rec, re)
+
+    def chunk(carry, ci):
+        drawn = draw(carry[0], ci * (per * re), per * re)
+        drawn = jax.tree.map(lambda a: a.reshape((per, re) + a.shape[1:]), drawn)
+        idx = ci * per + jnp.arange(per, dtype=jnp.int32)
+        return jax.lax.scan(lambda c, x: (record(c, x[0], x[1]), None), carry,
+                            (idx, drawn), unroll=unroll)[0], None
+
+    return jax.lax.scan(chunk, (state, bufs), jnp.arange(n_rec // per, dtype=jnp.int32))[0]
+
+
 def _simulate(system: System, plant0: Array, key: Array, cfg: SimConfig, feats: Features,
               lazy: bool) -> Trajectory:
     dtype = plant0.dtype
@@ -735,46 +774,19 @@ def _simulate(system: System, plant0: Array, key: Array, cfg: SimConfig, feats: 
     bufs = jax.tree.map(lambda s: jnp.zeros((R,) + s.shape, s.dtype), rec_shapes)
     re = cfg.record_every
 
-    def record(state, i, drawn=None):
-        """Record the state, then advance it record_every steps; drawn: their inputs (re, ...)."""
-        c, bufs = state
+    def step_recorded(c: _Carry, drawn):
+        (noise, d, first), rec = outputs(c, drawn)
+        return _accept(cfg, c, *_finish_step(system, feats, cfg, c, noise, d, first),
+                       lazy=lazy), rec
 
-        def at(j):
-            return None if drawn is None else jax.tree.map(lambda a: a[j], drawn)
+    def step(c: _Carry, drawn):
+        return _full_step(system, feats, cfg, key, c, drawn, lazy)
 
-        (noise, d, first), rec = outputs(c, at(0))
-        bufs = jax.tree.map(lambda b, r: jax.lax.dynamic_update_index_in_dim(b, r, i, 0), bufs, rec)
-        c = _accept(cfg, c, *_finish_step(system, feats, cfg, c, noise, d, first), lazy=lazy)
-        if re > 1:
-            c = jax.lax.fori_loop(
-                1, re, lambda j, cc: _full_step(system, feats, cfg, key, cc, at(j), lazy), c
-            )
-        return c, bufs
+    def draw(c: _Carry, step0, m):
+        return _draw_steps(system, feats, key, c.step, c.t, m, cfg.dt, dtype)
 
-    unroll = max(1, cfg.unroll)
-    if feats.noise or feats.random_disturbance:
-        # random inputs drawn ahead, a chunk of records at a time (bounded memory)
-        per = _chunk_records(n_rec, re)
-
-        def chunk(state, ci):
-            c = state[0]
-            drawn = _draw_steps(system, feats, key, c.step, c.t, per * re, cfg.dt, dtype)
-            drawn = jax.tree.map(lambda a: a.reshape((per, re) + a.shape[1:]), drawn)
-
-            def one(st, x):
-                return record(st, x[0], x[1]), None
-
-            idx = ci * per + jnp.arange(per, dtype=jnp.int32)
-            return jax.lax.scan(one, state, (idx, drawn), unroll=unroll)[0], None
-
-        (carry, bufs), _ = jax.lax.scan(
-            chunk, (carry, bufs), jnp.arange(n_rec // per, dtype=jnp.int32)
-        )
-    else:
-        (carry, bufs), _ = jax.lax.scan(
-            lambda st, i: (record(st, i), None), (carry, bufs),
-            jnp.arange(n_rec, dtype=jnp.int32), unroll=unroll,
-        )
+    carry, bufs = _record_loop(cfg, carry, bufs, step_recorded, step,
+                               draw if (feats.noise or feats.random_disturbance) else None)
     # the final state's record
     _, rec = outputs(carry)
     bufs = jax.tree.map(lambda b, r: b.at[n_rec].set(r), bufs, rec)
@@ -961,8 +973,13 @@ def simulate_lanes_flat(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig
                         in_axes=(leaf_axes,) + rest_axes)
 
     c0 = per_member(initial_carry, 0)(leaves, plant0)
-    to_lanes = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
-    from_lanes = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
+
+    def to_lanes(x):
+        return jnp.moveaxis(x, 0, -1)
+
+    def from_lanes(x):
+        return jnp.moveaxis(x, -1, 0)
+
     cs0 = jax.tree.map(to_lanes, c0.cstate)
     member_cs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), c0.cstate)
     member_plant = jax.ShapeDtypeStruct(plant0.shape[1:], dtype)
@@ -1039,39 +1056,12 @@ def simulate_lanes_flat(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig
     bufs = jax.tree.map(lambda s: jnp.zeros((R,) + s.shape, s.dtype), rec_shape)
     re = cfg.record_every
 
-    def record(carry, i, drawn=None):
-        """Record, then advance record_every steps; drawn: their inputs, leaves (re, ..., B)."""
-        st, bufs = carry
-
-        def at(j):
-            return None if drawn is None else jax.tree.map(lambda a: a[j], drawn)
-
-        st, rec = advance(st, at(0))
-        bufs = jax.tree.map(lambda b, r: jax.lax.dynamic_update_index_in_dim(b, r, i, 0), bufs, rec)
-        if re > 1:
-            st = jax.lax.fori_loop(1, re, lambda j, s: advance(s, at(j))[0], st)
-        return st, bufs
-
-    unroll = max(1, cfg.unroll)
+    state, bufs = _record_loop(
+        cfg, state, bufs, advance, lambda st, dr: advance(st, dr)[0],
+        (lambda st, step0, m: draw(step0, st[0], m)) if random else None)
+    last = None
     if random:
-        per = _chunk_records(cfg.n_records, re)
-
-        def chunk(carry, ci):
-            st = carry[0]
-            drawn = draw(ci * (per * re), st[0], per * re)
-            drawn = jax.tree.map(lambda a: a.reshape((per, re) + a.shape[1:]), drawn)
-            idx = ci * per + jnp.arange(per, dtype=jnp.int32)
-            return jax.lax.scan(lambda c, x: (record(c, x[0], x[1]), None), carry,
-                                (idx, drawn), unroll=unroll)[0], None
-
-        (state, bufs), _ = jax.lax.scan(
-            chunk, (state, bufs), jnp.arange(cfg.n_records // per, dtype=jnp.int32))
         last = jax.tree.map(lambda x: x[0], draw(jnp.asarray(cfg.n_steps, jnp.int32), state[0], 1))
-    else:
-        (state, bufs), _ = jax.lax.scan(lambda c, i: (record(c, i), None), (state, bufs),
-                                        jnp.arange(cfg.n_records, dtype=jnp.int32),
-                                        unroll=unroll)
-        last = None
     _, rec = advance(state, last)
     bufs = jax.tree.map(lambda b, r: b.at[cfg.n_records].set(r), bufs, rec)
     bufs = jax.tree.map(from_lanes, bufs)  # (B, R, ...)
@@ -1113,7 +1103,7 @@ def _lanes_sharded(cfg: SimConfig, features: Features, flags, n_devices: int):
     mesh = Mesh(np.array(jax.devices()[:n_devices]), ("batch",))
 
     def run(system, plant0, keys):
-        leaves, tree = jax.tree.flatten(system)
+        tree = jax.tree.structure(system)
         spec = jax.tree.unflatten(tree, [PartitionSpec("batch") if f else PartitionSpec()
                                          for f in flags])
         inner = jax.shard_map(
