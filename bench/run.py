@@ -33,20 +33,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# phalanx.simulate sets XLA_FLAGS on import: before anything runs on JAX's backend.
-import phalanx.simulate as sim
-from phalanx.actuators import ideal_actuators
+# phalanx.sim.core sets XLA_FLAGS on import: before anything runs on JAX's backend.
+import phalanx.sim.core as sim
+from phalanx.model.actuators import ideal_actuators
 from phalanx.controllers import FeedbackLinearization
-from phalanx.events import no_disturbance, no_failures
-from phalanx.formations import (
+from phalanx.model.events import no_disturbance, no_failures
+from phalanx.model.formations import (
     distance_table,
     lattice_points,
     polynomial_formation,
     regular_polygon,
     sparse_formation,
 )
-from phalanx.robots import RobotParams
-from phalanx.sensing import sensing_from_snr
+from phalanx.model.robots import RobotParams
+from phalanx.model.sensing import sensing_from_snr
 
 jax.config.update("jax_enable_x64", True)
 
@@ -128,7 +128,7 @@ def build_example1(dtype=jnp.float64, poses=PAPER_POSES):
 
 def build_example2():
     """Example II from examples/paper/example2.toml: (System, plant0, key, cfg) or raises."""
-    from phalanx.scenario import build, load_scenario
+    from phalanx.config.scenario import build, load_scenario
 
     s = load_scenario(str(ROOT / "examples" / "paper" / "example2.toml"))
     b = build(s)
@@ -235,16 +235,16 @@ def bench_example1(args):
 COLD_SCRIPT = r"""
 import time
 t0 = time.perf_counter()
-import phalanx.simulate as sim
+import phalanx.sim.core as sim
 import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp, numpy as np
-from phalanx.actuators import ideal_actuators
+from phalanx.model.actuators import ideal_actuators
 from phalanx.controllers import FeedbackLinearization
-from phalanx.events import no_disturbance, no_failures
-from phalanx.formations import distance_table, polynomial_formation, regular_polygon
-from phalanx.robots import RobotParams
-from phalanx.sensing import sensing_from_snr
+from phalanx.model.events import no_disturbance, no_failures
+from phalanx.model.formations import distance_table, polynomial_formation, regular_polygon
+from phalanx.model.robots import RobotParams
+from phalanx.model.sensing import sensing_from_snr
 P = np.array([[0.6, -0.8, 0.3], [0.9, 0.4, 2.0], [-1.0, 1.0, -0.8], [-0.5, -0.2, 1.2], [0.1, 0.9, -2.5], [-0.7, -0.9, 0.5]])
 o = jnp.ones(6)
 rob = RobotParams(0.2 * o, 1.0 * o, 0.1 * o)
@@ -384,7 +384,7 @@ def _batch_throughput(system, plant_b, cfg, sizes, reps, label):
 BATCH2_SCRIPT = r"""
 import json, sys
 sys.path.insert(0, {here!r})
-import phalanx.simulate as sim
+import phalanx.sim.core as sim
 sim.configure_xla_cpu(devices=2)
 import run as bench
 import jax

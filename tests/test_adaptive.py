@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phalanx.actuators import ideal_actuators
+from phalanx.model.actuators import ideal_actuators
 from phalanx.controllers.adaptive_fuzzy import (
     AdaptiveFuzzy,
     AdaptiveState,
@@ -27,13 +27,13 @@ from phalanx.controllers.adaptive_fuzzy import (
 )
 from phalanx.controllers.base import Signals
 from phalanx.controllers.feedback_linearization import ErrorState
-from phalanx.events import Failures, no_disturbance, no_failures
-from phalanx.formations import distance_table, polynomial_formation, regular_polygon
-from phalanx.fuzzy import basis_matrix, paper_g_basis
-from phalanx.lookahead import input_matrix
-from phalanx.robots import RobotParams
-from phalanx.sensing import Measurement, sensing_from_snr, true_measurement
-from phalanx.simulate import SimConfig, System, simulate_jit
+from phalanx.model.events import Failures, no_disturbance, no_failures
+from phalanx.model.formations import distance_table, polynomial_formation, regular_polygon
+from phalanx.model.fuzzy import basis_matrix, paper_g_basis
+from phalanx.model.lookahead import input_matrix
+from phalanx.model.robots import RobotParams
+from phalanx.model.sensing import Measurement, sensing_from_snr, true_measurement
+from phalanx.sim.core import SimConfig, System, simulate_jit
 
 PI = np.pi
 POSES = np.array([[0.6, -0.8, 0.3], [0.9, 0.4, 2.0], [-1.0, 1.0, -0.8],

@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import phalanx.simulate  # noqa: F401 - sets its XLA options before the backend starts
+import phalanx.sim.core  # noqa: F401 - sets its XLA options before the backend starts
 from phalanx.arrays import const, full, prng_key
-from phalanx.scenario import build, load_scenario
+from phalanx.config.scenario import build, load_scenario
 
 
 @contextlib.contextmanager

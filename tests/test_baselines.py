@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phalanx.actuators import (
+from phalanx.model.actuators import (
     Actuators,
     apply_actuators,
     body_input,
@@ -18,11 +18,11 @@ from phalanx.actuators import (
 )
 from phalanx.controllers.fuzzy_smc import FuzzySMC, rule_strengths, swarm_inputs
 from phalanx.controllers.kinematic import limit_velocity
-from phalanx.controllers.registry import parse_controller
-from phalanx.robots import PRESETS, unicycle_dynamics
-from phalanx.scenario import build, scenario_from_dict
-from phalanx.sensing import true_measurement
-from phalanx.simulate import simulate_jit
+from phalanx.config.controllers import parse_controller
+from phalanx.model.robots import PRESETS, unicycle_dynamics
+from phalanx.config.scenario import build, scenario_from_dict
+from phalanx.model.sensing import true_measurement
+from phalanx.sim.core import simulate_jit
 
 # Shared by test_compare.py (same settings, so compiled loops are reused in one session).
 DURATION, DT, RECORD = 6.0, 0.01, 10

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import phalanx
-from phalanx import batch
-from phalanx.scenario import build, scenario_from_dict
+from phalanx.studies import batch
+from phalanx.config.scenario import build, scenario_from_dict
 
 SMALL = {
     "name": "small",

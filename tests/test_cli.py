@@ -9,7 +9,7 @@ EX1 = Path("examples/paper/example1.toml").read_text()
 
 
 def phalanx(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "phalanx.cli", *args], capture_output=True, text=True, cwd=cwd)
+    return subprocess.run([sys.executable, "-m", "phalanx.cli.app", *args], capture_output=True, text=True, cwd=cwd)
 
 
 def test_run_writes_result_metrics_and_figures(tmp_path):

@@ -1,7 +1,7 @@
 """Every error a user can cause: one line on stderr, exit code 2, no traceback; --debug
 shows the traceback.
 
-Most cases call the entry point in-process (``phalanx.cli.main``, exactly what the
+Most cases call the entry point in-process (``phalanx.cli.app.main``, exactly what the
 ``phalanx`` script runs); two run the installed script in a subprocess.
 """
 
@@ -17,8 +17,8 @@ jax.config.update("jax_enable_x64", True)
 import pytest
 
 import phalanx
-from phalanx.cli import main
-from phalanx.scenario import load_scenario_dict
+from phalanx.cli.app import main
+from phalanx.config.scenario import load_scenario_dict
 
 EXAMPLE1 = files("phalanx") / "paper_examples" / "example1.toml"
 
@@ -135,7 +135,7 @@ def test_debug_shows_the_traceback(tmp_path, capsys):
 
 def _script():
     exe = Path(sys.executable).parent / "phalanx"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "phalanx.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "phalanx.cli.app"]
 
 
 def test_installed_script_one_line_and_debug(tmp_path):
@@ -150,7 +150,7 @@ def test_installed_script_one_line_and_debug(tmp_path):
 def test_every_command_has_help(capsys):
     import typer.main
 
-    from phalanx.cli import app
+    from phalanx.cli.app import app
 
     names = sorted(typer.main.get_command(app).commands)
     assert {"run", "validate", "reproduce", "plot", "animate"} <= set(names)

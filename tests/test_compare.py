@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from phalanx.compare import (
+from phalanx.studies.compare import (
     Case,
     CompareError,
     Variant,
@@ -81,7 +81,7 @@ def test_compare_gives_a_row_per_controller_and_writes_files(scenario_file, tmp_
 
 
 def test_plant_scaling_keeps_the_nominal_model_except_for_the_oracle(scenario_file):
-    from phalanx.scenario import load_scenario_dict
+    from phalanx.config.scenario import load_scenario_dict
 
     data = load_scenario_dict(scenario_file)
     case = Case("heavy", "cmp_check", Variant(name="m +50%", plant_m_scale=1.5), data)
@@ -95,7 +95,7 @@ def test_plant_scaling_keeps_the_nominal_model_except_for_the_oracle(scenario_fi
 
 
 def test_variants_run_as_one_batch(scenario_file):
-    from phalanx.scenario import load_scenario_dict
+    from phalanx.config.scenario import load_scenario_dict
 
     cases = make_cases([("cmp_check", load_scenario_dict(scenario_file))],
                        [Variant(name="m +50%", plant_m_scale=1.5)])
@@ -128,7 +128,7 @@ plant_m_scale = 1.5
 def test_unknown_controller_is_a_one_line_error(scenario_file, tmp_path, capsys, monkeypatch):
     with pytest.raises(CompareError, match="unknown controller 'nope'"):
         resolve_controllers(["pd_gradient", "nope"])
-    from phalanx import cli
+    from phalanx.cli.app import app as cli
 
     monkeypatch.setattr(sys, "argv", ["phalanx", "compare", str(scenario_file),
                                       "--controllers", "kinematic,nope", "--out",
@@ -141,7 +141,7 @@ def test_unknown_controller_is_a_one_line_error(scenario_file, tmp_path, capsys,
 
 
 def test_complexity_rules_flat_for_the_proposed_and_8n_for_smc(tmp_path):
-    from phalanx.complexity import (
+    from phalanx.studies.complexity import (
         PROPOSED,
         SMC,
         available_kinds,

@@ -13,7 +13,7 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper" / "examp
 
 def _run(out: Path, env: dict) -> tuple[dict, str]:
     r = subprocess.run(
-        [sys.executable, "-m", "phalanx.cli", "run", str(EXAMPLE), "-q", "--json", "-o", str(out)],
+        [sys.executable, "-m", "phalanx.cli.app", "run", str(EXAMPLE), "-q", "--json", "-o", str(out)],
         capture_output=True, text=True, env=env, check=False,
     )
     assert r.returncode == 0, r.stderr
@@ -35,7 +35,7 @@ def test_second_run_uses_the_cache_and_gives_the_same_result(tmp_path):
 
 
 def test_switched_off_and_users_own_cache_respected(tmp_path, monkeypatch):
-    from phalanx import compile_cache
+    from phalanx.cli import compile_cache
 
     monkeypatch.setenv("PHALANX_COMPILE_CACHE", "0")
     assert compile_cache.enable() is None

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from phalanx.formations import (
+from phalanx.model.formations import (
     PotentialFormation,
     autodiff_gradient_rate,
     distance_table,

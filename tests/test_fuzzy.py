@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phalanx.fuzzy import (
+from phalanx.model.fuzzy import (
     FuzzyBasis,
     RuleGrid,
     basis_matrix,
@@ -223,7 +223,7 @@ def test_validation_errors_name_the_culprit():
     _one_line_error(lambda: fuzzy_set("a", "x", "sigmoid", 1.0), "takes 2 parameters")
     _one_line_error(lambda: fuzzy_set("a", "x", "custom", 1.0), "needs fn")
     # an explicit validation also checks the parameter count of sets built by hand
-    from phalanx.fuzzy import FuzzySet
+    from phalanx.model.fuzzy import FuzzySet
 
     bad = FuzzyBasis(("x",), (FuzzySet("a", "x", "sigmoid", jnp.ones(3)),),
                      (RuleGrid(("x",), (("a",),)),))

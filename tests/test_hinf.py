@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from phalanx.controllers.adaptive_fuzzy import approximation_error, optimal_parameters
-from phalanx.hinf import hinf_criterion
+from phalanx.analysis.hinf import hinf_criterion
 from phalanx.runner import metrics_of, simulate_built
-from phalanx.scenario import build, load_scenario, scenario_from_dict
-from phalanx.sensing import true_measurement
+from phalanx.config.scenario import build, load_scenario, scenario_from_dict
+from phalanx.model.sensing import true_measurement
 
 
 @pytest.fixture(scope="module")

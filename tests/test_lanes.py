@@ -1,4 +1,4 @@
-"""Batches on lanes (phalanx.lanes) against vmap, and the float64 sin/cos of phalanx.fastmath."""
+"""Batches on lanes (phalanx.sim._fast.lanes) against vmap, and the float64 sin/cos of phalanx.sim._fast.fastmath."""
 
 from __future__ import annotations
 
@@ -9,9 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import phalanx.simulate as sim
-from phalanx import fastmath, lanes
-from phalanx.scenario import build, load_scenario
+import phalanx.sim.core as sim
+from phalanx.sim._fast import fastmath
+from phalanx.sim._fast import lanes
+from phalanx.config.scenario import build, load_scenario
 
 EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples", "paper")
 
@@ -147,7 +148,7 @@ def test_lanes_batch_matches_vmap(loop):
 
 def test_lanes_noise_and_random_disturbance_match_vmap():
     # measurement noise at 20 dB and a random disturbance: the same draws on both paths
-    from phalanx.sensing import sensing_from_snr
+    from phalanx.model.sensing import sensing_from_snr
 
     sb, pb = _example1_batch(4)
     sens = sensing_from_snr(20.0)
@@ -216,7 +217,7 @@ def _sorted_potential(z, d):
 
 
 def test_simulate_batch_falls_back_where_lanes_cannot_run(monkeypatch):
-    from phalanx.formations import PotentialFormation
+    from phalanx.model.formations import PotentialFormation
 
     built = build(load_scenario(os.path.join(EXAMPLES, "example1.toml")))
     form = built.system.formation

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from phalanx import render_worker as rw
-from phalanx.cli import run_to_folder
-from phalanx.render_worker import output_pieces
+from phalanx.cli import render_worker as rw
+from phalanx.cli.app import run_to_folder
+from phalanx.cli.render_worker import output_pieces
 
 EX1 = Path("examples/paper/example1.toml").read_text()
 
@@ -16,7 +16,7 @@ EX1 = Path("examples/paper/example1.toml").read_text()
 def short_scenario(tmp_path):
     p = tmp_path / "short.toml"
     p.write_text(EX1.replace("duration = 30.0", "duration = 2.0"))
-    from phalanx.scenario import load_scenario
+    from phalanx.config.scenario import load_scenario
 
     return load_scenario(p)
 
@@ -43,7 +43,7 @@ def test_split_balances_costs_and_keeps_order():
 
 
 def test_figure_names_are_the_plotting_figures():
-    from phalanx.plotting import FIGURES
+    from phalanx.io.plotting import FIGURES
 
     assert rw.FIGURE_NAMES == tuple(FIGURES)
 
@@ -158,7 +158,7 @@ def test_not_started_where_it_cannot_help(monkeypatch):
 
 
 def test_pieces_follow_the_outputs_asked_for():
-    from phalanx.scenario import Outputs
+    from phalanx.config.scenario import Outputs
 
     assert output_pieces(Outputs(plots=False, report=False)) == []
     assert output_pieces(Outputs(plots=False, report=True, animation=True)) == [
@@ -199,7 +199,7 @@ def test_a_failure_in_the_main_process_keeps_the_data(tmp_path, monkeypatch):
     out.mkdir()
     with rw.RenderPool.start(1) as pool, pytest.raises(RuntimeError, match="failed"):
         run_to_folder(s, out, pool=pool)
-    from phalanx.results import load_result
+    from phalanx.io.results import load_result
 
     assert load_result(out / "result.nc").dataset.sizes["time"] == 201
     assert (out / "metrics.json").exists()

@@ -26,8 +26,8 @@ jax.config.update("jax_enable_x64", True)
 import pytest
 
 import phalanx
-from phalanx.cli import main, run_to_folder
-from phalanx.scenario import load_scenario_dict
+from phalanx.cli.app import main, run_to_folder
+from phalanx.config.scenario import load_scenario_dict
 
 EXAMPLE1 = files("phalanx") / "paper_examples" / "example1.toml"
 FLAGS = [
@@ -235,7 +235,7 @@ def test_report_escapes_everything_from_the_scenario(run_folder):
 
 
 def test_scenario_as_run_loads_back(run_folder):
-    from phalanx.report import scenario_toml
+    from phalanx.io.report import scenario_toml
 
     res = phalanx.load_result(run_folder / "result.nc")
     text = scenario_toml(res.scenario)
@@ -282,7 +282,7 @@ def test_paper_claims_of_the_three_examples():
     import numpy as np
     import xarray as xr
 
-    from phalanx.report import compare_with_paper, paper_claim_for, potential_settling_time
+    from phalanx.io.report import compare_with_paper, paper_claim_for, potential_settling_time
 
     assert paper_claim_for({"paper_figure": "Fig. 3"}).example == "Example I"
     assert paper_claim_for({"paper_figure": "Figs. 4a, b"}).figure == "Fig. 4"

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import linalg
 
-from phalanx.riccati import btp, error_matrices, riccati_residual, solve_riccati
+from phalanx.model.riccati import btp, error_matrices, riccati_residual, solve_riccati
 
 
 def test_error_matrices_are_the_kronecker_products():

@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import phalanx.simulate as sim
+import phalanx.sim.core as sim
 from phalanx.runner import once, simulate_built
-from phalanx.scenario import build, load_scenario
+from phalanx.config.scenario import build, load_scenario
 
 
 def test_looped_step_is_rk4_on_a_linear_system():

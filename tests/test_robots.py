@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phalanx.lookahead import (
+from phalanx.model.lookahead import (
     body_from_lookahead,
     drift,
     h_term,
@@ -14,8 +14,8 @@ from phalanx.lookahead import (
     lookahead_point,
     lookahead_velocity,
 )
-from phalanx.robots import unicycle_dynamics, wrap_angle
-from phalanx.simulate import rk4_step
+from phalanx.model.robots import unicycle_dynamics, wrap_angle
+from phalanx.sim.core import rk4_step
 
 RNG = np.random.default_rng(1234)
 STATES = [jnp.asarray(np.r_[RNG.normal(size=2), RNG.uniform(-np.pi, np.pi), RNG.normal(size=2)]) for _ in range(8)]

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from phalanx.errors import ScenarioError
-from phalanx.scenario import load_scenario
+from phalanx.config.scenario import load_scenario
 
 EX1 = Path("examples/paper/example1.toml").read_text()
 
@@ -68,13 +68,13 @@ def test_example_file_is_valid():
 @pytest.mark.parametrize("case", ["negative mass", "bad toml", "empty file"])
 def test_cli_validate_exit_code_and_no_traceback(tmp_path, case):
     p = write(tmp_path, CASES[case][0])
-    r = subprocess.run([sys.executable, "-m", "phalanx.cli", "validate", str(p)], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "validate", str(p)], capture_output=True, text=True)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_cli_missing_file_exit_code(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "phalanx.cli", "run", str(tmp_path / "x.toml"), "--out", str(tmp_path)],
+    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "run", str(tmp_path / "x.toml"), "--out", str(tmp_path)],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "no such file" in r.stderr

@@ -1,11 +1,11 @@
-"""Measurement noise: the SNR as defined in phalanx.sensing, measured to within 0.5 dB."""
+"""Measurement noise: the SNR as defined in phalanx.model.sensing, measured to within 0.5 dB."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phalanx.sensing import measure, sensing_from_snr, true_measurement
+from phalanx.model.sensing import measure, sensing_from_snr, true_measurement
 
 
 @pytest.mark.parametrize("snr_db", [10.0, 20.0, 30.0])

@@ -8,7 +8,7 @@ import pytest
 from scipy.linalg import expm
 
 import phalanx
-from phalanx.scenario import scenario_from_dict
+from phalanx.config.scenario import scenario_from_dict
 
 EX1 = {
     "name": "ex1",

@@ -14,13 +14,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import phalanx.simulate as sim
-from phalanx.actuators import Actuators, ideal_actuators
+import phalanx.sim.core as sim
+from phalanx.model.actuators import Actuators, ideal_actuators
 from phalanx.controllers import FeedbackLinearization
-from phalanx.events import no_disturbance, no_failures
-from phalanx.formations import distance_table, polynomial_formation, regular_polygon
-from phalanx.robots import RobotParams
-from phalanx.sensing import sensing_from_snr
+from phalanx.model.events import no_disturbance, no_failures
+from phalanx.model.formations import distance_table, polynomial_formation, regular_polygon
+from phalanx.model.robots import RobotParams
+from phalanx.model.sensing import sensing_from_snr
 
 
 def _example1(poses, actuators=None):

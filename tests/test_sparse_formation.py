@@ -8,11 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phalanx import simulate as sim
-from phalanx.actuators import ideal_actuators
+from phalanx.sim import core as sim
+from phalanx.model.actuators import ideal_actuators
 from phalanx.controllers import FeedbackLinearization
-from phalanx.events import Disturbance, Failures, no_disturbance, no_failures
-from phalanx.formations import (
+from phalanx.model.events import Disturbance, Failures, no_disturbance, no_failures
+from phalanx.model.formations import (
     SparseFormation,
     autodiff_gradient_rate,
     distance_table,
@@ -21,8 +21,8 @@ from phalanx.formations import (
     regular_polygon,
     sparse_formation,
 )
-from phalanx.robots import RobotParams
-from phalanx.sensing import measure, sensing_from_snr
+from phalanx.model.robots import RobotParams
+from phalanx.model.sensing import measure, sensing_from_snr
 
 
 def _random_state(n, seed):

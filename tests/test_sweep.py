@@ -20,8 +20,8 @@ import pytest
 import xarray as xr
 
 import phalanx
-from phalanx.scenario import scenario_from_dict
-from phalanx.sweep import (
+from phalanx.config.scenario import scenario_from_dict
+from phalanx.studies.sweep import (
     HOOK_KILL,
     HOOK_PAUSE,
     SweepError,
@@ -99,7 +99,7 @@ def test_bad_sweeps_fail_with_one_line(change, expected):
 def test_cli_reports_a_bad_axis_in_one_line(tmp_path):
     f = tmp_path / "bad.toml"
     f.write_text(TINY.read_text().replace('field = "sensing.snr_db"', 'field = "sensing.snr"'))
-    r = subprocess.run([sys.executable, "-m", "phalanx.cli", "sweep", str(f), "--out", str(tmp_path / "o")],
+    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "sweep", str(f), "--out", str(tmp_path / "o")],
                        check=False, capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
@@ -147,7 +147,7 @@ def test_axis_forms_and_multi_field_axis():
 
 
 def test_base_file_is_relative_to_the_sweep_file_and_overrides_apply(tmp_path):
-    from phalanx.sweep import load_sweep_file
+    from phalanx.studies.sweep import load_sweep_file
 
     (tmp_path / "scenarios").mkdir()
     (tmp_path / "sweeps").mkdir()
@@ -166,7 +166,7 @@ def test_base_file_is_relative_to_the_sweep_file_and_overrides_apply(tmp_path):
 def test_progress_rate_is_the_workers_throughput():
     import io
 
-    from phalanx.sweep import Progress
+    from phalanx.studies.sweep import Progress
 
     out = io.StringIO()
     p = Progress(100, 20, quiet=False, stream=out, workers=2)
@@ -254,10 +254,10 @@ def test_sweep_report(swept, tmp_path):
             "success_sensing.snr_db_x_failed_robot.png"} <= names
     table = pd.read_csv(out / "report" / "summary.csv")
     assert len(table) == 4 and table["runs"].sum() == 8
-    r = subprocess.run([sys.executable, "-m", "phalanx.cli", "sweep-report", str(out), "--quiet"],
+    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "sweep-report", str(out), "--quiet"],
                        check=False, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    r = subprocess.run([sys.executable, "-m", "phalanx.cli", "sweep-report", str(tmp_path)],
+    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "sweep-report", str(tmp_path)],
                        check=False, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "not a sweep output folder" in r.stderr
 
@@ -280,7 +280,7 @@ def test_rerun_needs_resume_and_resume_of_a_finished_sweep_does_nothing(swept):
 
 def test_sigkill_half_way_then_resume(tmp_path, compile_cache):
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "phalanx.cli", "sweep", str(TINY), "--out", str(out),
+    cmd = [sys.executable, "-m", "phalanx.cli.app", "sweep", str(TINY), "--out", str(out),
            "--compile-cache", compile_cache]
     env = dict(os.environ, **{HOOK_PAUSE: "2"})
     proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,

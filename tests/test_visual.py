@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 import phalanx
-from phalanx.cli import main
-from phalanx.scenario import load_scenario_dict
+from phalanx.cli.app import main
+from phalanx.config.scenario import load_scenario_dict
 
 EXAMPLE1 = files("phalanx") / "paper_examples" / "example1.toml"
 
@@ -64,7 +64,7 @@ def cli(capsys, *args):
 
 
 def test_frame_plan_bounds_long_runs():
-    from phalanx.animation import frame_plan
+    from phalanx.io.animation import frame_plan
 
     idx, fps, length = frame_plan(3001, 30.0, fps=20, max_frames=100)
     assert len(idx) == 100 and idx[0] == 0 and idx[-1] == 3000
@@ -80,7 +80,7 @@ def test_animate_gif_and_mp4_have_the_expected_frames(result, tmp_path):
     import imageio_ffmpeg
     from PIL import Image
 
-    from phalanx.animation import animate
+    from phalanx.io.animation import animate
 
     gif = animate(result, tmp_path / "a.gif", fps=10, duration=1.2, size=320)
     assert gif.n_frames == 12 and gif.fps == 10 and gif.frame_times[-1] == pytest.approx(2.0)
@@ -116,8 +116,8 @@ def _pixel(renderer, x, y):
 
 
 def test_frames_show_robots_target_and_failures(failed_result):
-    from phalanx.animation import FrameRenderer
-    from phalanx.plotting import FAILED_COLOR, fitted_target_ring, robot_color
+    from phalanx.io.animation import FrameRenderer
+    from phalanx.io.plotting import FAILED_COLOR, fitted_target_ring, robot_color
 
     ds = failed_result.dataset
     r = FrameRenderer(ds, size=480)
@@ -158,7 +158,7 @@ def matplotlib_rgb(color):
 
 
 def test_bad_animation_options_are_one_line_errors(result, tmp_path):
-    from phalanx.animation import AnimationError, animate
+    from phalanx.io.animation import AnimationError, animate
 
     for kw, word in (({"fps": 0}, "fps"), ({"size": 20}, "size"), ({"until": -1.0}, "until"),
                      ({"duration": -2.0}, "duration"), ({"max_frames": 0}, "max_frames")):
@@ -173,13 +173,13 @@ def test_bad_animation_options_are_one_line_errors(result, tmp_path):
 
 def test_plot_redraws_every_figure_from_the_file_without_rerunning(result_file, tmp_path, capsys, monkeypatch):
     import phalanx.runner
-    import phalanx.simulate
+    import phalanx.sim.core
 
     def no_run(*a, **k):
         raise AssertionError("phalanx plot must not simulate")
 
     monkeypatch.setattr(phalanx.runner, "run", no_run)
-    monkeypatch.setattr(phalanx.simulate, "simulate", no_run)
+    monkeypatch.setattr(phalanx.sim.core, "simulate", no_run)
     names = ["trajectory", "potential", "shape_error", "distances", "inputs", "speeds", "controller"]
     code, _, err = cli(capsys, "plot", result_file, "--out", tmp_path / "png")
     assert code == 0, err
@@ -198,7 +198,7 @@ def test_plot_redraws_every_figure_from_the_file_without_rerunning(result_file, 
 
 
 def test_svg_figures_are_reproducible(result, tmp_path):
-    from phalanx.plotting import write_all_figures
+    from phalanx.io.plotting import write_all_figures
 
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
@@ -211,7 +211,7 @@ def test_svg_figures_are_reproducible(result, tmp_path):
 def test_figures_have_units_legends_and_paper_labels(result, failed_result):
     import matplotlib.pyplot as plt
 
-    from phalanx.plotting import FIGURES
+    from phalanx.io.plotting import FIGURES
 
     for name, (fn, caption) in FIGURES.items():
         fig = fn(result.dataset)
@@ -234,7 +234,7 @@ def test_figures_have_units_legends_and_paper_labels(result, failed_result):
 
 
 def test_old_plotting_api_still_works(result, tmp_path):
-    from phalanx.plotting import plot_potential, plot_trajectory, write_run_figures
+    from phalanx.io.plotting import plot_potential, plot_trajectory, write_run_figures
 
     paths = write_run_figures(result.dataset, tmp_path)
     assert [p.name for p in paths] == ["trajectory.png", "potential.png"]
@@ -247,10 +247,11 @@ def test_old_plotting_api_still_works(result, tmp_path):
 
 
 def test_chunked_simulation_is_the_one_call_simulation():
-    from phalanx import progress, runner
-    from phalanx.scenario import build
+    from phalanx import runner
+    from phalanx.cli import progress
+    from phalanx.config.scenario import build
 
-    assert progress.chunking_supported(), "phalanx.progress no longer matches phalanx.simulate's loop state"
+    assert progress.chunking_supported(), "phalanx.cli.progress no longer matches phalanx.sim.core's loop state"
     s = short_example1(sensing={"snr_db": 20.0})  # noise: the PRNG keys must carry over too
     d = s.model_dump()
     d["simulation"]["record_every"] = 2
@@ -272,7 +273,7 @@ def test_chunked_simulation_is_the_one_call_simulation():
 def test_progress_bar_shows_simulated_time_and_rate():
     from rich.console import Console
 
-    from phalanx import progress
+    from phalanx.cli import progress
 
     assert progress.chunk_length(3000) == 30 and progress.chunk_length(7) is None
     buf = io.StringIO()
@@ -288,7 +289,7 @@ def test_progress_bar_shows_simulated_time_and_rate():
 
 
 def test_no_progress_bar_off_a_terminal(capsys):
-    from phalanx.cli import show_progress
+    from phalanx.cli.app import show_progress
 
     assert not show_progress()  # pytest captures stderr: not a terminal
     assert not show_progress(quiet=True) and not show_progress(as_json=True)

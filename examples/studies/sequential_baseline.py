@@ -21,10 +21,10 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 import pandas as pd
 
-from phalanx.batch import member_metrics
-from phalanx.scenario import build, scenario_from_dict
-from phalanx.simulate import simulate_jit
-from phalanx.sweep import load_sweep, load_sweep_file
+from phalanx.studies.batch import member_metrics
+from phalanx.config.scenario import build, scenario_from_dict
+from phalanx.sim.core import simulate_jit
+from phalanx.studies.sweep import load_sweep, load_sweep_file
 
 
 def main() -> None:

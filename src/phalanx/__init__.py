@@ -11,27 +11,27 @@ Float64 is used when a scenario asks for it (the default): :func:`run` enables
 ``jax_enable_x64`` for that; importing phalanx changes no JAX setting.
 """
 
-__version__ = "0.1.0"
+from phalanx._version import __version__
 
-from .errors import PhalanxError, ResultFileError, ScenarioError  # noqa: E402
-from .runner import run  # noqa: E402
-from .scenario import Scenario, build, load_scenario, scenario_from_dict  # noqa: E402
+from phalanx.errors import PhalanxError, ResultFileError, ScenarioError  # noqa: E402
+from phalanx.runner import run  # noqa: E402
+from phalanx.config.scenario import Scenario, build, load_scenario, scenario_from_dict  # noqa: E402
 
 # Heavier parts of the API, imported on first use (keeps ``import phalanx`` and the CLI fast).
 _LAZY = {
-    "Result": "phalanx.results",  # xarray: the command line imports it while XLA compiles
-    "load_result": "phalanx.results",
-    "plot_trajectory": "phalanx.plotting",
-    "plot_potential": "phalanx.plotting",
-    "write_all_figures": "phalanx.plotting",
-    "animate": "phalanx.animation",
-    "write_report": "phalanx.report",
-    "run_many": "phalanx.batch",
-    "run_sweep": "phalanx.sweep",
-    "load_sweep": "phalanx.sweep",
-    "compare_scenario": "phalanx.compare",
-    "write_comparison": "phalanx.compare",
-    "adaptation_study": "phalanx.adaptation_study",
+    "Result": "phalanx.io.results",  # xarray: the command line imports it while XLA compiles
+    "load_result": "phalanx.io.results",
+    "plot_trajectory": "phalanx.io.plotting",
+    "plot_potential": "phalanx.io.plotting",
+    "write_all_figures": "phalanx.io.plotting",
+    "animate": "phalanx.io.animation",
+    "write_report": "phalanx.io.report",
+    "run_many": "phalanx.studies.batch",
+    "run_sweep": "phalanx.studies.sweep",
+    "load_sweep": "phalanx.studies.sweep",
+    "compare_scenario": "phalanx.studies.compare",
+    "write_comparison": "phalanx.studies.compare",
+    "adaptation_study": "phalanx.studies.adaptation",
 }
 
 

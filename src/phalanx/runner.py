@@ -7,12 +7,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .scenario import BuiltRun, Scenario, build, load_scenario
+from phalanx.config.scenario import BuiltRun, Scenario, build, load_scenario
 
 if TYPE_CHECKING:  # imported when a run ends (see below)
-    from .results import Result
+    from phalanx.io.results import Result
 
-# (phalanx.results, and with it xarray, is imported when a run ends: the command line
+# (phalanx.io.results, and with it xarray, is imported when a run ends: the command line
 # imports it while XLA compiles the run)
 
 # Extra metrics by controller kind: fn(built, traj) -> dict (e.g. the H-infinity criterion (46)).
@@ -20,7 +20,7 @@ EXTRA_METRICS: dict[str, object] = {}
 
 
 def metrics_of(built: BuiltRun, traj) -> dict:
-    from .metrics import compute_metrics
+    from phalanx.analysis.metrics import compute_metrics
 
     nv = max(int(traj.n_valid), 1)
     cfg = built.cfg
@@ -55,7 +55,7 @@ def simulate_built(built: BuiltRun):
     """Compile (see :func:`once`) and run; returns (Trajectory, wall seconds incl. compilation)."""
     import jax
 
-    from .simulate import simulate_jit
+    from phalanx.sim.core import simulate_jit
 
     t0 = time.perf_counter()
     traj = simulate_jit(built.system, built.plant0, built.key, once(built.cfg))
@@ -79,14 +79,14 @@ def result_of(built: BuiltRun, traj, wall: float) -> Result:
     """The :class:`Result` of a simulated run: its metrics (with ``wall_time_s``) and dataset."""
     metrics = metrics_of(built, traj)
     metrics["wall_time_s"] = wall
-    from .results import Result, trajectory_to_dataset
+    from phalanx.io.results import Result, trajectory_to_dataset
 
     ds = trajectory_to_dataset(traj, built, metrics)
     return Result(ds, metrics)
 
 
 def _hinf(built, traj) -> dict:
-    from .hinf import hinf_criterion
+    from phalanx.analysis.hinf import hinf_criterion
 
     return hinf_criterion(built, traj)
 

@@ -10,7 +10,7 @@ and s = B^T P E (2,):
     phi_H' = -gamma1 zeta_H s^T                                    (- leak_H phi_H)     (43)
     phi_G' = +gamma2 zeta_G s u^T W / n(u)                (- leak_G (phi_G - phi_G(0)))  (44)
 
-P solves the Riccati-like equation (45) (:func:`phalanx.riccati.solve_riccati`). The plant
+P solves the Riccati-like equation (45) (:func:`phalanx.model.riccati.solve_riccati`). The plant
 is ``z'' = -H + G u`` with the corrected ``G = Gamma`` of (13) and ``H = omega (z'_y, -z'_x)``
 (design notes, section 4). The controller holds only its own model guess (``m_guess``,
 ``J_guess``) and the look-ahead distance ``L`` it uses; it is never handed the plant.
@@ -59,7 +59,7 @@ Example III: the same with 20 dB noise and robot 3 failed, 90 s):
 
 Not in the paper's proof: the leakage, the normalisation and the margin change (47)-(49)
 (leakage adds -sigma phi~^T (phi - phi_0), bounded but not sign-definite), so the bound
-(46) is checked on runs (:mod:`phalanx.hinf`), not guaranteed.
+(46) is checked on runs (:mod:`phalanx.analysis.hinf`), not guaranteed.
 
 Measured with the defaults (float64, CPU; see the tests and the report of this change):
 Example II final potential 1.5e-19 to 4.7e-19 and F < 1e-3 from 4.7 to 5.6 s for the
@@ -78,13 +78,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from ..arrays import const
-from ..fuzzy import FuzzyBasis, basis_matrix, basis_vector, h_inputs, paper_g_basis, paper_h_basis
-from ..lookahead import h_term, input_matrix
-from ..riccati import solve_riccati
-from ..sensing import Measurement
-from .base import Signals
-from .feedback_linearization import ERROR_STARTS, ErrorState, formation_error, init_error_state
+from phalanx.arrays import const
+from phalanx.model.fuzzy import FuzzyBasis, basis_matrix, basis_vector, h_inputs, paper_g_basis, paper_h_basis
+from phalanx.model.lookahead import h_term, input_matrix
+from phalanx.model.riccati import solve_riccati
+from phalanx.model.sensing import Measurement
+from phalanx.controllers.base import Signals
+from phalanx.controllers.feedback_linearization import ERROR_STARTS, ErrorState, formation_error, init_error_state
 
 LAWS = ("robust", "literal")
 G_STARTS = ("nominal", "zero")

@@ -8,7 +8,7 @@ A controller is an immutable pytree with two methods:
   ``state``) and a dict of per-robot diagnostics (arrays with leading axis N) that
   the simulator records.
 
-``meas`` is a :class:`phalanx.sensing.Measurement` (possibly noisy) and ``signals``
+``meas`` is a :class:`phalanx.model.sensing.Measurement` (possibly noisy) and ``signals``
 a :class:`Signals` computed from it: the formation gradient f and its rate f'. A
 controller is built from its own model parameters (e.g. a guess of m and J); it is
 never handed the plant, so it cannot read the true mass or inertia.
@@ -23,7 +23,7 @@ from typing import Any, NamedTuple, Protocol
 
 from jax import Array
 
-from ..sensing import Measurement
+from phalanx.model.sensing import Measurement
 
 
 class Signals(NamedTuple):

@@ -24,9 +24,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..lookahead import h_term, input_matrix_inverse
-from ..sensing import Measurement
-from .base import Signals
+from phalanx.model.lookahead import h_term, input_matrix_inverse
+from phalanx.model.sensing import Measurement
+from phalanx.controllers.base import Signals
 
 ERROR_STARTS = ("paper", "zero")
 

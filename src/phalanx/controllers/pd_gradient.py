@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..sensing import Measurement
-from .base import Signals
+from phalanx.model.sensing import Measurement
+from phalanx.controllers.base import Signals
 
 SCALINGS = ("model", "none")
 

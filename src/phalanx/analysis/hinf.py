@@ -1,0 +1,117 @@
+"""The H-infinity criterion (46), evaluated on a run of the adaptive fuzzy controller.
+
+    sum_i int_0^T E_i^T Q E_i dt
+        <= sum_i [E_i(0)^T P E_i(0) + |phi~_Hi(0)|^2 / gamma1 + |phi~_Gi(0)|^2 / gamma2]
+           + rho^2 sum_i int_0^T |w'_i|^2 dt                                          (46)
+
+(the paper's stray "tr" dropped). The simulator knows the plant, so it evaluates both sides:
+
+- E_i = [e1, e1', e2, e2'] from the TRUE states: e = z - z_ref + int f, e' = z' + f(z).
+- phi* (32)-(33) is fitted offline by least squares to the true H and G
+  (:func:`phalanx.controllers.adaptive_fuzzy.optimal_parameters`).
+- w' is the whole unmodelled input of the error dynamics (38),
+
+      B w' = E' - A E - B u_a(E) - B [(Hhat_t - Hhat*) - (Ghat_t - Ghat*) u],
+
+  with E'' computed from the plant, z'' = Gamma (u + d) + omega (-z'_y, z'_x). Without noise or
+  input nonlinearity this is exactly (34) + (41), w' = (Hhat* - H) + (G - Ghat*) u + G d; with
+  noise, saturation or a dead-zone their effect is in w' too, as the paper's d_i is meant to hold.
+- The G term of the right side uses the metric of the implemented law: the adaptation runs on
+  psi = phi_G S with S = diag(m, J/L) of the guess (when the controller scales its inputs), so
+  |phi~_G S|^2 / gamma2 is the term that (47) with that law makes decrease.
+
+Failed robots are not controlled and are left out of both sides (``hinf_robots`` says which
+were counted). The paper's proof assumes the literal law (44); with the normalised G update
+and the projection the bound is not guaranteed by the proof, so it is checked, not assumed:
+``hinf_ratio`` = lhs / rhs <= 1 when it holds.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _trapz(y: np.ndarray, t: np.ndarray) -> float:
+    return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t))) if len(t) > 1 else 0.0
+
+
+def hinf_criterion(built, traj, *, series: bool = False) -> dict:
+    """Left and right side of (46) and their ratio, for a run of the adaptive controller.
+
+    With ``series=True`` the result also holds the arrays ``t`` (R,), ``E`` (R, N, 4) and
+    ``w_prime`` (R, N, 2)."""
+    from phalanx.controllers.adaptive_fuzzy import optimal_parameters
+    from phalanx.model.fuzzy import basis_vector, h_inputs
+    from phalanx.model.lookahead import drift, input_matrix
+    from phalanx.model.riccati import error_matrices
+    from phalanx.model.sensing import true_measurement
+
+    cfg = built.scenario.controller_config()
+    ctrl = built.system.controller
+    nv = max(int(traj.n_valid), 2)
+    t = np.asarray(traj.t)[:nv]
+    plant = jnp.asarray(np.asarray(traj.plant)[:nv])
+    u_cmd = np.asarray(traj.u_cmd)[:nv]
+    u = jnp.asarray(np.asarray(traj.u)[:nv])
+    d = jnp.asarray(np.asarray(traj.d)[:nv])
+    aux = {k: np.asarray(v)[:nv] for k, v in traj.aux.items()}
+    rob = built.system.robots
+    m, J, L = (np.asarray(a) for a in (rob.m, rob.J, rob.L))
+    n = m.shape[0]
+
+    meas = jax.vmap(lambda p: true_measurement(p, rob.L))(plant)
+    f, fdot = jax.vmap(built.system.formation.gradient_rate)(meas.z, meas.zdot)
+    z, zd = np.asarray(meas.z), np.asarray(meas.zdot)
+    z_ref = np.zeros_like(z[0]) if ctrl.error_start == "paper" else z[0]
+    e = z - z_ref + aux["integral"]
+    ed = zd + np.asarray(f)
+    # plant acceleration of the look-ahead points
+    Gam = jax.vmap(jax.vmap(input_matrix))(plant[..., 2], *(jnp.broadcast_to(a, plant.shape[:2]) for a in (rob.m, rob.J, rob.L)))
+    drift_ = jax.vmap(jax.vmap(drift))(plant, jnp.broadcast_to(rob.L, plant.shape[:2]))
+    zdd = np.asarray(jnp.einsum("tnab,tnb->tna", Gam, u + d) + drift_)
+    edd = zdd + np.asarray(fdot)
+
+    E = np.stack([e[..., 0], ed[..., 0], e[..., 1], ed[..., 1]], axis=-1)  # (R, N, 4)
+    Q = cfg.Q_matrix()
+    P = np.asarray(ctrl.P)
+    _, B = error_matrices(cfg.k1, cfg.k2)
+    s = E @ (P @ B)  # (R, N, 2) = B^T P E
+    u_a = -s / cfg.r
+
+    phi_H_star, phi_G_star = optimal_parameters(m, J, L, h_basis=ctrl.h_basis, g_basis=ctrl.g_basis)
+    zeta_H = np.asarray(jax.vmap(jax.vmap(lambda a, b, c: basis_vector(ctrl.h_basis, h_inputs(a, b, c))))(
+        meas.z, meas.zdot, meas.theta))
+    zeta_G = np.asarray(jax.vmap(jax.vmap(lambda th: basis_vector(ctrl.g_basis, th[None])))(meas.theta))
+    H_star = np.einsum("tnk,nka->tna", zeta_H, phi_H_star)
+    G_star = np.einsum("tnk,nkab->tnab", zeta_G, phi_G_star)
+    w = (edd + cfg.k1 * ed + cfg.k2 * e - u_a
+         - (aux["Hhat"] - H_star) + np.einsum("tnab,tnb->tna", aux["Ghat"] - G_star, u_cmd))
+
+    fail = np.asarray(built.system.failures.fail_time)
+    alive = fail > t[-1]
+    lhs_i = np.array([_trapz(np.einsum("ta,ab,tb->t", E[:, i], Q, E[:, i]), t) for i in range(n)])
+    w2_i = np.array([_trapz(np.sum(w[:, i] ** 2, axis=-1), t) for i in range(n)])
+    phi_H0, phi_G0 = (np.asarray(a) for a in ctrl.initial_parameters(n))
+    S = np.asarray(ctrl.input_scale())
+    tH = np.sum((phi_H0 - phi_H_star) ** 2, axis=(1, 2)) / float(cfg.gamma1) if cfg.gamma1 > 0 else np.zeros(n)
+    tG = np.sum(((phi_G0 - phi_G_star) * S[:, None, None, :]) ** 2, axis=(1, 2, 3)) / float(cfg.gamma2) if cfg.gamma2 > 0 else np.zeros(n)
+    e0 = np.einsum("na,ab,nb->n", E[0], P, E[0])
+    lhs = float(np.sum(lhs_i[alive]))
+    init = float(np.sum((e0 + tH + tG)[alive]))
+    dist = float(cfg.rho**2 * np.sum(w2_i[alive]))
+    rhs = init + dist
+    out = {
+        "hinf_lhs": lhs,
+        "hinf_rhs": rhs,
+        "hinf_ratio": lhs / rhs if rhs > 0 else float("inf"),
+        "hinf_rhs_initial": init,
+        "hinf_rhs_disturbance": dist,
+        "hinf_w_rms": float(np.sqrt(np.sum(w2_i[alive]) / max(t[-1], 1e-12) / max(alive.sum(), 1))),
+        "hinf_robots": [int(i) + 1 for i in np.nonzero(alive)[0]],
+        "hinf_holds": bool(lhs <= rhs),
+    }
+    if series:
+        out.update(t=t, E=E, w_prime=w)
+    return out

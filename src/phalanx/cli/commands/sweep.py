@@ -1,0 +1,88 @@
+"""``phalanx sweep`` and ``phalanx sweep-report``: studies over seeds, noise, faults and gains.
+
+Heavy modules (JAX, dask, pandas, matplotlib) are imported inside the commands.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sweep")(sweep)
+    app.command("sweep-report")(sweep_report)
+
+
+def sweep(
+    sweep_file: Annotated[Path, typer.Argument(metavar="SWEEP.toml", help="Sweep TOML file.")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Output folder (default: runs/<sweep name>).")] = None,
+    scheduler: Annotated[str | None, typer.Option(
+        "--scheduler", help="Address of a running dask scheduler, tcp://HOST:PORT (default: a local cluster).")] = None,
+    workers: Annotated[int | None, typer.Option(
+        "--workers", "-w", help="Worker processes of the local cluster (default: one per core).")] = None,
+    batch_size: Annotated[int | None, typer.Option(
+        "--batch-size", "-b", help="Runs per task (default: the file's batch_size, else chosen).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue a sweep in OUT: skip the runs done.")] = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Validate and print the plan; run nothing.")] = False,
+    no_report: Annotated[bool, typer.Option("--no-report", help="Do not write the report at the end.")] = False,
+    compile_cache: Annotated[str, typer.Option(
+        "--compile-cache", help="Folder of JAX's persistent compilation cache on the workers ('none': off).")
+    ] = "~/.cache/phalanx/jax",
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+):
+    """Run a sweep: many variants of a scenario in batches on dask; a metrics table in OUT.
+
+    OUT gets sweep.json, plan.parquet, metrics/part-*.parquet (a row per run), optional
+    trajectories/*.nc and report/ (summary table and plots).
+    """
+    from phalanx.studies.sweep import load_sweep_file, make_tasks, run_sweep
+
+    plan = load_sweep_file(sweep_file)  # every variant validated before anything runs
+    if dry_run:
+        import os
+
+        bs = batch_size or plan.sweep.batch_size or plan.auto_batch_size(workers or os.cpu_count() or 1)
+        tasks = make_tasks(plan, bs)
+        typer.echo(
+            f"{sweep_file}: ok ({plan.sweep.name}: {plan.size} runs = "
+            + " x ".join(f"{len(v)} {k}" for k, v in plan.axis_values.items())
+            + (" x " if plan.axis_values else "")
+            + f"{len(plan.seeds)} seeds; {len(plan.groups)} shape group(s); {len(tasks)} tasks of up to {bs} runs)"
+        )
+        return
+    target = out or Path("runs") / plan.sweep.name
+    cache = None if compile_cache.lower() in ("none", "off", "") else compile_cache
+    if cache is None:
+        from phalanx.cli import compile_cache as cc
+
+        cc.keep_from_children()
+    outcome = run_sweep(
+        plan, target, scheduler=scheduler, workers=workers, batch_size=batch_size, resume=resume,
+        quiet=quiet, report=False if no_report else None, cache_dir=cache,
+    )
+    if outcome.failed_tasks:
+        typer.echo(
+            f"error: {len(outcome.failed_tasks)} tasks failed for good (first: {outcome.failed_tasks[0]}); "
+            f"run again with --resume --out {target} to retry their runs",
+            err=True,
+        )
+        raise typer.Exit(3)
+    if not quiet and outcome.report:
+        typer.echo(f"report: {target / 'report'}", err=True)
+
+
+def sweep_report(
+    folder: Annotated[Path, typer.Argument(metavar="DIR", help="Output folder of phalanx sweep.")],
+    metric: Annotated[str, typer.Option("--metric", "-m", help="Metric to plot against the axes.")] = "shape_error",
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+):
+    """Write a sweep's summary table and plots into DIR/report."""
+    from phalanx.studies.sweep.report import write_report
+
+    files = write_report(folder, metric=metric)
+    if not quiet:
+        typer.echo((folder / "report" / "summary.md").read_text())
+        typer.echo(f"wrote {len(files)} files in {folder / 'report'}", err=True)

@@ -1,0 +1,3 @@
+"""Pydantic schemas of what users write: ``scenario`` (scenario files and the System they
+build), ``controllers`` (each controller's keys and the registry of controller kinds),
+``adaptive`` (the adaptive fuzzy H-infinity controller's keys)."""

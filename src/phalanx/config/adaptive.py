@@ -1,0 +1,136 @@
+"""Scenario settings of the adaptive fuzzy H-infinity controller (``kind = "adaptive_fuzzy_hinf"``).
+
+Example (the defaults, i.e. Example II)::
+
+    [controller]
+    kind = "adaptive_fuzzy_hinf"
+    k1 = 15.0          # (27)
+    k2 = 4.0
+    gamma1 = 15.0      # (43)
+    gamma2 = 15.0      # (44)
+    r = 0.05           # (42), (45)
+    rho = 0.2          # (45), (46); needs 2 rho^2 >= r
+    Q = [1, 1, 1, 1]   # diagonal of Q in (45), or a full 4 x 4 table
+    law = "robust"     # or "literal": the paper as printed (zero start; it cannot move)
+    g_margin = 2.0     # phi_G(0) fits Gamma of (m/2, J/2) of the guess: a cautious start
+    leak_H = 1.0       # leakage [1/s] of phi_H to 0 and of phi_G to its start (default 1)
+    [controller.model] # the controller's rough guess of the robots (never the truth)
+    m_error = 0.5      # guess = 1.5 x the true mass
+    J_error = -0.5     # guess = 0.5 x the true inertia
+
+Other membership functions and rule grids: ``[controller.fuzzy_h]`` / ``[controller.fuzzy_g]``
+with ``sets = [{name, variable, kind, params}, ...]`` and ``groups = [{variables, sets}]``
+(see :mod:`phalanx.model.fuzzy`); the H basis has the inputs (z_x, z_y, zdot_x, zdot_y, theta),
+the G basis the input theta.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from phalanx.config.controllers import ControllerConfig, Gain, ModelGuess
+
+NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+class FuzzySetSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    variable: str
+    kind: Literal["sigmoid", "gaussian", "gaussian_k", "bell", "triangle", "trapezoid"]
+    params: list[Annotated[float, Field(allow_inf_nan=False)]]
+
+
+class RuleGridSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    variables: list[str]
+    sets: list[list[str]]
+
+
+class FuzzyBasisSpec(BaseModel):
+    """A rule base: its membership functions and rule grids (product inference)."""
+
+    model_config = ConfigDict(extra="forbid")
+    sets: list[FuzzySetSpec]
+    groups: list[RuleGridSpec]
+    normalize: bool = True
+
+    def build(self, variables: tuple[str, ...]):
+        from phalanx.model.fuzzy import FuzzyBasis, RuleGrid, fuzzy_set
+
+        return FuzzyBasis(
+            variables=variables,
+            sets=tuple(fuzzy_set(s.name, s.variable, s.kind, *s.params) for s in self.sets),
+            groups=tuple(RuleGrid(tuple(g.variables), tuple(tuple(x) for x in g.sets)) for g in self.groups),
+            angles=("theta",) if "theta" in variables else (),
+            normalize=self.normalize,
+        )
+
+
+class AdaptiveFuzzyConfig(ControllerConfig):
+    """Controller (31) with (42)-(44); see :mod:`phalanx.controllers.adaptive_fuzzy`."""
+
+    kind: Literal["adaptive_fuzzy_hinf"]
+    k1: Gain = 15.0
+    k2: Gain = 4.0
+    gamma1: NonNeg = 15.0
+    gamma2: NonNeg = 15.0
+    r: Gain = 0.05
+    rho: Gain = 0.2
+    Q: list[float] | list[list[float]] | None = None
+    D_H: Gain = 20.0
+    D_G: Gain | None = None
+    eps: NonNeg | None = None
+    pull: NonNeg = 10.0
+    law: Literal["robust", "literal"] = "robust"
+    g_margin: Gain = 2.0
+    g_start: Literal["nominal", "zero"] | None = None
+    leak_H: NonNeg | None = None
+    leak_G: NonNeg | None = None
+    normalize_g_update: bool | None = None
+    projection: bool | None = None
+    g_scaling: bool | None = None
+    error_start: Literal["paper", "zero"] = "paper"
+    model: ModelGuess = ModelGuess(m_error=0.5, J_error=-0.5)
+    fuzzy_h: FuzzyBasisSpec | None = None
+    fuzzy_g: FuzzyBasisSpec | None = None
+
+    def Q_matrix(self) -> np.ndarray:
+        if self.Q is None:
+            return np.eye(4)
+        q = np.asarray(self.Q, dtype=float)
+        return np.diag(q) if q.ndim == 1 else q
+
+    @model_validator(mode="after")
+    def _check(self):
+        from phalanx.model.fuzzy import G_VARIABLES, H_VARIABLES
+        from phalanx.model.riccati import solve_riccati
+
+        q = np.asarray(self.Q if self.Q is not None else np.ones(4), dtype=float)
+        if q.ndim == 1 and q.shape != (4,):
+            raise ValueError(f"Q has {q.size} entries: give the 4 diagonal entries or a 4 x 4 table")
+        solve_riccati(self.k1, self.k2, self.Q_matrix(), self.r, self.rho)  # one-line ValueError
+        if self.fuzzy_h is not None:
+            self.fuzzy_h.build(H_VARIABLES)
+        if self.fuzzy_g is not None:
+            self.fuzzy_g.build(G_VARIABLES)
+        return self
+
+    def build(self, *, m_true, J_true, L, n, dtype):
+        from phalanx.model.fuzzy import G_VARIABLES, H_VARIABLES
+        from phalanx.controllers.adaptive_fuzzy import adaptive_fuzzy
+
+        m, J = self.model.values(m_true, J_true)
+        return adaptive_fuzzy(
+            m, J, L, n=n, k1=self.k1, k2=self.k2, gamma1=self.gamma1, gamma2=self.gamma2,
+            Q=self.Q_matrix(), r=self.r, rho=self.rho, D_H=self.D_H, D_G=self.D_G, eps=self.eps,
+            pull=self.pull, law=self.law, g_margin=self.g_margin, g_start=self.g_start,
+            leak_H=self.leak_H, leak_G=self.leak_G, normalize_g_update=self.normalize_g_update,
+            projection=self.projection, g_scaling=self.g_scaling, error_start=self.error_start,
+            h_basis=self.fuzzy_h.build(H_VARIABLES) if self.fuzzy_h else None,
+            g_basis=self.fuzzy_g.build(G_VARIABLES) if self.fuzzy_g else None,
+            dtype=dtype,
+        )

@@ -1,0 +1,477 @@
+"""Figures of a run, like the paper's Figs 3-5, drawn from its saved result.
+
+Every function takes a run's :class:`xarray.Dataset` (``result.dataset``), a
+:class:`phalanx.io.results.Result`, or the path of a ``result.nc``, so any figure can be
+redrawn from a file without rerunning. The figures share one style (:data:`STYLE`,
+:func:`style`): SI units on every axis, a legend where there is more than one line,
+sizes that read in print (one column, about 15 cm) and on screen.
+
+=================  ===========================================================  ==============
+name               what                                                          paper
+=================  ===========================================================  ==============
+``trajectory``     paths of the robot centres, start (hollow) and end (filled)  Figs 3a-5a
+                   poses as differential-drive bodies, fitted target polygon
+``potential``      formation potential F(z(t)) (51) on a log axis                Figs 3b-5b
+``shape_error``    RMS shape error [m] with the settling threshold and time
+``distances``      every pair's distance |z_i - z_j| [m] with its target
+``inputs``         force F [N] and torque tau [N m] reaching each robot
+``speeds``         forward speed v [m/s] and turn rate omega [rad/s]
+``controller``     norms of the controller's recorded diagnostics (``ctrl_*``)
+=================  ===========================================================  ==============
+
+matplotlib's Agg backend is used (no screen needed).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.layout_engine import TightLayoutEngine
+from matplotlib.patches import Polygon
+
+from phalanx.model.geometry import fit_similarity
+
+STYLE = {
+    "figure.dpi": 110,
+    "savefig.dpi": 150,
+    "font.size": 10,
+    "axes.titlesize": 11,
+    "axes.labelsize": 10,
+    "legend.fontsize": 8,
+    "lines.linewidth": 1.4,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "legend.frameon": False,
+    "svg.hashsalt": "phalanx",  # reproducible SVG ids
+    "svg.fonttype": "path",
+    "pdf.fonttype": 42,  # TrueType in PDF: editable text
+}
+COLORS = plt.get_cmap("tab10").colors
+FAILED_COLOR = "0.55"
+#: robots beyond this count are summarised (median and range) instead of one line each
+MAX_ROBOT_LINES = 12
+
+
+@contextlib.contextmanager
+def style():
+    """Context manager applying phalanx's figure style (:data:`STYLE`)."""
+    with plt.rc_context(STYLE):
+        yield
+
+
+def warm_up() -> None:
+    """Draw a small figure nobody sees: the first figure of a process otherwise spends
+    about 0.12 s loading fonts and building the mathtext parser. Meant for a thread while
+    a run compiles (it touches no pyplot state and no rcParams)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(2, 2), dpi=50)
+    ax = fig.add_subplot()
+    ax.semilogy([0.0, 1.0], [1e-3, 1e2])
+    ax.set_xlabel(r"$\tau$ [N m]")
+    ax.set_title("warm-up", fontsize=STYLE["axes.titlesize"])
+    FigureCanvasAgg(fig).draw()
+
+
+def as_dataset(run):
+    """The :class:`xarray.Dataset` of a run given as a Dataset, a Result, or a result.nc path."""
+    if hasattr(run, "dataset") and hasattr(run, "metrics"):
+        return run.dataset
+    if isinstance(run, (str, Path)):
+        from phalanx.io.results import load_result
+
+        return load_result(run).dataset
+    return run
+
+
+def robot_color(i: int):
+    """Colour of robot i (0-based): tab10, cycled."""
+    return COLORS[i % len(COLORS)]
+
+
+# --- robot bodies -------------------------------------------------------------
+
+
+def _pose_transform(points: np.ndarray, x: float, y: float, theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return points @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+
+
+_BODY = np.array([[1.0, 0.0], [0.35, 0.6], [-0.7, 0.6], [-0.7, -0.6], [0.35, -0.6]])
+_WHEEL = np.array([[0.4, 0.0], [-0.4, 0.0], [-0.4, 0.25], [0.4, 0.25]])
+
+
+def robot_outline(x: float, y: float, theta: float, size: float) -> np.ndarray:
+    """Vertices (5, 2) [m] of a differential-drive body (a house shape pointing along theta).
+
+    x, y: centre of the wheel axle [m]; theta: heading [rad]; size: half-width [m].
+    """
+    return _pose_transform(_BODY * size, x, y, theta)
+
+
+def robot_wheels(x: float, y: float, theta: float, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (4, 2) [m] of the left and right wheels of the body of :func:`robot_outline`."""
+    left = _WHEEL + np.array([0.0, 0.62])
+    right = _WHEEL * np.array([1.0, -1.0]) + np.array([0.0, -0.62])
+    return (_pose_transform(left * size, x, y, theta), _pose_transform(right * size, x, y, theta))
+
+
+def draw_robot(ax, x, y, theta, size, color, *, filled=True, alpha=1.0, failed=False, zorder=3,
+               wheels=True):
+    """Draw one robot as an oriented body with its two wheels; failed robots get a cross."""
+    face = (FAILED_COLOR if failed else color) if filled else "none"
+    poly = Polygon(
+        robot_outline(x, y, theta, size), closed=True, facecolor=face,
+        edgecolor="k" if filled else color, lw=0.8, alpha=alpha, zorder=zorder,
+    )
+    ax.add_patch(poly)
+    if wheels:
+        for w in robot_wheels(x, y, theta, size):
+            ax.add_patch(Polygon(w, closed=True, facecolor="k" if filled else "none",
+                                 edgecolor="k" if filled else color, lw=0.6, alpha=alpha,
+                                 zorder=zorder))
+    if failed:
+        ax.plot([x], [y], marker="x", color="crimson", ms=9, mew=2, zorder=zorder + 1)
+
+
+def robot_size(ds) -> float:
+    """Half-width [m] to draw robots at: 2.5 % of the arena (at least 3 cm)."""
+    span = float(np.ptp(np.concatenate([ds["x"].values.ravel(), ds["y"].values.ravel()])))
+    return max(0.03, 0.025 * max(span, 1.0))
+
+
+_robot_size = robot_size  # older name
+
+
+def failed_by(ds, t: float) -> np.ndarray:
+    """(N,) bool: robots failed (held stationary, eq. of Example III) at time t [s]."""
+    n = ds.sizes["robot"]
+    fail = ds["fail_time"].values if "fail_time" in ds else np.full(n, np.inf)
+    return fail <= t
+
+
+def polygon_order(points: np.ndarray) -> np.ndarray:
+    """Order target points by angle about their centroid (to draw the outline)."""
+    p = np.asarray(points) - np.mean(points, axis=0)
+    return np.argsort(np.arctan2(p[:, 1], p[:, 0]))
+
+
+_polygon_order = polygon_order  # older name
+
+
+def fitted_target_ring(ds, z: np.ndarray) -> np.ndarray:
+    """Closed outline (N + 1, 2) [m] of the target shape fitted (rotation, translation) to z (N, 2)."""
+    tp = ds["target_points"].values
+    target = fit_similarity(z, tp)
+    order = polygon_order(tp)
+    return target[np.r_[order, order[:1]]]
+
+
+def _tight(fig) -> None:
+    """Lay the figure out as ``fig.tight_layout()`` does, but when it is drawn, at the
+    resolution it is drawn at: saving it then draws it once, not three times (a layout at
+    the screen's dpi, then a draw to measure and one to write at the file's)."""
+    fig.set_layout_engine("tight")
+
+
+def _title(ds, what: str, title: str | None) -> str:
+    return title or f"{ds.attrs.get('title', 'run')}: {what}"
+
+
+def _new_axes(ax, figsize):
+    if ax is None:
+        return plt.subplots(figsize=figsize)
+    return ax.figure, ax
+
+
+# --- figures ------------------------------------------------------------------
+
+
+def plot_trajectory(ds, ax=None, title: str | None = None):
+    """Fig. 3a-style plot: paths of the robot centres [m], start poses (hollow) and end poses
+    (filled), failed robots crossed, and the target polygon fitted to the final look-ahead points.
+
+    ds: a run (Dataset, Result or result.nc path). Returns the matplotlib Figure.
+    """
+    ds = as_dataset(ds)
+    with style():
+        fig, ax = _new_axes(ax, (5.8, 5.2))
+        x, y, th = ds["x"].values, ds["y"].values, ds["theta"].values
+        n = x.shape[1]
+        size = robot_size(ds)
+        t_end = float(ds["time"].values[-1])
+        failed = failed_by(ds, t_end)
+        for i in range(n):
+            col = robot_color(i)
+            ax.plot(x[:, i], y[:, i], color=col, lw=1.2, label=f"robot {i + 1}" if n <= MAX_ROBOT_LINES else None)
+            draw_robot(ax, x[0, i], y[0, i], th[0, i], size, col, filled=False, wheels=n <= 50)
+            draw_robot(ax, x[-1, i], y[-1, i], th[-1, i], size, col, failed=bool(failed[i]), wheels=n <= 50)
+        ring = fitted_target_ring(ds, ds["z"].values[-1])
+        ax.plot(ring[:, 0], ring[:, 1], "k--", lw=1.0, label="target shape (fitted)")
+        if failed.any():
+            ax.plot([], [], "x", color="crimson", mew=2, label="failed (stationary)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(_title(ds, "paths (start hollow, end filled)", title))
+        if n <= MAX_ROBOT_LINES:
+            ax.legend(loc="best", fontsize=8)
+        _tight(fig)
+        return fig
+
+
+def _mark_failures(ax, ds):
+    fail = ds["fail_time"].values if "fail_time" in ds else []
+    t_end = float(ds["time"].values[-1])
+    shown = False
+    for i, tf in enumerate(fail):
+        if 0 < tf <= t_end:
+            ax.axvline(tf, color="crimson", ls=":", lw=1.0,
+                       label=None if shown else "robot failure")
+            ax.annotate(f"robot {i + 1} fails", (tf, 1), xycoords=("data", "axes fraction"),
+                        fontsize=7, color="crimson", rotation=90, va="top", ha="right")
+            shown = True
+
+
+def _positive(a: np.ndarray) -> np.ndarray:
+    """Values for a log axis: non-positive entries raised to a floor below the smallest positive."""
+    a = np.asarray(a, float)
+    pos = a[np.isfinite(a) & (a > 0)]
+    floor = pos.min() * 0.5 if pos.size else 1e-300
+    return np.where(np.isfinite(a) & (a > 0), a, floor)
+
+
+def plot_potential(ds, ax=None, title: str | None = None):
+    """Fig. 3b-style plot: the formation potential F(z(t)) of (3)/(51) on a log axis, time [s].
+
+    The potential of a squared-distance formation is in m^4. Failures (Example III) are marked.
+    """
+    ds = as_dataset(ds)
+    with style():
+        fig, ax = _new_axes(ax, (5.8, 3.6))
+        t = ds["time"].values
+        ax.semilogy(t, _positive(ds["potential"].values), color="C0", lw=1.5, label="F(z)")
+        _mark_failures(ax, ds)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("potential F [m$^4$]")
+        ax.set_title(_title(ds, "formation potential", title))
+        ax.legend(loc="best")
+        _tight(fig)
+        return fig
+
+
+def plot_shape_error(ds, ax=None, title: str | None = None):
+    """RMS shape error [m] over time [s], with the settling threshold and settling time
+    (metrics ``settling_threshold_m`` and ``settling_time_s``)."""
+    import json
+
+    ds = as_dataset(ds)
+    metrics = json.loads(ds.attrs.get("metrics", "{}"))
+    with style():
+        fig, ax = _new_axes(ax, (5.8, 3.6))
+        t = ds["time"].values
+        ax.semilogy(t, _positive(ds["shape_error"].values), color="C0", label="RMS shape error")
+        thr = metrics.get("settling_threshold_m")
+        if thr:
+            ax.axhline(thr, color="0.3", ls="--", lw=1.0, label=f"settling threshold {thr:.3g} m")
+        ts = metrics.get("settling_time_s")
+        if ts is not None:
+            ax.axvline(ts, color="C2", ls=":", lw=1.2, label=f"settled at {ts:.3g} s")
+        _mark_failures(ax, ds)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("shape error [m]")
+        ax.set_title(_title(ds, "shape error", title))
+        ax.legend(loc="best")
+        _tight(fig)
+        return fig
+
+
+def plot_distances(ds, ax=None, title: str | None = None):
+    """Distance |z_i - z_j| [m] of every pair of look-ahead points over time [s], coloured by its
+    target distance (dashed lines). Converged when each curve sits on its target."""
+    ds = as_dataset(ds)
+    with style():
+        fig, ax = _new_axes(ax, (5.8, 3.8))
+        t = ds["time"].values
+        z = ds["z"].values
+        td = ds["target_distance"].values
+        n = z.shape[1]
+        i, j = np.triu_indices(n, k=1)
+        if len(i) > 300:  # many robots: a random sample of pairs keeps the figure readable
+            pick = np.random.default_rng(0).choice(len(i), 300, replace=False)
+            i, j = i[pick], j[pick]
+        targets = np.round(td[i, j], 9)
+        levels = np.unique(targets)
+        cmap = plt.get_cmap("viridis")
+        for k, lev in enumerate(levels):
+            col = cmap(0.85 * k / max(len(levels) - 1, 1))
+            sel = targets == lev
+            d = np.linalg.norm(z[:, i[sel]] - z[:, j[sel]], axis=-1)
+            ax.plot(t, d, color=col, lw=0.8, alpha=0.8)
+            ax.axhline(lev, color=col, ls="--", lw=1.2,
+                       label=f"target {lev:.3g} m ({sel.sum()} pairs)" if len(levels) <= 8 else None)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("distance $|z_i - z_j|$ [m]")
+        ax.set_title(_title(ds, "pair distances of the look-ahead points", title))
+        if len(levels) <= 8:
+            ax.legend(loc="best")
+        _tight(fig)
+        return fig
+
+
+def _per_robot_lines(ax, t, a, ylabel, *, dashed=None, symlog=False):
+    """One line per robot (a: (R, N)); a median and range band when there are many robots."""
+    n = a.shape[1]
+    if n <= MAX_ROBOT_LINES:
+        for i in range(n):
+            ax.plot(t, a[:, i], color=robot_color(i), lw=1.0, label=f"robot {i + 1}")
+            if dashed is not None and not np.allclose(dashed[:, i], a[:, i]):
+                ax.plot(t, dashed[:, i], color=robot_color(i), lw=0.8, ls="--")
+    else:
+        ax.fill_between(t, a.min(1), a.max(1), color="C0", alpha=0.25, lw=0, label=f"range over {n} robots")
+        ax.plot(t, np.median(a, 1), color="C0", label="median")
+    ax.set_ylabel(ylabel)
+    peak = float(np.nanmax(np.abs(a))) if a.size else 0.0
+    if symlog and peak > 0:
+        # Transients peak orders of magnitude above the tail: a symmetric log axis shows both.
+        ax.set_yscale("symlog", linthresh=max(peak * 1e-2, 1e-12))
+
+
+def plot_inputs(ds, title: str | None = None):
+    """Force F [N] and torque tau [N m] reaching each robot after the actuators (solid) and,
+    where they differ, as commanded (dashed), eq. (9). Symmetric log axes (linear within
+    1 % of the peak), since the start transient is orders of magnitude above the rest."""
+    ds = as_dataset(ds)
+    with style():
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(5.8, 5.0), sharex=True)
+        t = ds["time"].values
+        u, uc = ds["u"].values, ds["u_cmd"].values
+        _per_robot_lines(a1, t, u[..., 0], "force F [N]", dashed=uc[..., 0], symlog=True)
+        _per_robot_lines(a2, t, u[..., 1], "torque τ [N m]", dashed=uc[..., 1], symlog=True)
+        a2.set_xlabel("time [s]")
+        a1.set_title(_title(ds, "inputs (solid: applied, dashed: commanded)", title))
+        a1.legend(loc="upper right", ncol=2, fontsize=7)
+        _tight(fig)
+        return fig
+
+
+def plot_speeds(ds, title: str | None = None):
+    """Forward speed v [m/s] and turn rate omega [rad/s] of each robot, eq. (8), on symmetric
+    log axes."""
+    ds = as_dataset(ds)
+    with style():
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(5.8, 5.0), sharex=True)
+        t = ds["time"].values
+        _per_robot_lines(a1, t, ds["v"].values, "speed v [m/s]", symlog=True)
+        _per_robot_lines(a2, t, ds["omega"].values, "turn rate ω [rad/s]", symlog=True)
+        a2.set_xlabel("time [s]")
+        a1.set_title(_title(ds, "robot speeds", title))
+        a1.legend(loc="upper right", ncol=2, fontsize=7)
+        _tight(fig)
+        return fig
+
+
+def controller_variables(ds) -> list[str]:
+    """Names of the controller diagnostics recorded in a run (``ctrl_*`` variables)."""
+    return [str(k) for k in ds.data_vars if str(k).startswith("ctrl_")]
+
+
+def plot_controller(ds, title: str | None = None):
+    """Euclidean norm per robot of each recorded controller diagnostic (``ctrl_*``, e.g. the
+    formation error e of (24) and its integral, or the fuzzy parameters of (43)-(44)) over
+    time [s], on log axes. Returns None when the run recorded none."""
+    ds = as_dataset(ds)
+    names = controller_variables(ds)[:6]
+    if not names:
+        return None
+    with style():
+        fig, axes = plt.subplots(len(names), 1, figsize=(5.8, 1.9 * len(names) + 0.6), sharex=True,
+                                 squeeze=False)
+        t = ds["time"].values
+        for ax, name in zip(axes[:, 0], names):
+            a = ds[name].values.reshape(len(t), ds.sizes["robot"], -1)
+            norm = np.linalg.norm(a, axis=-1)
+            _per_robot_lines(ax, t, _positive(norm), f"|{name[5:]}|")
+            ax.set_yscale("log")
+        axes[-1, 0].set_xlabel("time [s]")
+        axes[0, 0].set_title(_title(ds, "controller diagnostics (norm per robot)", title))
+        axes[0, 0].legend(loc="upper right", ncol=3, fontsize=7)
+        _tight(fig)
+        return fig
+
+
+#: name -> (function, caption). The order is the order in reports.
+FIGURES = {
+    "trajectory": (plot_trajectory, ("Paths of the robot centres, start (hollow) and end (filled) "
+                   "poses, and the target polygon fitted to the final look-ahead points "
+                   "(like Fig. 3a/4a/5a of the paper).")),
+    "potential": (plot_potential, ("Formation potential F(z) of (51) on a log axis "
+                  "(like Fig. 3b/4b/5b of the paper).")),
+    "shape_error": (plot_shape_error, ("RMS shape error with the settling threshold "
+                    "(2 % of the largest target distance) and the settling time.")),
+    "distances": (plot_distances, "Distance of every pair of look-ahead points with its target."),
+    "inputs": (plot_inputs, "Force and torque reaching each robot (after the actuators)."),
+    "speeds": (plot_speeds, "Forward speed and turn rate of each robot."),
+    "controller": (plot_controller, "Norms of the controller's recorded diagnostics."),
+}
+FORMATS = ("png", "svg", "pdf")
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Save a figure (format from the suffix) without a timestamp, and close it.
+
+    A figure of this module (tight layout, see :func:`_tight`) saved as PNG is laid out
+    once at the file's resolution and then drawn once, the whole figure; other figures
+    and formats are cropped to what they show (``bbox_inches="tight"``)."""
+    path = Path(path)
+    fmt = path.suffix.lstrip(".").lower()
+    metadata = {"Date": None} if fmt in ("svg", "pdf") else None
+    if fmt == "pdf":
+        metadata["CreationDate"] = None
+        del metadata["Date"]
+    with style():
+        if fmt == "png" and isinstance(fig.get_layout_engine(), TightLayoutEngine):
+            dpi = plt.rcParams["savefig.dpi"]
+            fig.set_dpi(fig.dpi if dpi == "figure" else dpi)
+            fig.get_layout_engine().execute(fig)  # on the canvas the draw below reuses
+            fig.set_layout_engine(None)  # (a "none" engine would make savefig draw twice)
+            fig.savefig(path, bbox_inches=None, metadata=metadata)
+        else:
+            fig.savefig(path, bbox_inches="tight", metadata=metadata)
+    plt.close(fig)
+    return path
+
+
+def write_run_figures(ds, out: str | Path, fmt: str = "png") -> list[Path]:
+    """trajectory.<fmt> and potential.<fmt> of a run into folder out."""
+    ds = as_dataset(ds)
+    out = Path(out)
+    return [
+        save_figure(plot_trajectory(ds), out / f"trajectory.{fmt}"),
+        save_figure(plot_potential(ds), out / f"potential.{fmt}"),
+    ]
+
+
+def write_all_figures(ds, out: str | Path, fmt: str = "png", names=None) -> dict[str, Path]:
+    """Every figure of :data:`FIGURES` (or those in names) of a run into folder out as
+    ``<name>.<fmt>`` (png, svg or pdf); returns {name: path}. Figures a run has no data for
+    (``controller`` without diagnostics) are skipped."""
+    if fmt not in FORMATS:
+        raise ValueError(f"figure format {fmt!r}: use one of {', '.join(FORMATS)}")
+    ds = as_dataset(ds)
+    out = Path(out)
+    written = {}
+    for name in names or FIGURES:
+        fig = FIGURES[name][0](ds)
+        if fig is not None:
+            written[name] = save_figure(fig, out / f"{name}.{fmt}")
+    return written

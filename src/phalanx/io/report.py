@@ -1,0 +1,508 @@
+"""HTML reports: one self-contained page per run (and one for ``phalanx reproduce``).
+
+A report holds the figures and the animation of a run (embedded as ``data:`` URIs, so
+the page is a single file that can be mailed or attached), the metrics table, the
+scenario as run (as TOML, with every default filled in, ready to be saved and rerun),
+the versions that made it, and, for the paper's examples, which figure of the paper the
+run reproduces and how its numbers compare with the paper's claims.
+
+Everything taken from the scenario or the file system (names, descriptions, notes,
+paths) is HTML-escaped. The page has no script and loads nothing from outside.
+
+>>> from phalanx.io.report import write_report
+>>> write_report(result, "out/ex1")            # doctest: +SKIP   -> out/ex1/report.html
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import html
+import json
+import math
+import platform
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from phalanx._version import __version__
+
+#: settings of the animation embedded in reports: a preview, small and quick to make (a
+#: report is mailed around, and ``phalanx run`` makes one every time); ``phalanx animate``
+#: makes the full animation. At most :data:`REPORT_ANIMATION_MAX_S` seconds long.
+REPORT_ANIMATION = {"size": 400, "fps": 8.0, "max_frames": 48}
+REPORT_ANIMATION_MAX_S = 6.0
+#: fraction of its range within which the potential counts as stabilised
+POTENTIAL_SETTLING_FRACTION = 0.01
+
+# key -> (label, unit, meaning); keys not listed are shown as they are
+METRIC_INFO = {
+    "final_potential": ("final potential F", "m⁴", "F(z) at the end, eq. (3)/(51)"),
+    "shape_error": ("final shape error", "m", "RMS over pairs of | |z_i − z_j| − target |"),
+    "settling_time_s": ("settling time", "s", "shape error stays below the threshold from then on"),
+    "settling_threshold_m": ("settling threshold", "m", "2 % of the largest target distance"),
+    "potential_settling_time_s": ("potential stabilised", "s",
+                                  "F stays within 1 % of its range above its final value"),
+    "min_distance": ("closest approach", "m", "smallest distance between two robot centres"),
+    "peak_force": ("peak force", "N", "largest |F| reaching a robot"),
+    "peak_torque": ("peak torque", "N m", "largest |τ| reaching a robot"),
+    "control_effort": ("control effort", "N² s", "∫ Σ_i ‖u_i‖² dt (N and N m mixed)"),
+    "centroid_drift": ("centroid drift", "m", "how far the look-ahead points' centroid moved"),
+    "duration_s": ("simulated time", "s", ""),
+    "diverged": ("diverged", "", "the run left the finite or bounded state space"),
+    "wall_time_s": ("wall time", "s", "simulation including compilation"),
+    "hinf_ratio": ("H∞ ratio", "", "left over right side of the H∞ criterion (46)"),
+}
+
+
+# --- the paper's claims ---------------------------------------------------------
+
+
+def potential_settling_time(t: np.ndarray, potential: np.ndarray,
+                            fraction: float = POTENTIAL_SETTLING_FRACTION) -> float | None:
+    """First time [s] after which F(t) - F_end <= fraction * (max F - F_end): when the
+    potential curve (Figs 3b-5b) has flattened out. None when F is not finite at the end."""
+    t = np.asarray(t, float)
+    f = np.asarray(potential, float)
+    if not len(f) or not np.isfinite(f[-1]):
+        return None
+    f_end = f[-1]
+    span = np.nanmax(f) - f_end
+    if not span > 0:
+        return float(t[0])
+    above = np.nonzero(~(f - f_end <= fraction * span))[0]
+    if not len(above):
+        return float(t[0])
+    k = above[-1] + 1
+    return float(t[min(k, len(t) - 1)])
+
+
+@dataclass(frozen=True)
+class PaperClaim:
+    """One claim of the paper about one of its examples, and how to check it on a run.
+
+    check(ds, metrics) -> (what was measured, True/False/None when it cannot be judged).
+    """
+
+    example: str
+    figure: str
+    section: str
+    claim: str
+    check: Callable
+
+
+def _check_stabilised(limit_s: float):
+    def check(ds, metrics):
+        ts = potential_settling_time(ds["time"].values, ds["potential"].values)
+        if metrics.get("diverged"):
+            return "the run diverged", False
+        if ts is None:
+            return "the potential is not finite at the end", False
+        f0, f1 = float(ds["potential"].values[0]), float(ds["potential"].values[-1])
+        return ((f"F stabilised at t = {ts:.3g} s (from {f0:.3g} to {f1:.3g} m⁴ at "
+                f"{float(ds['time'].values[-1]):.3g} s)"), bool(ts < limit_s))
+    return check
+
+
+def _check_failure_noise(ds, metrics):
+    """Example III: robot 3 stationary from t = 0, 20 dB noise, the others form the hexagon."""
+    scen = _scenario_dict(ds)
+    snr = (scen.get("sensing") or {}).get("snr_db")
+    n = ds.sizes["robot"]
+    if n != 6 or metrics.get("diverged"):
+        return ("the run diverged" if metrics.get("diverged") else f"{n} robots, not 6"), False
+    fail = ds["fail_time"].values
+    moved3 = float(np.max(np.hypot(ds["x"].values[:, 2] - ds["x"].values[0, 2],
+                                   ds["y"].values[:, 2] - ds["y"].values[0, 2])))
+    err = ds["shape_error"].values
+    tail = err[int(0.9 * len(err)):]
+    err_tail = float(np.mean(tail)) if len(tail) else float("nan")
+    thr = metrics.get("settling_threshold_m") or 0.0
+    working = int(np.sum(~(fail <= ds["time"].values[-1])))
+    parts = [
+        (f"robot 3 {'fails at t = ' + format(fail[2], '.3g') + ' s' if np.isfinite(fail[2]) else 'never fails'}"
+        f" and moves {moved3:.2g} m"),
+        f"{working} working robots",
+        f"noise SNR = {snr} dB" if snr is not None else "no measurement noise",
+        f"mean shape error over the last 10 % of the run {err_tail:.3g} m (threshold {thr:.3g} m)",
+    ]
+    ok = bool(np.isfinite(fail[2]) and fail[2] <= 1e-9 and moved3 < 1e-6 and working == 5
+              and snr is not None and abs(snr - 20) < 1e-9 and err_tail <= thr)
+    return "; ".join(parts), ok
+
+
+PAPER_CLAIMS = {
+    "Fig. 3": PaperClaim("Example I", "Fig. 3", "Sect. 5.1",
+                         "the potential is stabilised in less than 20 s", _check_stabilised(20.0)),
+    "Fig. 4": PaperClaim("Example II", "Fig. 4", "Sect. 5.2",
+                         "the potential is stabilised within the first 30 s", _check_stabilised(30.0)),
+    "Fig. 5": PaperClaim("Example III", "Fig. 5", "Sect. 5.3",
+                         "with robot 3 stationary and 20 dB measurement noise, the five working "
+                         "robots form the hexagon around it", _check_failure_noise),
+}
+_NAME_TO_FIGURE = {"example1": "Fig. 3", "example2": "Fig. 4", "example3": "Fig. 5"}
+
+
+def paper_claim_for(scenario: dict) -> PaperClaim | None:
+    """The paper's claim a scenario reproduces: from its ``paper_figure`` ("Fig. 3",
+    "Figs. 4a, b", ...) or, failing that, its name (example1 ... example3)."""
+    fig = scenario.get("paper_figure") or ""
+    m = re.search(r"(\d+)", str(fig))
+    if m and f"Fig. {m.group(1)}" in PAPER_CLAIMS:
+        return PAPER_CLAIMS[f"Fig. {m.group(1)}"]
+    key = _NAME_TO_FIGURE.get(str(scenario.get("name", "")).lower())
+    return PAPER_CLAIMS.get(key) if key else None
+
+
+def compare_with_paper(run) -> dict | None:
+    """For a run of one of the paper's examples: {example, figure, section, claim, measured,
+    reproduced (True/False/None)}; None for other runs."""
+    ds, metrics = _ds_metrics(run)
+    claim = paper_claim_for(_scenario_dict(ds))
+    if claim is None:
+        return None
+    try:
+        measured, ok = claim.check(ds, metrics)
+    except Exception as e:  # noqa: BLE001 - a claim that cannot be checked is reported, not fatal
+        measured, ok = f"could not be checked ({e.__class__.__name__}: {e})", None
+    return {"example": claim.example, "figure": claim.figure, "section": claim.section,
+            "claim": claim.claim, "measured": measured, "reproduced": ok}
+
+
+# --- helpers --------------------------------------------------------------------
+
+
+def _ds_metrics(run):
+    from phalanx.io.plotting import as_dataset
+
+    ds = as_dataset(run)
+    # a Result carries its metrics; a Dataset has them as JSON in its attributes (and an
+    # xarray attribute lookup would give that string for ds.metrics)
+    metrics = run.metrics if (ds is not run and isinstance(getattr(run, "metrics", None), dict)) else None
+    if metrics is None:
+        metrics = json.loads(ds.attrs.get("metrics", "{}"))
+    return ds, metrics
+
+
+def _scenario_dict(ds) -> dict:
+    try:
+        return json.loads(ds.attrs.get("scenario", "{}"))
+    except ValueError:
+        return {}
+
+
+def esc(value) -> str:
+    """HTML-escape anything (quotes included)."""
+    return html.escape(str(value), quote=True)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v if x is not None) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()
+                               if x is not None) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+
+def _toml_key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
+
+
+def scenario_toml(scenario: dict) -> str:
+    """A scenario (dict, as stored in a result) as a TOML file that loads back to the same
+    scenario (``None`` values, TOML having none, are left out: they are the defaults)."""
+    lines: list[str] = []
+
+    def table(d: dict, prefix: str):
+        scalars = {k: v for k, v in d.items() if v is not None and not isinstance(v, dict)
+                   and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))}
+        for k, v in scalars.items():
+            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        for k, v in d.items():
+            name = f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k)
+            if isinstance(v, dict):
+                lines.append("")
+                lines.append(f"[{name}]")
+                table(v, name)
+            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+                for x in v:
+                    lines.append("")
+                    lines.append(f"[[{name}]]")
+                    table(x, name)
+
+    table(scenario, "")
+    return "\n".join(lines).strip() + "\n"
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return "—" if not math.isfinite(v) else f"{v:.4g}"
+    return str(v)
+
+
+def _data_uri(data: bytes, mime: str) -> str:
+    return f"data:{mime};base64,{base64.b64encode(data).decode('ascii')}"
+
+
+_MIME = {"png": "image/png", "svg": "image/svg+xml", "gif": "image/gif", "jpg": "image/jpeg"}
+
+
+def _image(data: bytes, mime: str, alt: str, cls: str = "fig") -> str:
+    return f'<img class="{cls}" src="{_data_uri(data, mime)}" alt="{esc(alt)}">'
+
+
+def _png_bytes(fig) -> bytes:
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from phalanx.io.plotting import style
+
+    buf = io.BytesIO()
+    with style():
+        fig.savefig(buf, format="png", bbox_inches=None if fig.get_layout_engine() else "tight",
+                    dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _figure_images(ds, figures) -> list[tuple[str, bytes, str, str]]:
+    """(name, bytes, mime, caption) of every figure: from files when given (png, svg), else
+    drawn now (also for pdf files, which a page cannot show inline)."""
+    from phalanx.io.plotting import FIGURES
+
+    if figures is None or any(Path(p).suffix.lstrip(".").lower() not in _MIME for p in figures.values()):
+        out = []
+        for name, (fn, caption) in FIGURES.items():
+            fig = fn(ds)
+            if fig is not None:
+                out.append((name, _png_bytes(fig), "image/png", caption))
+        return out
+    return [
+        (name, Path(p).read_bytes(), _MIME[Path(p).suffix.lstrip(".").lower()],
+         FIGURES.get(name, (None, name))[1])
+        for name, p in figures.items()
+    ]
+
+
+CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;max-width:1100px;margin:2em auto;
+padding:0 1em;color:#1d1d1f;line-height:1.45}
+h1{font-size:1.6em;margin-bottom:.2em}h2{font-size:1.25em;margin-top:1.8em;border-bottom:1px solid #ddd}
+h3{font-size:1.05em}
+table{border-collapse:collapse;margin:.6em 0}td,th{border:1px solid #ccc;padding:.25em .6em;vertical-align:top}
+th{background:#f3f3f5;text-align:left}td.num{text-align:right;font-variant-numeric:tabular-nums}
+.ok{color:#0a7a2f;font-weight:600}.bad{color:#b00020;font-weight:600}.na{color:#666}
+figure{display:inline-block;margin:.6em;vertical-align:top;max-width:520px}
+figure img{max-width:100%;height:auto;border:1px solid #eee}
+figcaption{font-size:.85em;color:#444}
+pre{background:#f6f8fa;padding:.8em;overflow-x:auto;font-size:.85em;border-radius:4px}
+.muted{color:#666;font-size:.9em}.warn{background:#fff4e5;border-left:4px solid #f0a020;padding:.5em 1em}
+"""
+
+
+def _verdict(ok) -> str:
+    if ok is True:
+        return '<span class="ok">✓ reproduced</span>'
+    if ok is False:
+        return '<span class="bad">✗ not reproduced</span>'
+    return '<span class="na">not judged</span>'
+
+
+def _claim_html(cmp: dict | None) -> str:
+    if not cmp:
+        return ""
+    return (
+        f"<p>This run reproduces <b>{esc(cmp['figure'])}</b> of the paper "
+        f"({esc(cmp['example'])}, {esc(cmp['section'])}).</p>"
+        "<table><tr><th>the paper claims</th><th>this run</th><th>verdict</th></tr>"
+        f"<tr><td>{esc(cmp['claim'])}</td><td>{esc(cmp['measured'])}</td>"
+        f"<td>{_verdict(cmp['reproduced'])}</td></tr></table>"
+    )
+
+
+def _metrics_html(metrics: dict, ds) -> str:
+    rows = []
+    m = dict(metrics)
+    if "potential_settling_time_s" not in m:
+        m["potential_settling_time_s"] = potential_settling_time(ds["time"].values, ds["potential"].values)
+    for k, v in m.items():
+        if isinstance(v, dict):
+            continue
+        label, unit, meaning = METRIC_INFO.get(k, (k, "", ""))
+        rows.append(f"<tr><td>{esc(label)}</td><td class='num'>{esc(_fmt(v))}</td><td>{esc(unit)}</td>"
+                    f"<td><code>{esc(k)}</code></td><td>{esc(meaning)}</td></tr>")
+    out = ("<table><tr><th>metric</th><th>value</th><th>unit</th><th>key</th><th>meaning</th></tr>"
+           + "".join(rows) + "</table>")
+    d = metrics.get("divergence")
+    if isinstance(d, dict):
+        out = (f"<p class='warn'>The run <b>diverged</b> at t = {esc(_fmt(d.get('time_s')))} s, "
+               f"robot {esc(d.get('robot'))} ({esc(d.get('cause'))}): {esc(d.get('advice'))}. "
+               "Everything below is up to the divergence.</p>") + out
+    return out
+
+
+def _provenance_html(ds, source: str | None) -> str:
+    import jax
+
+    rows = [
+        ("result written by", (f"phalanx {ds.attrs.get('phalanx_version', '?')} "
+                              f"(result format {ds.attrs.get('format_version', '?')})")),
+        ("report written by", f"phalanx {__version__}"),
+        ("JAX / NumPy / Python", f"{jax.__version__} / {np.__version__} / {platform.python_version()}"),
+        ("machine", f"{platform.system()} {platform.machine()}"),
+        ("loop, step", (f"{ds.attrs.get('loop', '?')}, dt = {ds.attrs.get('dt', '?')} s, "
+                       f"{ds.attrs.get('substeps', '?')} RK4 sub-steps")),
+        ("written", _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")),
+    ]
+    if source:
+        rows.insert(0, ("scenario file", source))
+    return "<table>" + "".join(f"<tr><th>{esc(a)}</th><td>{esc(b)}</td></tr>" for a, b in rows) + "</table>"
+
+
+def _run_section(run, *, figures=None, animation=True, source=None, level: int = 2) -> str:
+    """The HTML of one run: claim, metrics, animation, figures, scenario, versions."""
+    ds, metrics = _ds_metrics(run)
+    scen = _scenario_dict(ds)
+    h = f"h{level}"
+    parts = []
+    if scen.get("description"):
+        parts.append(f"<p>{esc(scen['description'])}</p>")
+    parts.append(_claim_html(compare_with_paper(run)))
+    parts.append(f"<{h}>Metrics</{h}>" + _metrics_html(metrics, ds))
+    anim = _animation_bytes(run, animation)
+    if anim:
+        parts.append(f"<{h}>Animation</{h}><figure style='max-width:500px'>"
+                     + _image(anim, "image/gif", f"animation of {scen.get('name', 'the run')}", "anim")
+                     + "<figcaption>Robots as differential-drive bodies with their look-ahead points "
+                       "(dots), fading trails, the target shape fitted to the current positions "
+                       "(dashed), and the potential F(t) below. A preview (at most "
+                       f"{REPORT_ANIMATION['max_frames']} frames, {REPORT_ANIMATION['size']} px); "
+                       "<code>phalanx animate result.nc</code> makes the full animation."
+                       "</figcaption></figure>")
+    figs = "".join(
+        f"<figure>{_image(data, mime, name)}<figcaption><b>{esc(name)}</b>: {esc(cap)}</figcaption></figure>"
+        for name, data, mime, cap in _figure_images(ds, figures)
+    )
+    parts.append(f"<{h}>Figures</{h}>" + figs)
+    parts.append(f"<{h}>Scenario as run</{h}><p class='muted'>Every setting, defaults filled in: "
+                 "save it as a .toml file to run it again.</p>"
+                 f"<pre>{esc(scenario_toml(scen))}</pre>")
+    parts.append(f"<{h}>Versions</{h}>" + _provenance_html(ds, source))
+    return "\n".join(p for p in parts if p)
+
+
+def _animation_bytes(run, animation) -> bytes | None:
+    if animation is None or animation is False:
+        return None
+    if isinstance(animation, (bytes, bytearray)):
+        return bytes(animation)
+    if isinstance(animation, (str, Path)):
+        return Path(animation).read_bytes()
+    return report_animation(run)
+
+
+def report_animation(run) -> bytes:
+    """The GIF embedded in a run's report (:data:`REPORT_ANIMATION`): the whole run in at
+    most :data:`REPORT_ANIMATION_MAX_S` seconds."""
+    from phalanx.io.animation import render_animation
+    from phalanx.io.plotting import as_dataset
+
+    t = as_dataset(run)["time"].values
+    span = float(t[-1] - t[0]) if len(t) else 0.0
+    duration = min(max(span, 1.0 / REPORT_ANIMATION["fps"]), REPORT_ANIMATION_MAX_S)
+    data, _ = render_animation(run, "gif", duration=duration, **REPORT_ANIMATION)
+    return data
+
+
+def _page(title: str, body: str) -> str:
+    return (
+        "<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
+        "<meta name='viewport' content='width=device-width, initial-scale=1'>"
+        "<link rel='icon' href='data:,'>"
+        f"<title>{esc(title)}</title><style>{CSS}</style></head><body>\n{body}\n"
+        f"<p class='muted'>Made by phalanx {esc(__version__)}.</p></body></html>\n"
+    )
+
+
+def report_html(run, *, figures=None, animation=True, source: str | None = None) -> str:
+    """The report page of one run as a string (see :func:`write_report`)."""
+    ds, _ = _ds_metrics(run)
+    name = ds.attrs.get("title", "run")
+    body = f"<h1>phalanx run: {esc(name)}</h1>" + _run_section(run, figures=figures,
+                                                                animation=animation, source=source)
+    return _page(f"phalanx: {name}", body)
+
+
+def write_report(run, out: str | Path, *, figures: dict | None = None, animation=True,
+                 source: str | None = None, filename: str = "report.html") -> Path:
+    """Write ``report.html`` of a run into folder ``out``; returns its path.
+
+    run: a :class:`phalanx.io.results.Result`, its Dataset or a result.nc path.
+    figures: {name: path} of figures already written (png or svg; see
+    :func:`phalanx.io.plotting.write_all_figures`); default: drawn now.
+    animation: True (render a small GIF now), GIF bytes or a .gif path, or False for none.
+    source: the scenario file's path, shown in the report.
+    """
+    out = Path(out)
+    path = out / filename
+    path.write_text(report_html(run, figures=figures, animation=animation, source=source),
+                    encoding="utf-8")
+    return path
+
+
+def write_reproduce_report(runs: list[dict], out: str | Path, *, wall_s: float | None = None,
+                           filename: str = "report.html") -> Path:
+    """One page for ``phalanx reproduce``: a table of every example against the paper's claim,
+    then each example's section. runs: [{"result": Result, "figures": {...} | None,
+    "animation": bytes | None, "source": str | None}, ...]."""
+    rows, sections = [], []
+    for r in runs:
+        ds, metrics = _ds_metrics(r["result"])
+        name = ds.attrs.get("title", "run")
+        cmp = compare_with_paper(r["result"]) or {}
+        anchor = "run-" + re.sub(r"[^A-Za-z0-9_-]", "_", str(name))
+        rows.append(
+            f"<tr><td><a href='#{esc(anchor)}'>{esc(name)}</a></td><td>{esc(cmp.get('figure', ''))}</td>"
+            f"<td>{esc(cmp.get('claim', ''))}</td><td>{esc(cmp.get('measured', ''))}</td>"
+            f"<td>{_verdict(cmp.get('reproduced')) if cmp else ''}</td>"
+            f"<td class='num'>{esc(_fmt(metrics.get('final_potential')))}</td>"
+            f"<td class='num'>{esc(_fmt(metrics.get('settling_time_s')))}</td></tr>"
+        )
+        sections.append(f"<h2 id='{esc(anchor)}'>{esc(name)}</h2>"
+                        + _run_section(r["result"], figures=r.get("figures"),
+                                       animation=r.get("animation", True), source=r.get("source"),
+                                       level=3))
+    table = ("<table><tr><th>example</th><th>paper figure</th><th>the paper claims</th>"
+             "<th>this reproduction</th><th>verdict</th><th>final F [m⁴]</th>"
+             "<th>settling time [s]</th></tr>" + "".join(rows) + "</table>")
+    intro = ("<p>The examples of Ranjbarsahraei, Roopaei, Khosravi, <i>Adaptive fuzzy formation "
+             "control for a swarm of nonholonomic differentially driven vehicles: an H∞-based "
+             "robust control design</i>, Nonlinear Dynamics (2011), run with the errata "
+             "corrected (see the README).</p>")
+    if wall_s is not None:
+        intro += f"<p class='muted'>All runs took {wall_s:.1f} s.</p>"
+    body = "<h1>phalanx reproduce</h1>" + intro + table + "\n".join(sections)
+    path = Path(out) / filename
+    path.write_text(_page("phalanx reproduce", body), encoding="utf-8")
+    return path

@@ -1,0 +1,212 @@
+"""Results: a run as an :class:`xarray.Dataset`, its metrics, NetCDF in and out.
+
+Layout of ``result.nc`` (dimensions ``time``, ``robot`` numbered from 1, ``axis`` = x, y,
+``input`` = F, tau):
+
+- ``x``, ``y``, ``theta``, ``v``, ``omega`` (time, robot): plant states [m, rad, m/s, rad/s];
+- ``z``, ``zdot`` (time, robot, axis): look-ahead points and their velocities;
+- ``u_cmd``, ``u``, ``d`` (time, robot, input): commands, inputs after the actuators, disturbances;
+- ``potential``, ``shape_error`` (time): F(z) and the RMS shape error [m];
+- ``ctrl_*``: the controller's recorded diagnostics;
+- ``target_points`` (robot, axis), ``target_distance`` (robot, robot_j), ``fail_time`` (robot), ``L`` (robot);
+- attributes: ``scenario`` (JSON), ``phalanx_version``, ``format_version``, ``metrics`` (JSON),
+  ``status``, and the simulation settings.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from phalanx._version import __version__
+from phalanx.errors import ResultFileError
+
+FORMAT_VERSION = 1
+
+
+def _clean(obj):
+    """Metrics as strict JSON: NaN and inf become None."""
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, (np.floating,)):
+        return _clean(float(obj))
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+@dataclass
+class Result:
+    """One run: its dataset and its metrics."""
+
+    dataset: xr.Dataset
+    metrics: dict
+
+    @property
+    def diverged(self) -> bool:
+        return bool(self.metrics.get("diverged"))
+
+    def save(self, path: str | Path) -> Path:
+        """Write the dataset (metrics in its attributes) to NetCDF (h5netcdf)."""
+        path = Path(path)
+        ds = self.dataset.copy()
+        ds.attrs["metrics"] = json.dumps(_clean(self.metrics))
+        _write_netcdf(ds, path)
+        return path
+
+    def write_metrics(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.write_text(json.dumps(_clean(self.metrics), indent=2) + "\n")
+        return path
+
+    @property
+    def scenario(self) -> dict:
+        return json.loads(self.dataset.attrs.get("scenario", "{}"))
+
+
+def _import_netcdf_writer() -> None:
+    """Import what writing a result.nc needs, e.g. in a thread while a run compiles:
+    h5netcdf and h5py, and dask.array, which xarray's encoding of the string attributes
+    imports to check whether an array is a dask array (together about 0.3 s)."""
+    import h5netcdf  # noqa: F401
+    from xarray.backends import H5NetCDFStore  # noqa: F401
+
+    try:
+        from xarray.namedarray.pycompat import array_type
+
+        array_type("dask")  # imports dask.array once, remembered by xarray
+    except Exception:  # noqa: BLE001 - xarray's private helper moved: import it directly
+        import importlib.util
+
+        if importlib.util.find_spec("dask") is not None:
+            import dask.array  # noqa: F401
+
+
+def _write_netcdf(ds: xr.Dataset, path: Path) -> None:
+    """``ds.to_netcdf(path, engine="h5netcdf")``, the same file, without the ~0.4 s that
+    ``to_netcdf`` spends importing dask.distributed (an optional dependency) to find out
+    which lock a dask scheduler needs: the data here are NumPy arrays, written under
+    xarray's HDF5 lock. Falls back to ``to_netcdf`` if xarray's store API changes."""
+    try:
+        from xarray.backends import H5NetCDFStore
+        from xarray.backends.locks import HDF5_LOCK
+
+        store = H5NetCDFStore.open(str(path), mode="w", lock=HDF5_LOCK)
+    except Exception:  # noqa: BLE001 - any problem: the documented way
+        ds.to_netcdf(path, engine="h5netcdf")
+        return
+    try:
+        ds.dump_to_store(store)
+    except Exception:  # noqa: BLE001 - the documented way, which raises what is wrong
+        store.close()
+        path.unlink(missing_ok=True)
+        ds.to_netcdf(path, engine="h5netcdf")
+        return
+    store.close()
+
+
+def _variable(dims, data, attrs=None) -> xr.Variable:
+    """A Variable of a NumPy array as it is (``fastpath``): the checks xarray would make
+    (is it a dask array? a masked array? a pandas object?) import dask.array (~0.5 s)."""
+    data = np.asarray(data)
+    if data.dtype.kind in "OMm":  # objects, dates: let xarray convert them
+        return xr.Variable(dims, data, attrs)
+    return xr.Variable(dims, data, attrs, fastpath=True)
+
+
+def load_result(path: str | Path) -> Result:
+    """Read a result.nc written by :meth:`Result.save`; one-line error when it cannot be used."""
+    path = Path(path)
+    if not path.exists():
+        raise ResultFileError(f"{path}: no such file: give the result.nc of a run")
+    try:
+        ds = xr.open_dataset(path, engine="h5netcdf").load()
+    except Exception as e:  # noqa: BLE001 - any reader failure is the file's fault here
+        raise ResultFileError(f"{path}: not a readable NetCDF result ({e.__class__.__name__}): give the result.nc of a run")
+    ver = ds.attrs.get("format_version")
+    if ver is None or "phalanx_version" not in ds.attrs:
+        raise ResultFileError(f"{path}: not a phalanx result (no phalanx_version attribute): give the result.nc of a run")
+    if int(ver) != FORMAT_VERSION:
+        raise ResultFileError(
+            f"{path}: result format {ver} (phalanx {ds.attrs['phalanx_version']}) is not readable by "
+            f"phalanx {__version__} (format {FORMAT_VERSION}): rerun the scenario with this version"
+        )
+    metrics = json.loads(ds.attrs.get("metrics", "{}"))
+    return Result(ds, metrics)
+
+
+def trajectory_to_dataset(traj, built, metrics: dict, extra_attrs: dict | None = None) -> xr.Dataset:
+    """Valid records of a Trajectory as a Dataset (records after a divergence are dropped)."""
+    from phalanx.analysis.metrics import lookahead_points, shape_error_series
+
+    s = built.scenario
+    nv = int(traj.n_valid)
+    t = np.asarray(traj.t)[:nv]
+    plant = np.asarray(traj.plant)[:nv]
+    n = plant.shape[1]
+    L = np.asarray(built.system.robots.L)
+    z = lookahead_points(plant, L)
+    th, v, om = plant[..., 2], plant[..., 3], plant[..., 4]
+    zdot = np.stack([v * np.cos(th) - L * om * np.sin(th), v * np.sin(th) + L * om * np.cos(th)], -1)
+    pairs = built.system.formation.shape_pairs()
+    tp = built.target_points
+    if tp is None:
+        from phalanx.model.geometry import points_from_distances
+
+        tp = points_from_distances(np.asarray(built.system.formation.target_distance))
+    coords = {"time": t, "robot": np.arange(1, n + 1), "axis": ["x", "y"], "input": ["F", "tau"]}
+    data = {
+        "x": (("time", "robot"), plant[..., 0], {"units": "m", "long_name": "robot centre x"}),
+        "y": (("time", "robot"), plant[..., 1], {"units": "m", "long_name": "robot centre y"}),
+        "theta": (("time", "robot"), plant[..., 2], {"units": "rad", "long_name": "heading"}),
+        "v": (("time", "robot"), plant[..., 3], {"units": "m/s", "long_name": "forward speed"}),
+        "omega": (("time", "robot"), plant[..., 4], {"units": "rad/s", "long_name": "turn rate"}),
+        "z": (("time", "robot", "axis"), z, {"units": "m", "long_name": "look-ahead point"}),
+        "zdot": (("time", "robot", "axis"), zdot, {"units": "m/s", "long_name": "look-ahead velocity"}),
+        "u_cmd": (("time", "robot", "input"), np.asarray(traj.u_cmd)[:nv], {"long_name": "commanded (F [N], tau [N m])"}),
+        "u": (("time", "robot", "input"), np.asarray(traj.u)[:nv], {"long_name": "applied (F [N], tau [N m])"}),
+        "d": (("time", "robot", "input"), np.asarray(traj.d)[:nv], {"long_name": "disturbance (F [N], tau [N m])"}),
+        "potential": (("time",), np.asarray(traj.potential)[:nv], {"long_name": "formation potential F"}),
+        "shape_error": (("time",), shape_error_series(z, pairs), {"units": "m", "long_name": "RMS shape error"}),
+        "target_points": (("robot", "axis"), np.asarray(tp), {"units": "m"}),
+        "target_distance": (("robot", "robot_j"), np.asarray(built.system.formation.target_distance), {"units": "m"}),
+        "fail_time": (("robot",), np.asarray(built.system.failures.fail_time), {"units": "s"}),
+        "L": (("robot",), L, {"units": "m"}),
+    }
+    for k, a in traj.aux.items():
+        a = np.asarray(a)[:nv]
+        dims = ("time", "robot") + tuple(f"ctrl_{k}_{i}" for i in range(a.ndim - 2))
+        if a.ndim >= 3 and a.shape[2] == 2 and a.ndim == 3:
+            dims = ("time", "robot", "axis")
+        data[f"ctrl_{k}"] = (dims, a)
+    ds = xr.Dataset({k: _variable(*v) for k, v in data.items()},
+                    coords={k: _variable((k,), v) for k, v in coords.items()})
+    cfg = built.cfg
+    ds.attrs.update(
+        {
+            "title": s.name,
+            "scenario": s.model_dump_json(),
+            "phalanx_version": __version__,
+            "format_version": FORMAT_VERSION,
+            "loop": cfg.loop,
+            "dt": cfg.dt,
+            "substeps": cfg.substeps,
+            "record_every": cfg.record_every,
+            "status": int(traj.status),
+            "metrics": json.dumps(_clean(metrics)),
+        }
+    )
+    if extra_attrs:
+        ds.attrs.update(extra_attrs)
+    return ds

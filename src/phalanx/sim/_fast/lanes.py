@@ -1,0 +1,286 @@
+"""Batches with the members on the minor ("lane") axis: SIMD across runs on CPU.
+
+``jax.vmap`` puts a batch on the leading axis of every array. For a swarm of a few robots
+XLA:CPU then loops over the tiny trailing robot and coordinate axes inside every kernel
+and vectorises nothing across members: a member of a batch costs about what a single run
+costs. Here the batch is the *last* axis of every array instead, so that each kernel of
+the step works on contiguous runs of B numbers and XLA vectorises across members.
+
+How: the per-member step of :mod:`phalanx.sim.core` (the same code as a single run:
+measurement, formation, controller, actuators, plant, RK4) is traced once to a jaxpr
+with the shapes of one member, and that jaxpr is evaluated with every batched value
+carrying a trailing axis of size B (:func:`lane_eval`). Each primitive gets the rule it
+needs for a trailing batch axis (elementwise: broadcast; reductions, slices, transposes,
+reshapes: the same on the leading axes; small matrix products: products and sums); any
+primitive without a rule raises :class:`NotLaneable` and :func:`phalanx.sim.core.simulate_batch`
+falls back to vmap. Values that do not depend on a batched input (for instance a
+formation's target distances shared by every member) stay unbatched.
+
+Which runs: batches of at least ``simulate.LANES_MIN_BATCH`` members on CPU, either
+loop, with or without measurement noise and random disturbances (drawn ahead per member
+with the same keys as the vmap path), whose step uses only primitives with a rule here
+(Examples I, II and III do). The
+result is the same :class:`~phalanx.sim.core.Trajectory` as the vmap path, with the batch
+leading; it agrees with it to round-off (sums of small products possibly in another
+order; ``tests/test_lanes.py``). ``PHALANX_LANES=0`` switches the path off.
+"""
+
+from __future__ import annotations
+
+import contextvars
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.extend.core import Literal
+
+# True while a member's step is traced for lane evaluation: code with a choice of
+# formulation picks the one that suits a trailing batch axis (e.g. the polynomial
+# formation sums over the pair axis instead of its Laplacian matrix product)
+TRACING = contextvars.ContextVar("phalanx_lanes_tracing", default=False)
+
+_UNROLL_CONTRACTION = 8  # contractions up to this length are written out as sums
+
+
+class NotLaneable(Exception):
+    """The jaxpr uses a primitive that has no trailing-batch rule here."""
+
+
+_ELEMENTWISE = frozenset(
+    """
+    abs acos acosh add and asin asinh atan atan2 atanh cbrt ceil clamp conj convert_element_type
+    copy copy_p cos cosh div eq erf erf_inv erfc exp exp2 expm1 floor ge gt imag integer_pow
+    is_finite le log log1p logistic lt max min mul ne neg nextafter not or pow real
+    reduce_precision rem round rsqrt select_n sign sin sinh sqrt square stop_gradient sub tan
+    tanh xor
+    """.split()
+)
+_SAME_AXES = frozenset(
+    "reduce_sum reduce_max reduce_min reduce_prod reduce_and reduce_or argmax argmin "
+    "cumsum cumprod cummax cummin cumlogsumexp squeeze rev split".split()
+)
+
+
+class _V:
+    """A value in lane evaluation: ``x`` and whether it has the trailing batch axis."""
+
+    __slots__ = ("x", "b")
+
+    def __init__(self, x, b: bool):
+        self.x, self.b = x, b
+
+
+def _to_lanes(x, shape, B: int):
+    """x (member shape ``shape`` or a scalar, unbatched) as an array of shape shape + (B,)."""
+    x = jnp.asarray(x)
+    if x.ndim == len(shape) and x.ndim:
+        x = x[..., None]
+    return jnp.broadcast_to(x, tuple(shape) + (B,))
+
+
+def _full(v: _V, shape, B: int):
+    if v.b:
+        if v.x.ndim - 1 == len(shape):
+            return v.x
+        # a batched scalar (B,) against member shape `shape`
+        return jax.lax.broadcast_in_dim(v.x, tuple(shape) + (B,), (len(shape),))
+    return _to_lanes(v.x, shape, B)
+
+
+def _dot_lanes(lhs: _V, rhs: _V, dimension_numbers, out_dtype, B: int):
+    """dot_general with a trailing batch axis on either operand: products and sums."""
+    (lc, rc), (lb, rb) = dimension_numbers
+    nl_dim = lhs.x.ndim - lhs.b
+    nr_dim = rhs.x.ndim - rhs.b
+    lf = [i for i in range(nl_dim) if i not in lc and i not in lb]
+    rf = [i for i in range(nr_dim) if i not in rc and i not in rb]
+    nb, nl, nr, nc = len(lb), len(lf), len(rf), len(lc)
+    lx = lhs.x if lhs.b else lhs.x[..., None]
+    rx = rhs.x if rhs.b else rhs.x[..., None]
+    lx = jnp.transpose(lx, list(lb) + lf + list(lc) + [nl_dim])
+    rx = jnp.transpose(rx, list(rb) + rf + list(rc) + [nr_dim])
+    lx = jax.lax.expand_dims(lx, [nb + nl + i for i in range(nr)])
+    rx = jax.lax.expand_dims(rx, [nb + i for i in range(nl)])
+    lx, rx = lx.astype(out_dtype), rx.astype(out_dtype)
+    k = nb + nl + nr
+    C = int(np.prod(lx.shape[k:k + nc])) if nc else 1
+    if nc and C <= _UNROLL_CONTRACTION:
+        # a short contraction as a sum of products: elementwise, fused with its neighbours
+        # (a reduction would be a kernel of its own)
+        lx = lx.reshape(lx.shape[:k] + (C,) + lx.shape[k + nc:])
+        rx = rx.reshape(rx.shape[:k] + (int(np.prod(rx.shape[k:k + nc])),) + rx.shape[k + nc:])
+        out = lx[(slice(None),) * k + (0,)] * rx[(slice(None),) * k + (0,)]
+        for c in range(1, C):
+            out = out + lx[(slice(None),) * k + (c,)] * rx[(slice(None),) * k + (c,)]
+    else:
+        out = jnp.sum(lx * rx, axis=tuple(range(k, k + nc)))
+    if out.shape[-1] != B:
+        out = jnp.broadcast_to(out, out.shape[:-1] + (B,))
+    return out
+
+
+def _plain(prim, params: dict, vals: list[_V], shape, dtype, B: int) -> list[_V]:
+    """One primitive on plain (unsplit) values; shape, dtype: the first output's, per member."""
+    name = prim.name
+    if not any(v.b for v in vals):
+        ans = prim.bind(*[v.x for v in vals], **prim.get_bind_params(params))
+        ans = ans if prim.multiple_results else [ans]
+        return [_V(a, False) for a in ans]
+    if name in _ELEMENTWISE:
+        xs = [_full(v, shape, B) for v in vals]
+        ans = prim.bind(*xs, **params)
+        return [_V(ans, True)]
+    if name in _SAME_AXES:
+        (v,) = vals
+        ans = prim.bind(v.x, **params)
+        ans = ans if prim.multiple_results else [ans]
+        return [_V(a, True) for a in ans]
+    if name == "broadcast_in_dim":
+        (v,) = vals[:1]
+        if len(vals) > 1:
+            raise NotLaneable("broadcast_in_dim with dynamic shape")
+        nd = len(params["shape"])
+        ans = jax.lax.broadcast_in_dim(
+            v.x, tuple(params["shape"]) + (B,), tuple(params["broadcast_dimensions"]) + (nd,))
+        return [_V(ans, True)]
+    if name == "reshape":
+        if len(vals) > 1 or params.get("dimensions") is not None:
+            raise NotLaneable("reshape with dimensions")
+        return [_V(jnp.reshape(vals[0].x, tuple(params["new_sizes"]) + (B,)), True)]
+    if name == "transpose":
+        perm = tuple(params["permutation"])
+        return [_V(jnp.transpose(vals[0].x, perm + (len(perm),)), True)]
+    if name == "slice":
+        st = params["strides"]
+        ans = jax.lax.slice(vals[0].x, tuple(params["start_indices"]) + (0,),
+                            tuple(params["limit_indices"]) + (B,),
+                            None if st is None else tuple(st) + (1,))
+        return [_V(ans, True)]
+    if name == "concatenate":
+        xs = [_full(v, v.x.shape[:v.x.ndim - v.b], B) for v in vals]
+        return [_V(jax.lax.concatenate(xs, params["dimension"]), True)]
+    if name == "stack":
+        member = shape[:params["axis"]] + shape[params["axis"] + 1:]
+        xs = [_full(v, member, B) for v in vals]
+        return [_V(prim.bind(*xs, **params), True)]
+    if name == "pad":
+        op, pv = vals
+        if pv.b:
+            raise NotLaneable("pad with a batched padding value")
+        cfg = tuple(params["padding_config"]) + ((0, 0, 0),)
+        return [_V(jax.lax.pad(_full(op, op.x.shape[:op.x.ndim - op.b], B), pv.x, cfg), True)]
+    if name == "dot_general":
+        lhs, rhs = vals
+        dt = params.get("preferred_element_type") or dtype
+        return [_V(_dot_lanes(lhs, rhs, params["dimension_numbers"], dt, B), True)]
+    if name == "gather":
+        op, idx = vals
+        if idx.b:
+            raise NotLaneable("gather with batched indices")
+        dn = params["dimension_numbers"]
+        dn = dn._replace(offset_dims=tuple(dn.offset_dims) + (len(shape),))
+        pp = dict(params, dimension_numbers=dn, slice_sizes=tuple(params["slice_sizes"]) + (B,))
+        return [_V(prim.bind(op.x, idx.x, **pp), True)]
+    if name in _SCATTERS:
+        op, idx, upd = vals
+        if idx.b:
+            raise NotLaneable(f"{name} with batched indices")
+        o = _full(op, op.x.shape[:op.x.ndim - op.b], B)
+        u = _full(upd, upd.x.shape[:upd.x.ndim - upd.b], B)
+        dn = params["dimension_numbers"]
+        # the batch axis, last in the operand and in the updates, is one more window axis
+        dn = dn._replace(update_window_dims=tuple(dn.update_window_dims) + (u.ndim - 1,))
+        return [_V(prim.bind(o, idx.x, u, **dict(params, dimension_numbers=dn)), True)]
+    if name == "dynamic_slice":
+        op, *idx = vals
+        if any(i.b for i in idx):
+            raise NotLaneable("dynamic_slice with batched indices")
+        ans = jax.lax.dynamic_slice(op.x, [i.x for i in idx] + [0],
+                                    tuple(params["slice_sizes"]) + (B,))
+        return [_V(ans, True)]
+    if name == "dynamic_update_slice":
+        op, upd, *idx = vals
+        if any(i.b for i in idx):
+            raise NotLaneable("dynamic_update_slice with batched indices")
+        o = _full(op, op.x.shape[:op.x.ndim - op.b], B)
+        u = _full(upd, upd.x.shape[:upd.x.ndim - upd.b], B)
+        zero = jnp.zeros((), idx[0].x.dtype) if idx else 0
+        return [_V(jax.lax.dynamic_update_slice(o, u, [i.x for i in idx] + [zero]), True)]
+    raise NotLaneable(f"no trailing-batch rule for {name!r}")
+
+
+def _apply(eqn, vals: list[_V], B: int) -> list[_V]:
+    if eqn.primitive.name in _CALLS:
+        return _call(eqn, vals, B)
+    aval = eqn.outvars[0].aval
+    with eqn.ctx.manager:
+        return _plain(eqn.primitive, dict(eqn.params), vals, aval.shape, aval.dtype, B)
+
+
+_SCATTERS = frozenset({"scatter", "scatter-add", "scatter_add", "scatter-mul", "scatter_mul",
+                       "scatter-min", "scatter_min", "scatter-max", "scatter_max"})
+_CALLS = frozenset({"pjit", "jit", "closed_call", "core_call", "custom_jvp_call",
+                    "custom_vjp_call", "custom_vjp_call_jaxpr", "remat", "checkpoint"})
+
+
+def _call(eqn, vals: list[_V], B: int) -> list[_V]:
+    p = eqn.params
+    inner = p.get("jaxpr") or p.get("call_jaxpr") or p.get("fun_jaxpr")
+    if inner is None:
+        raise NotLaneable(f"{eqn.primitive.name} without an inner jaxpr")
+    if hasattr(inner, "jaxpr"):  # a ClosedJaxpr
+        jaxpr, consts = inner.jaxpr, inner.consts
+    else:
+        jaxpr, consts = inner, ()
+    n = len(jaxpr.invars)
+    return _eval(jaxpr, [_V(c, False) for c in consts], vals[len(vals) - n:], B)
+
+
+def _eval(jaxpr, consts: list[_V], args: list[_V], B: int) -> list[_V]:
+    env: dict[Any, _V] = {}
+
+    def read(v):
+        return _V(v.val, False) if isinstance(v, Literal) else env[v]
+
+    for v, c in zip(jaxpr.constvars, consts):
+        env[v] = c
+    for v, a in zip(jaxpr.invars, args):
+        env[v] = a
+    for eqn in jaxpr.eqns:
+        outs = _apply(eqn, [read(v) for v in eqn.invars], B)
+        for v, o in zip(eqn.outvars, outs):
+            env[v] = o
+    return [read(v) for v in jaxpr.outvars]
+
+
+def lane_eval(closed_jaxpr, args, batched, B: int):
+    """Evaluate ``closed_jaxpr`` (traced for one member) on lanes.
+
+    args: flat arguments; an argument with ``batched[i]`` has the member's shape plus a
+    trailing axis of size B. Returns the flat outputs, each with a trailing axis of B.
+    """
+    vals = [_V(a, bool(b)) for a, b in zip(args, batched)]
+    outs = _eval(closed_jaxpr.jaxpr, [_V(c, False) for c in closed_jaxpr.consts], vals, B)
+    return [o.x if o.b else _to_lanes(o.x, np.shape(o.x), B) for o in outs]
+
+
+def lane_function(fn, member_args, batched, B: int):
+    """``fn`` (written for one member) as a function of lane arguments.
+
+    member_args: the tuple of ``fn``'s positional arguments as ShapeDtypeStructs (or
+    arrays) with one member's shapes; batched: the same pytree of bools. Returns
+    ``g(lane_args) -> lane outputs``: lane_args is the same tuple with a trailing batch
+    axis of size B on every batched leaf.
+    """
+    flat, tree = jax.tree.flatten(member_args)
+    flags = tree.flatten_up_to(batched)
+    closed, out_shape = jax.make_jaxpr(lambda *a: fn(*jax.tree.unflatten(tree, a)),
+                                       return_shape=True)(*flat)
+    out_tree = jax.tree.structure(out_shape)
+
+    def g(lane_args):
+        flat_l = tree.flatten_up_to(lane_args)
+        return jax.tree.unflatten(out_tree, lane_eval(closed, flat_l, flags, B))
+
+    return g
