@@ -4,14 +4,14 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import csv
-import json
-import sys
+import csv  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
 
-import numpy as np
-import pytest
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
-from phalanx.studies.compare import (
+from phalanx.studies.compare import (  # noqa: E402
     Case,
     CompareError,
     Variant,
@@ -128,13 +128,13 @@ plant_m_scale = 1.5
 def test_unknown_controller_is_a_one_line_error(scenario_file, tmp_path, capsys, monkeypatch):
     with pytest.raises(CompareError, match="unknown controller 'nope'"):
         resolve_controllers(["pd_gradient", "nope"])
-    from phalanx.cli.app import app as cli
+    from phalanx.cli.app import main
 
     monkeypatch.setattr(sys, "argv", ["phalanx", "compare", str(scenario_file),
                                       "--controllers", "kinematic,nope", "--out",
                                       str(tmp_path / "x")])
     with pytest.raises(SystemExit) as e:
-        cli.main()
+        main()
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and "nope" in err[0]
@@ -160,3 +160,12 @@ def test_complexity_rules_flat_for_the_proposed_and_8n_for_smc(tmp_path):
     files = write_complexity(res, tmp_path)
     assert all(f.stat().st_size > 0 for f in files)
     assert "| 5 |" in (tmp_path / "complexity.md").read_text()
+
+
+def test_the_study_schema_lives_in_config():
+    import phalanx.config.compare as schema
+    import phalanx.studies.compare as study
+
+    for name in ("CompareError", "Variant", "Nominal", "Study", "load_study", "is_study_file",
+                 "VARIANT_SETS"):
+        assert getattr(study, name) is getattr(schema, name)

@@ -34,17 +34,14 @@ def test_second_run_uses_the_cache_and_gives_the_same_result(tmp_path):
         assert first[key] == second[key], key
 
 
-def test_switched_off_and_users_own_cache_respected(tmp_path, monkeypatch):
+def test_switched_off_and_users_own_cache_respected(tmp_path):
     from phalanx.cli import compile_cache
+    from phalanx.cli.app import Settings
 
-    monkeypatch.setenv("PHALANX_COMPILE_CACHE", "0")
-    assert compile_cache.enable() is None
-    monkeypatch.setenv("PHALANX_COMPILE_CACHE", "1")
-    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path))
-    assert compile_cache.enable() is None  # the user's setting wins
-    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
-    monkeypatch.setenv("PHALANX_CACHE_DIR", str(tmp_path / "c"))
-    assert compile_cache.cache_dir() == tmp_path / "c"
-    monkeypatch.delenv("PHALANX_CACHE_DIR")
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
-    assert compile_cache.cache_dir() == tmp_path / "x" / "phalanx" / "jax"
+    assert Settings.from_env({"PHALANX_COMPILE_CACHE": "0"}).compile_cache is None
+    assert compile_cache.enable(None) is None
+    users = Settings.from_env({"PHALANX_COMPILE_CACHE": "1", "JAX_COMPILATION_CACHE_DIR": str(tmp_path)})
+    assert users.compile_cache is None  # the user's setting wins
+    assert users.jax_variables == {"JAX_COMPILATION_CACHE_DIR"}
+    assert Settings.from_env({"PHALANX_CACHE_DIR": str(tmp_path / "c")}).compile_cache == tmp_path / "c"
+    assert compile_cache.cache_dir({"XDG_CACHE_HOME": str(tmp_path / "x")}) == tmp_path / "x" / "phalanx" / "jax"

@@ -8,7 +8,17 @@ import pytest
 
 from phalanx.cli import render_worker as rw
 from phalanx.cli.app import run_to_folder
-from phalanx.cli.render_worker import output_pieces
+from phalanx.io import outputs
+from phalanx.io.outputs import (
+    FIGURE_NAMES,
+    Animation,
+    Figure,
+    Metrics,
+    NetCDF,
+    Report,
+    ReportAnimation,
+    plan_outputs,
+)
 
 EX1 = Path("examples/paper/example1.toml").read_text()
 
@@ -26,26 +36,27 @@ def written(folder: Path) -> dict[str, bytes]:
 
 
 def test_split_balances_costs_and_keeps_order():
-    pieces = [f"figure:{n}" for n in rw.FIGURE_NAMES] + ["report_animation"]
-    for loads in ([rw.COSTS["netcdf"], 0.0], [0.0, 0.0], [0.5, 0.0, 0.0]):
+    pieces = [Figure(n) for n in FIGURE_NAMES] + [ReportAnimation()]
+    for loads in ([rw.cost(NetCDF()), 0.0], [0.0, 0.0], [0.5, 0.0, 0.0]):
         groups = rw.split(pieces, loads)
         assert len(groups) == len(loads)
-        assert sorted(p for g in groups for p in g) == sorted(pieces)  # each piece once
+        assert sorted(map(repr, (p for g in groups for p in g))) == sorted(map(repr, pieces))
         for g in groups:
             assert g == [p for p in pieces if p in g]  # in the given order
-        total = [l0 + sum(rw.COSTS[p] for p in g) for l0, g in zip(loads, groups)]
+        total = [l0 + sum(rw.cost(p) for p in g) for l0, g in zip(loads, groups)]
         # longest-first greedy: every side ends within the largest piece of the least loaded
-        assert max(total) - min(total) <= max(rw.COSTS[p] for p in pieces) + 1e-12
-    _, remote = rw.split(pieces, [rw.COSTS["netcdf"], 0.0])
-    assert "report_animation" in remote  # the longest piece goes to the idle side
+        assert max(total) - min(total) <= max(rw.cost(p) for p in pieces) + 1e-12
+    _, remote = rw.split(pieces, [rw.cost(NetCDF()), 0.0])
+    assert ReportAnimation() in remote  # the longest piece goes to the idle side
     assert rw.split([], [1.0, 0.0]) == [[], []]
-    assert rw.split(["figure:potential"], [1.0, 0.0]) == [[], ["figure:potential"]]
+    assert rw.split([Figure("potential")], [1.0, 0.0]) == [[], [Figure("potential")]]
 
 
 def test_figure_names_are_the_plotting_figures():
     from phalanx.io.plotting import FIGURES
 
-    assert rw.FIGURE_NAMES == tuple(FIGURES)
+    assert FIGURE_NAMES == tuple(FIGURES)
+    assert set(rw.FIGURE_COSTS) == set(FIGURE_NAMES)
 
 
 @pytest.mark.parametrize("size", [1, 2])
@@ -68,8 +79,8 @@ def test_helpers_write_the_same_files(tmp_path, size):
         pool.close()
     assert all(w._proc.returncode == 0 for w in pool.workers)
     a, b = written(alone), written(helped)
-    assert set(a) == set(b) == {"result.nc", "metrics.json", "report.html"} | {
-        f"{p.split(':')[1]}.png" for p in output_pieces(s.outputs) if p.startswith("figure:")}
+    assert set(a) == set(b) == set(plan_outputs(s.outputs).files)
+    assert {"result.nc", "metrics.json", "report.html", "trajectory.png"} <= set(a)
     for name in a:
         if name in ("result.nc", "metrics.json", "report.html"):
             continue  # wall time differs between the runs
@@ -85,14 +96,15 @@ def test_helpers_write_the_same_files(tmp_path, size):
 
 def test_two_helpers_leave_the_main_process_nothing_to_draw(tmp_path, monkeypatch):
     s = short_scenario(tmp_path)
-    drawn_here = []
-    real = rw.write_piece
-    monkeypatch.setattr(rw, "write_piece", lambda r, p, *a, **k: drawn_here.append(p) or real(r, p, *a, **k))
+    written_here = []
+    real = outputs.write_piece
+    monkeypatch.setattr(outputs, "write_piece",
+                        lambda r, p, *a, **k: written_here.append(p) or real(r, p, *a, **k))
     out = tmp_path / "out"
     out.mkdir()
     with rw.RenderPool.start(2) as pool:
         run_to_folder(s, out, pool=pool)
-    assert drawn_here == []
+    assert [type(p) for p in written_here] == [Metrics, Report]
     assert (out / "trajectory.png").stat().st_size > 0
 
 
@@ -122,19 +134,23 @@ def test_a_failed_piece_is_redone_and_its_error_raised(tmp_path):
 
     result = run(s)
     worker = rw.RenderWorker()
+    bad = Figure("no_such_figure")
     try:
-        assert worker.submit(result, ["figure:potential", "no_such_piece"], tmp_path, "png")
+        assert worker.submit(result, [Figure("potential"), bad], tmp_path)
         got = worker.collect()
-        assert set(got) == {"figure:potential"}  # the bad piece is left out
-        assert got["figure:potential"] == tmp_path / "potential.png"
+        assert set(got) == {Figure("potential")}  # the bad piece is left out
+        assert got[Figure("potential")] == tmp_path / "potential.png"
         assert (tmp_path / "potential.png").stat().st_size > 0
         # the helper keeps serving after a failed piece
-        assert worker.submit(result, ["figure:speeds"], tmp_path, "png")
-        assert set(worker.collect()) == {"figure:speeds"}
+        assert worker.submit(result, [Figure("speeds")], tmp_path)
+        assert set(worker.collect()) == {Figure("speeds")}
     finally:
         worker.close()
-    with pytest.raises(ValueError, match="no_such_piece"):
-        rw.write_piece(result, "no_such_piece", tmp_path)
+    with pytest.raises(ValueError, match="no_such_figure"):
+        outputs.write_outputs(result, outputs.OutputPlan((bad,)), tmp_path)
+    errors = {}
+    outputs.write_outputs(result, outputs.OutputPlan((bad, Figure("inputs"))), tmp_path, errors=errors)
+    assert set(errors) == {bad} and (tmp_path / "inputs.png").exists()
 
 
 def test_an_idle_helper_is_not_waited_for():
@@ -150,9 +166,11 @@ def test_an_idle_helper_is_not_waited_for():
 
 
 def test_not_started_where_it_cannot_help(monkeypatch):
-    monkeypatch.setenv("PHALANX_RENDER_WORKER", "0")
-    assert rw.RenderPool.start() is None
-    monkeypatch.setenv("PHALANX_RENDER_WORKER", "1")
+    from phalanx.cli.app import Settings
+
+    assert not Settings.from_env({"PHALANX_RENDER_WORKER": "0"}).render_worker
+    assert Settings.from_env({}).render_worker
+    assert rw.RenderPool.start(enabled=False) is None
     monkeypatch.setattr(rw, "available_cores", lambda: 1)
     assert rw.RenderPool.start() is None
 
@@ -160,10 +178,17 @@ def test_not_started_where_it_cannot_help(monkeypatch):
 def test_pieces_follow_the_outputs_asked_for():
     from phalanx.config.scenario import Outputs
 
-    assert output_pieces(Outputs(plots=False, report=False)) == []
-    assert output_pieces(Outputs(plots=False, report=True, animation=True)) == [
-        "animation", "report_animation"]
-    assert len(output_pieces(Outputs(report=False))) == 7
+    assert plan_outputs(Outputs(plots=False, report=False)).pieces == (Metrics(), NetCDF())
+    assert plan_outputs(Outputs(plots=False, report=True, animation=True), source="a.toml").pieces == (
+        Metrics(), NetCDF(), Animation(), ReportAnimation(), Report(None, "a.toml"))
+    plan = plan_outputs(Outputs(report=False), fmt="svg")
+    assert plan.files == ("metrics.json", "result.nc", *(f"{n}.svg" for n in FIGURE_NAMES))
+    full = plan_outputs(Outputs())
+    report = full.pieces[-1]
+    assert report.figures == tuple(Figure(n) for n in FIGURE_NAMES)
+    assert all(full.pieces.index(p) < len(full) - 1 for p in report.needs)  # written before it
+    with pytest.raises(ValueError, match="figure format"):
+        plan_outputs(Outputs(), fmt="jpg")
 
 
 def test_close_with_uncollected_work_ends_the_helper_at_once(tmp_path):
@@ -176,7 +201,7 @@ def test_close_with_uncollected_work_ends_the_helper_at_once(tmp_path):
 
     result = run(s)
     worker = rw.RenderWorker()
-    assert worker.submit(result, ["report_animation", "figure:trajectory"], tmp_path, "png")
+    assert worker.submit(result, [ReportAnimation(), Figure("trajectory")], tmp_path)
     t0 = time.perf_counter()
     worker.close()
     assert time.perf_counter() - t0 < 2.0  # not the 5 s a waiting close() allows
@@ -187,14 +212,14 @@ def test_a_failure_in_the_main_process_keeps_the_data(tmp_path, monkeypatch):
     """A figure of the main process's share fails: the error reaches the caller, and the
     helper's pieces and result.nc (the helper's first piece) are on disk."""
     s = short_scenario(tmp_path)
-    real = rw.write_piece
+    real = outputs.write_piece
 
     def failing(r, piece, *a, **k):
-        if piece.startswith("figure:"):
+        if isinstance(piece, Figure):
             raise RuntimeError(f"drawing {piece} failed")
         return real(r, piece, *a, **k)
 
-    monkeypatch.setattr(rw, "write_piece", failing)
+    monkeypatch.setattr(outputs, "write_piece", failing)
     out = tmp_path / "out"
     out.mkdir()
     with rw.RenderPool.start(1) as pool, pytest.raises(RuntimeError, match="failed"):
@@ -209,7 +234,9 @@ def test_a_failure_in_the_main_process_keeps_the_data(tmp_path, monkeypatch):
 def test_without_helpers_the_data_come_first(tmp_path, monkeypatch):
     s = short_scenario(tmp_path)
     order = []
-    real = rw.write_piece
-    monkeypatch.setattr(rw, "write_piece", lambda r, p, *a, **k: order.append(p) or real(r, p, *a, **k))
+    real = outputs.write_piece
+    monkeypatch.setattr(outputs, "write_piece",
+                        lambda r, p, *a, **k: order.append(p) or real(r, p, *a, **k))
     run_to_folder(s, tmp_path)
-    assert order[0] == "netcdf" and len(order) == 9
+    assert order[:2] == [Metrics(), NetCDF()] and len(order) == 11
+    assert order[-1] == Report(tuple(Figure(n) for n in FIGURE_NAMES), None)

@@ -8,23 +8,24 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import numpy as np
-import pandas as pd
-import pytest
-import xarray as xr
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import pytest  # noqa: E402
+import xarray as xr  # noqa: E402
 
-import phalanx
-from phalanx.config.scenario import scenario_from_dict
-from phalanx.studies.sweep import (
-    HOOK_KILL,
-    HOOK_PAUSE,
+import phalanx  # noqa: E402
+from phalanx.cli.commands.sweep import HOOK_KILL, HOOK_PAUSE, HookError, hooks_from_env  # noqa: E402
+from phalanx.config.scenario import scenario_from_dict  # noqa: E402
+from phalanx.studies.sweep import (  # noqa: E402
     SweepError,
+    SweepHooks,
     completed_runs,
     load_sweep,
     make_tasks,
@@ -99,7 +100,8 @@ def test_bad_sweeps_fail_with_one_line(change, expected):
 def test_cli_reports_a_bad_axis_in_one_line(tmp_path):
     f = tmp_path / "bad.toml"
     f.write_text(TINY.read_text().replace('field = "sensing.snr_db"', 'field = "sensing.snr"'))
-    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "sweep", str(f), "--out", str(tmp_path / "o")],
+    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "sweep", str(f),
+                        "--out", str(tmp_path / "o")],
                        check=False, capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
@@ -116,7 +118,8 @@ def test_plan_size_ids_and_groups():
     ids = [r.run_id for r in p.runs]
     assert len(set(ids)) == p.size
     assert ids == [r.run_id for r in plan_sweep(sweep_dict(), source="s").runs]  # deterministic
-    r = next(r for r in p.runs if r.coords == {"sensing.snr_db": "20", "failed_robot": "2"} and r.seed == 1)
+    r = next(r for r in p.runs
+             if r.coords == {"sensing.snr_db": "20", "failed_robot": "2"} and r.seed == 1)
     assert r.scenario["sensing"]["snr_db"] == 20
     assert r.scenario["failures"] == [{"robot": 2, "time": 0.0}]
     assert r.scenario["simulation"]["seed"] == 1 and r.scenario["robots"]["random"]["seed"] == 1
@@ -124,7 +127,8 @@ def test_plan_size_ids_and_groups():
     assert "snr_db" not in none.scenario.get("sensing", {})
     assert len(p.groups) == 1
     # the robot count changes the shape: two groups, each cut into even tasks
-    p2 = plan_sweep(sweep_dict(axes=[{"field": "robots.count", "values": [3, 4]}], seeds=5), source="s")
+    p2 = plan_sweep(sweep_dict(axes=[{"field": "robots.count", "values": [3, 4]}], seeds=5),
+                    source="s")
     assert len(p2.groups) == 2
     tasks = make_tasks(p2, batch_size=4)
     assert [len(t["runs"]) for t in tasks] == [3, 2, 3, 2] and {t["pad_to"] for t in tasks} == {3}
@@ -135,14 +139,15 @@ def test_plan_size_ids_and_groups():
 def test_axis_forms_and_multi_field_axis():
     p = plan_sweep(sweep_dict(seeds=[7], axes=[
         {"field": "controller.k1", "linspace": [10.0, 20.0, 3]},
-        {"field": ["controller.model.m_error", "controller.model.J_error"], "values": [0.5, [0.5, -0.5]],
-         "name": "model_error"},
+        {"field": ["controller.model.m_error", "controller.model.J_error"],
+         "values": [0.5, [0.5, -0.5]], "name": "model_error"},
     ]), source="s")
     assert p.axis_values["controller.k1"] == [10.0, 15.0, 20.0]
     assert p.size == 6 and {r.seed for r in p.runs} == {7}
     last = p.runs[-1].scenario["controller"]["model"]
     assert last == {"m_error": 0.5, "J_error": -0.5}
-    p3 = plan_sweep(sweep_dict(seeds=1, axes=[{"field": "robots.m", "range": [0.1, 0.4, 0.1]}]), source="s")
+    p3 = plan_sweep(sweep_dict(seeds=1, axes=[{"field": "robots.m", "range": [0.1, 0.4, 0.1]}]),
+                    source="s")
     assert p3.axis_values["robots.m"] == [0.1, 0.2, 0.3]
 
 
@@ -151,9 +156,11 @@ def test_base_file_is_relative_to_the_sweep_file_and_overrides_apply(tmp_path):
 
     (tmp_path / "scenarios").mkdir()
     (tmp_path / "sweeps").mkdir()
-    (tmp_path / "scenarios" / "ex1.toml").write_text((ROOT / "examples/paper/example1.toml").read_text())
+    ex1 = (ROOT / "examples/paper/example1.toml").read_text()
+    (tmp_path / "scenarios" / "ex1.toml").write_text(ex1)
     f = tmp_path / "sweeps" / "s.toml"
-    f.write_text('base = "../scenarios/ex1.toml"\nseeds = 1\n[overrides.simulation]\nduration = 1.0\n')
+    f.write_text('base = "../scenarios/ex1.toml"\nseeds = 1\n'
+                 '[overrides.simulation]\nduration = 1.0\n')
     p = load_sweep_file(f)
     assert p.size == 1
     assert p.runs[0].scenario["simulation"]["duration"] == 1.0
@@ -174,11 +181,35 @@ def test_progress_rate_is_the_workers_throughput():
     p.update(10, issues=1, busy_s=5.0)
     assert p.rate() == pytest.approx(4.0)  # two workers at 2 runs/s each
     lines = out.getvalue().splitlines()
-    assert lines[-1].startswith("sweep: 40/100 runs (40 %), 4.00 runs/s") and "ETA 15 s" in lines[-1]
+    assert lines[-1].startswith("sweep: 40/100 runs (40 %), 4.00 runs/s")
+    assert "ETA 15 s" in lines[-1]
     assert "1 diverged or failed" in lines[-1]
     quiet = io.StringIO()
     Progress(10, 0, quiet=True, stream=quiet).update(5)
     assert quiet.getvalue() == ""
+
+
+# --- test hooks: read by the command line, passed to the library as arguments -------------
+
+
+def test_hooks_come_from_the_command_lines_environment():
+    assert hooks_from_env({}) == SweepHooks()
+    assert hooks_from_env({HOOK_PAUSE: "", HOOK_KILL: ""}) == SweepHooks()
+    hooks = hooks_from_env({HOOK_PAUSE: "3", HOOK_KILL: "/tmp/marker"})
+    assert hooks == SweepHooks(pause_after_parts=3, kill_worker_once="/tmp/marker")
+    assert hooks.for_tasks() == {"kill_worker_once": "/tmp/marker"}  # plain data for workers
+    with pytest.raises(HookError) as e:
+        hooks_from_env({HOOK_PAUSE: "two"})
+    assert HOOK_PAUSE in str(e.value) and "\n" not in str(e.value)
+
+
+def test_sweep_library_reads_no_environment():
+    src = ROOT / "src" / "phalanx"
+    files = [*(src / "studies" / "sweep").glob("*.py"), src / "config" / "sweep.py",
+             src / "config" / "compare.py", src / "studies" / "compare.py"]
+    for f in files:
+        text = f.read_text()
+        assert "os.environ" not in text and "getenv" not in text, f
 
 
 # --- a real local cluster: results, trajectories, report, a worker killed mid-task -------
@@ -193,15 +224,13 @@ def swept(tmp_path_factory, compile_cache):
     plan = plan_sweep(d, source="inline")
     from distributed import LocalCluster
 
-    os.environ[HOOK_KILL] = str(marker)
     # a cluster of our own, reached through its address as --scheduler does (the CLI's
     # default LocalCluster is exercised by the SIGKILL test)
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        try:
-            outcome = run_sweep(plan, out, scheduler=cluster.scheduler_address, quiet=True,
-                                cache_dir=compile_cache)
-        finally:
-            del os.environ[HOOK_KILL]
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        outcome = run_sweep(plan, out, scheduler=cluster.scheduler_address, quiet=True,
+                            cache_dir=compile_cache,
+                            hooks=SweepHooks(kill_worker_once=str(marker)))
     return plan, out, outcome, marker, d
 
 
@@ -250,12 +279,13 @@ def test_sweep_loads_as_xarray_and_trajectories(swept):
 def test_sweep_report(swept, tmp_path):
     _, out, outcome, _, _ = swept
     names = {p.name for p in outcome.report}
-    assert {"summary.csv", "summary.md", "success_by_failed_robot.png", "shape_error_vs_sensing.snr_db.png",
+    assert {"summary.csv", "summary.md", "success_by_failed_robot.png",
+            "shape_error_vs_sensing.snr_db.png",
             "success_sensing.snr_db_x_failed_robot.png"} <= names
     table = pd.read_csv(out / "report" / "summary.csv")
     assert len(table) == 4 and table["runs"].sum() == 8
-    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "sweep-report", str(out), "--quiet"],
-                       check=False, capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "sweep-report", str(out),
+                        "--quiet"], check=False, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "sweep-report", str(tmp_path)],
                        check=False, capture_output=True, text=True, timeout=120)
@@ -283,8 +313,8 @@ def test_sigkill_half_way_then_resume(tmp_path, compile_cache):
     cmd = [sys.executable, "-m", "phalanx.cli.app", "sweep", str(TINY), "--out", str(out),
            "--compile-cache", compile_cache]
     env = dict(os.environ, **{HOOK_PAUSE: "2"})
-    proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 400
         seen = []
@@ -309,11 +339,12 @@ def test_sigkill_half_way_then_resume(tmp_path, compile_cache):
     # what a kill during a write would leave: a hidden temporary file
     (out / "metrics" / ".part-deadbeef.parquet.1.tmp").write_bytes(b"PAR1 half a file")
 
-    r = subprocess.run(cmd + ["--resume", "--quiet"], check=False, capture_output=True, text=True, timeout=400)
+    r = subprocess.run(cmd + ["--resume", "--quiet"], check=False, capture_output=True, text=True,
+                       timeout=400)
     assert r.returncode == 0, r.stderr
     assert "sweep:" not in r.stderr and not r.stdout  # --quiet
     df = load_sweep(out)
-    plan = plan_sweep(__import__("tomllib").loads(TINY.read_text()), source=str(TINY), root=TINY.parent)
+    plan = plan_sweep(tomllib.loads(TINY.read_text()), source=str(TINY), root=TINY.parent)
     assert len(df) == plan.size == 12
     assert df["run_id"].is_unique and set(df["run_id"]) == {r.run_id for r in plan.runs}
     assert not list(out.rglob("*.tmp"))

@@ -173,13 +173,13 @@ def test_bad_animation_options_are_one_line_errors(result, tmp_path):
 
 def test_plot_redraws_every_figure_from_the_file_without_rerunning(result_file, tmp_path, capsys, monkeypatch):
     import phalanx.runner
-    import phalanx.sim.core
+    import phalanx.sim.loop
 
     def no_run(*a, **k):
         raise AssertionError("phalanx plot must not simulate")
 
     monkeypatch.setattr(phalanx.runner, "run", no_run)
-    monkeypatch.setattr(phalanx.sim.core, "simulate", no_run)
+    monkeypatch.setattr(phalanx.sim.loop, "run", no_run)
     names = ["trajectory", "potential", "shape_error", "distances", "inputs", "speeds", "controller"]
     code, _, err = cli(capsys, "plot", result_file, "--out", tmp_path / "png")
     assert code == 0, err
@@ -251,7 +251,6 @@ def test_chunked_simulation_is_the_one_call_simulation():
     from phalanx.cli import progress
     from phalanx.config.scenario import build
 
-    assert progress.chunking_supported(), "phalanx.cli.progress no longer matches phalanx.sim.core's loop state"
     s = short_example1(sensing={"snr_db": 20.0})  # noise: the PRNG keys must carry over too
     d = s.model_dump()
     d["simulation"]["record_every"] = 2

@@ -1,4 +1,10 @@
-"""Run a scenario: build, simulate, measure. The one call behind ``phalanx run``."""
+"""Run a scenario: build, simulate, measure. The one call behind ``phalanx run``.
+
+:func:`run` is :func:`simulate_built` of the built scenario followed by
+:func:`result_of`, which computes the metrics (:func:`metrics_of`) and the trajectory's
+:class:`~phalanx.io.results.Result`. :mod:`phalanx.io.results` (and xarray with it) is
+imported only by :func:`result_of`, so that a caller can import it while the run compiles.
+"""
 
 from __future__ import annotations
 
@@ -9,18 +15,30 @@ import numpy as np
 
 from phalanx.config.scenario import BuiltRun, Scenario, build, load_scenario
 
-if TYPE_CHECKING:  # imported when a run ends (see below)
+if TYPE_CHECKING:
     from phalanx.io.results import Result
 
-# (phalanx.io.results, and with it xarray, is imported when a run ends: the command line
-# imports it while XLA compiles the run)
 
-# Extra metrics by controller kind: fn(built, traj) -> dict (e.g. the H-infinity criterion (46)).
-EXTRA_METRICS: dict[str, object] = {}
+def metrics_of(built: BuiltRun, traj, *, extra: bool = True) -> dict:
+    """The metrics of a simulated run (its valid records only).
 
+    Parameters
+    ----------
+    built : BuiltRun
+        The run as built from its scenario.
+    traj : phalanx.sim.Trajectory
+        Its recorded trajectory.
+    extra : bool
+        Add the metrics of the run's controller kind
+        (:func:`phalanx.analysis.metrics.extra_metrics`, e.g. the H-infinity criterion
+        (46) of the adaptive controller).
 
-def metrics_of(built: BuiltRun, traj) -> dict:
-    from phalanx.analysis.metrics import compute_metrics
+    Returns
+    -------
+    dict
+        Metric name -> value, as in ``metrics.json`` (see :mod:`phalanx.analysis.metrics`).
+    """
+    from phalanx.analysis.metrics import compute_metrics, extra_metrics
 
     nv = max(int(traj.n_valid), 1)
     cfg = built.cfg
@@ -38,24 +56,45 @@ def metrics_of(built: BuiltRun, traj) -> dict:
         dt=cfg.dt,
         substeps=cfg.substeps,
     )
-    kind = built.scenario.controller_config().kind
-    if kind in EXTRA_METRICS:
-        m.update(EXTRA_METRICS[kind](built, traj))
+    if extra:
+        m.update(extra_metrics(built.scenario.controller_config().kind, built, traj))
     return m
 
 
 def once(cfg):
-    """The SimConfig of a run compiled to be run once: its RK4 stages looped, which XLA
-    compiles in about 60 % of the time (``SimConfig.stages``); a scenario run by
-    :func:`run` or ``phalanx run`` spends far longer compiling than running."""
+    """The SimConfig of a run compiled to be run once: its RK4 stages looped.
+
+    Parameters
+    ----------
+    cfg : phalanx.sim.SimConfig
+        The run's settings.
+
+    Returns
+    -------
+    phalanx.sim.SimConfig
+        ``cfg`` with ``stages="looped"`` (``SimConfig.stages``): XLA compiles one copy of
+        the vector field instead of three, and a run made once spends longer compiling
+        than running.
+    """
     return cfg._replace(stages="looped")
 
 
 def simulate_built(built: BuiltRun):
-    """Compile (see :func:`once`) and run; returns (Trajectory, wall seconds incl. compilation)."""
+    """Compile (see :func:`once`) and run a built scenario.
+
+    Parameters
+    ----------
+    built : BuiltRun
+        The run as built from its scenario.
+
+    Returns
+    -------
+    tuple
+        ``(Trajectory, wall seconds)``, the wall time including the compilation.
+    """
     import jax
 
-    from phalanx.sim.core import simulate_jit
+    from phalanx.sim import simulate_jit
 
     t0 = time.perf_counter()
     traj = simulate_jit(built.system, built.plant0, built.key, once(built.cfg))
@@ -64,10 +103,18 @@ def simulate_built(built: BuiltRun):
 
 
 def run(scenario: Scenario | str) -> Result:
-    """Simulate a scenario (object or TOML path) and return its :class:`Result`.
+    """Simulate a scenario and return its result.
 
-    The result holds the trajectory as an xarray Dataset (``result.dataset``) and the
-    metrics dict (``result.metrics``, including ``wall_time_s``).
+    Parameters
+    ----------
+    scenario : Scenario or str
+        A scenario, or the path of its TOML file.
+
+    Returns
+    -------
+    Result
+        The trajectory as an xarray Dataset (``result.dataset``) and the metrics dict
+        (``result.metrics``, including ``wall_time_s``).
     """
     s = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
     built = build(s)
@@ -76,19 +123,26 @@ def run(scenario: Scenario | str) -> Result:
 
 
 def result_of(built: BuiltRun, traj, wall: float) -> Result:
-    """The :class:`Result` of a simulated run: its metrics (with ``wall_time_s``) and dataset."""
+    """The result of a simulated run.
+
+    Parameters
+    ----------
+    built : BuiltRun
+        The run as built from its scenario.
+    traj : phalanx.sim.Trajectory
+        Its recorded trajectory.
+    wall : float
+        Wall time of the simulation [s], stored as the metric ``wall_time_s``.
+
+    Returns
+    -------
+    Result
+        Its metrics (:func:`metrics_of`, with ``wall_time_s``) and its dataset
+        (:func:`phalanx.io.results.trajectory_to_dataset`).
+    """
     metrics = metrics_of(built, traj)
     metrics["wall_time_s"] = wall
     from phalanx.io.results import Result, trajectory_to_dataset
 
     ds = trajectory_to_dataset(traj, built, metrics)
     return Result(ds, metrics)
-
-
-def _hinf(built, traj) -> dict:
-    from phalanx.analysis.hinf import hinf_criterion
-
-    return hinf_criterion(built, traj)
-
-
-EXTRA_METRICS["adaptive_fuzzy_hinf"] = _hinf

@@ -40,8 +40,21 @@ def _trapz(y: np.ndarray, t: np.ndarray) -> float:
 def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     """Left and right side of (46) and their ratio, for a run of the adaptive controller.
 
-    With ``series=True`` the result also holds the arrays ``t`` (R,), ``E`` (R, N, 4) and
-    ``w_prime`` (R, N, 2)."""
+    Parameters
+    ----------
+    built : phalanx.config.scenario.BuiltRun
+        The run as built (its controller an adaptive fuzzy H-infinity controller).
+    traj : phalanx.sim.core.Trajectory
+        Its recorded trajectory (valid records only are used).
+    series : bool
+        Also return the arrays ``t`` (R,) [s], ``E`` (R, N, 4) and ``w_prime`` (R, N, 2).
+
+    Returns
+    -------
+    dict
+        ``hinf_lhs``, ``hinf_rhs`` (with its parts ``hinf_rhs_initial`` and
+        ``hinf_rhs_disturbance``), ``hinf_ratio`` = lhs / rhs, ``hinf_holds``,
+        ``hinf_w_rms`` and ``hinf_robots`` (the robots counted, 1-based)."""
     from phalanx.controllers.adaptive_fuzzy import optimal_parameters
     from phalanx.model.fuzzy import basis_vector, h_inputs
     from phalanx.model.lookahead import drift, input_matrix
@@ -68,7 +81,9 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     e = z - z_ref + aux["integral"]
     ed = zd + np.asarray(f)
     # plant acceleration of the look-ahead points
-    Gam = jax.vmap(jax.vmap(input_matrix))(plant[..., 2], *(jnp.broadcast_to(a, plant.shape[:2]) for a in (rob.m, rob.J, rob.L)))
+    Gam = jax.vmap(jax.vmap(input_matrix))(
+        plant[..., 2], *(jnp.broadcast_to(a, plant.shape[:2]) for a in (rob.m, rob.J, rob.L))
+    )
     drift_ = jax.vmap(jax.vmap(drift))(plant, jnp.broadcast_to(rob.L, plant.shape[:2]))
     zdd = np.asarray(jnp.einsum("tnab,tnb->tna", Gam, u + d) + drift_)
     edd = zdd + np.asarray(fdot)
@@ -81,13 +96,24 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     u_a = -s / cfg.r
 
     phi_H_star, phi_G_star = optimal_parameters(m, J, L, h_basis=ctrl.h_basis, g_basis=ctrl.g_basis)
-    zeta_H = np.asarray(jax.vmap(jax.vmap(lambda a, b, c: basis_vector(ctrl.h_basis, h_inputs(a, b, c))))(
-        meas.z, meas.zdot, meas.theta))
-    zeta_G = np.asarray(jax.vmap(jax.vmap(lambda th: basis_vector(ctrl.g_basis, th[None])))(meas.theta))
+    zeta_H = np.asarray(
+        jax.vmap(jax.vmap(lambda a, b, c: basis_vector(ctrl.h_basis, h_inputs(a, b, c))))(
+            meas.z, meas.zdot, meas.theta
+        )
+    )
+    zeta_G = np.asarray(
+        jax.vmap(jax.vmap(lambda th: basis_vector(ctrl.g_basis, th[None])))(meas.theta)
+    )
     H_star = np.einsum("tnk,nka->tna", zeta_H, phi_H_star)
     G_star = np.einsum("tnk,nkab->tnab", zeta_G, phi_G_star)
-    w = (edd + cfg.k1 * ed + cfg.k2 * e - u_a
-         - (aux["Hhat"] - H_star) + np.einsum("tnab,tnb->tna", aux["Ghat"] - G_star, u_cmd))
+    w = (
+        edd
+        + cfg.k1 * ed
+        + cfg.k2 * e
+        - u_a
+        - (aux["Hhat"] - H_star)
+        + np.einsum("tnab,tnb->tna", aux["Ghat"] - G_star, u_cmd)
+    )
 
     fail = np.asarray(built.system.failures.fail_time)
     alive = fail > t[-1]
@@ -95,8 +121,17 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     w2_i = np.array([_trapz(np.sum(w[:, i] ** 2, axis=-1), t) for i in range(n)])
     phi_H0, phi_G0 = (np.asarray(a) for a in ctrl.initial_parameters(n))
     S = np.asarray(ctrl.input_scale())
-    tH = np.sum((phi_H0 - phi_H_star) ** 2, axis=(1, 2)) / float(cfg.gamma1) if cfg.gamma1 > 0 else np.zeros(n)
-    tG = np.sum(((phi_G0 - phi_G_star) * S[:, None, None, :]) ** 2, axis=(1, 2, 3)) / float(cfg.gamma2) if cfg.gamma2 > 0 else np.zeros(n)
+    tH = (
+        np.sum((phi_H0 - phi_H_star) ** 2, axis=(1, 2)) / float(cfg.gamma1)
+        if cfg.gamma1 > 0
+        else np.zeros(n)
+    )
+    tG = (
+        np.sum(((phi_G0 - phi_G_star) * S[:, None, None, :]) ** 2, axis=(1, 2, 3))
+        / float(cfg.gamma2)
+        if cfg.gamma2 > 0
+        else np.zeros(n)
+    )
     e0 = np.einsum("na,ab,nb->n", E[0], P, E[0])
     lhs = float(np.sum(lhs_i[alive]))
     init = float(np.sum((e0 + tH + tG)[alive]))

@@ -11,9 +11,16 @@ Keys written to ``metrics.json`` (all SI units):
 - ``control_effort``: int |u|^2 dt summed over robots (trapezoid on the record grid).
 - ``centroid_drift``: distance the look-ahead points' centroid moved, start to end [m].
 - ``diverged`` and, when true, ``divergence`` = {time_s, robot (1-based), cause, advice}.
+
+Some controllers add metrics of their own (:func:`extra_metrics`, looked up by the
+controller's kind): the adaptive fuzzy H-infinity controller adds the ``hinf_*`` keys of
+the criterion (46) (:func:`phalanx.analysis.hinf.hinf_criterion`).
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from types import MappingProxyType
 
 import numpy as np
 
@@ -82,8 +89,36 @@ def compute_metrics(
     dt: float,
     substeps: int,
 ) -> dict:
-    """The metrics dictionary of one run (valid records only)."""
-    from phalanx.sim.core import STATUS_NAMES, STATUS_OK
+    """The metrics dictionary of one run (valid records only; keys in the module docstring).
+
+    Parameters
+    ----------
+    t : ndarray
+        Record times (R,) [s].
+    plant : ndarray
+        Plant states (R, N, 5): x, y [m], theta [rad], v [m/s], omega [rad/s].
+    u : ndarray
+        Inputs reaching the plant (R, N, 2): F [N], tau [N m].
+    potential : ndarray
+        Formation potential F(z) (R,).
+    L : ndarray
+        Look-ahead distances (N,) [m].
+    pairs : tuple
+        ``(i, j, target)`` of the formation's pairs (:meth:`shape_pairs`).
+    status : int
+        The run's status (``STATUS_OK`` or the cause of its divergence).
+    t_fail : float
+        Time of the divergence [s].
+    robot_fail : int
+        Robot that diverged (0-based).
+    loop, dt, substeps
+        The simulation settings, for the advice after a divergence.
+
+    Returns
+    -------
+    dict
+    """
+    from phalanx.sim.types import STATUS_NAMES, STATUS_OK
 
     z = lookahead_points(plant, L)
     err = shape_error_series(z, pairs)
@@ -115,3 +150,51 @@ def compute_metrics(
         for k in ("final_potential", "shape_error"):
             m[k] = float("nan") if not np.isfinite(m[k]) else m[k]
     return m
+
+
+def _hinf(built, traj) -> dict:
+    from phalanx.analysis.hinf import hinf_criterion
+
+    return hinf_criterion(built, traj)
+
+
+#: controller kind -> fn(built, traj) -> dict of the metrics that kind adds (read-only)
+EXTRA_METRICS: MappingProxyType[str, Callable[..., dict]] = MappingProxyType(
+    {"adaptive_fuzzy_hinf": _hinf}
+)
+
+
+def has_extra_metrics(kind: str) -> bool:
+    """Whether runs of controller ``kind`` have metrics beyond :func:`compute_metrics`.
+
+    Parameters
+    ----------
+    kind : str
+        A controller kind (``controller.kind`` of a scenario).
+
+    Returns
+    -------
+    bool
+    """
+    return kind in EXTRA_METRICS
+
+
+def extra_metrics(kind: str, built, traj) -> dict:
+    """The metrics that controller ``kind`` adds to :func:`compute_metrics` for one run.
+
+    Parameters
+    ----------
+    kind : str
+        The run's controller kind.
+    built : phalanx.config.scenario.BuiltRun
+        The run as built from its scenario.
+    traj : phalanx.sim.Trajectory
+        Its recorded trajectory.
+
+    Returns
+    -------
+    dict
+        Metric name -> value; empty for a kind without extra metrics.
+    """
+    fn = EXTRA_METRICS.get(kind)
+    return {} if fn is None else fn(built, traj)

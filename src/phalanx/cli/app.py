@@ -6,6 +6,9 @@ Every error a user can cause prints one line on stderr and exits with code 2; ``
 computed up to the divergence and exits with code 3. On a terminal, long runs show a
 progress bar on stderr (never with ``--quiet`` or ``--json``); ``--json`` prints only JSON
 on stdout.
+
+The environment is read once, when the command line starts (:class:`Settings`); the
+commands pass what it says down as arguments.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Mapping
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Annotated
@@ -35,17 +40,77 @@ EXIT_USER, EXIT_DIVERGED = 2, 3
 
 
 class UsageError(PhalanxError):
-    pass
+    """A command line the user can fix (bad option, unusable folder): one line, exit code 2."""
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What the environment says, read once when the command line starts.
+
+    Parameters
+    ----------
+    render_worker : bool
+        Start helper processes that write figures (:mod:`phalanx.cli.render_worker`);
+        off with ``PHALANX_RENDER_WORKER=0``.
+    fast_exit : bool
+        End ``run`` and ``reproduce`` without the interpreter's teardown (:func:`console`);
+        off with ``PHALANX_FAST_EXIT=0``.
+    compile_cache : Path or None
+        The folder of JAX's persistent compilation cache, None when off
+        (:func:`phalanx.cli.compile_cache.cache_setting`: ``PHALANX_COMPILE_CACHE``,
+        ``PHALANX_CACHE_DIR``, ``XDG_CACHE_HOME``, ``JAX_COMPILATION_CACHE_DIR``).
+    jax_variables : frozenset of str
+        The JAX cache variables the user set (left as they are).
+    """
+
+    render_worker: bool = True
+    fast_exit: bool = True
+    compile_cache: Path | None = None
+    jax_variables: frozenset[str] = frozenset()
+
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None) -> Settings:
+        """The settings of an environment.
+
+        Parameters
+        ----------
+        environ : mapping or None
+            The environment; None: this process's (``os.environ``).
+
+        Returns
+        -------
+        Settings
+        """
+        from phalanx.cli import compile_cache
+
+        env = os.environ if environ is None else environ
+        return cls(
+            render_worker=env.get("PHALANX_RENDER_WORKER", "1") != "0",
+            fast_exit=env.get("PHALANX_FAST_EXIT", "1") != "0",
+            compile_cache=compile_cache.cache_setting(env),
+            jax_variables=frozenset(v for v in compile_cache.JAX_VARIABLES if v in env),
+        )
+
+
+def _settings(ctx: typer.Context) -> Settings:
+    """The command line's :class:`Settings` (``ctx.obj``, set by the callback)."""
+    root = ctx.find_root()
+    if not isinstance(root.obj, Settings):
+        root.obj = Settings.from_env()
+    return root.obj
 
 
 @app.callback()
 def _main(
+    ctx: typer.Context,
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks of errors.")] = False,
 ):
     STATE["debug"] = STATE["debug"] or debug
     from phalanx.cli import compile_cache
 
-    compile_cache.enable()  # before anything compiles
+    settings = _settings(ctx)
+    # before anything compiles
+    compile_cache.enable(settings.compile_cache, user_set=settings.jax_variables)
 
 
 def _enable_x64():
@@ -58,7 +123,9 @@ def _out_dir(out: Path) -> Path:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise UsageError(f"--out {out}: cannot create the folder ({e.strerror}): choose a writable path")
+        raise UsageError(
+            f"--out {out}: cannot create the folder ({e.strerror}): choose a writable path"
+        ) from e
     if not os.access(out, os.W_OK):
         raise UsageError(f"--out {out}: the folder is not writable: choose a writable path")
     return out
@@ -80,51 +147,64 @@ def show_progress(quiet: bool = False, as_json: bool = False) -> bool:
         return False
 
 
-def _import_outputs(outputs, draw: bool = True, netcdf: bool = True) -> None:
-    """Import what writing a run's outputs needs (draw: the figures; netcdf: result.nc)."""
-    try:
-        from phalanx.io import results  # noqa: F401 - xarray
-        from phalanx.io.results import _import_netcdf_writer
+def run_to_folder(
+    scenario,
+    out: Path,
+    *,
+    quiet: bool = True,
+    fmt: str = "png",
+    on_progress=None,
+    source: str | None = None,
+    artifacts: dict | None = None,
+    on_stage=None,
+    pool=None,
+) -> dict:
+    """Run one scenario and write its outputs into a folder.
 
-        if netcdf:
-            _import_netcdf_writer()
-        if draw and (outputs.plots or outputs.report or outputs.animation):
-            from phalanx.io import plotting
+    What is written is the plan :func:`phalanx.io.outputs.plan_outputs` makes of
+    ``scenario.outputs``: result.nc, metrics.json, the figures (``plots``),
+    animation.gif (``animation``) and report.html (``report``).
 
-            plotting.warm_up()
-        if draw and (outputs.animation or outputs.report):
-            from phalanx.io import animation  # noqa: F401
-        if outputs.report:
-            from phalanx.io import report  # noqa: F401
-    except Exception:  # noqa: BLE001 - imported again (and reported) where they are used
-        pass
+    Parameters
+    ----------
+    scenario : phalanx.config.scenario.Scenario
+        The scenario.
+    out : Path
+        The output folder (it exists).
+    quiet : bool
+        Unused (what is printed is the caller's).
+    fmt : str
+        Format of the figures: png, svg or pdf.
+    on_progress : callable or None
+        ``on_progress(t_sim, steps, wall)``, called as the simulation advances (see
+        :mod:`phalanx.cli.progress`); None: the run is one call.
+    source : str or None
+        The scenario file's path, shown in the report.
+    artifacts : dict or None
+        Receives ``result``, ``figures`` ({name: path} or None), ``animation`` (the
+        report's GIF bytes or None) and ``source``, for a report over several runs.
+    on_stage : callable or None
+        ``on_stage(text)``: told what is being written.
+    pool : phalanx.cli.render_worker.RenderPool or None
+        Helper processes that write part of the outputs (the same files).
 
-
-def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png", on_progress=None,
-                  source: str | None = None, artifacts: dict | None = None, on_stage=None,
-                  pool=None) -> dict:
-    """Run one scenario and write result.nc, metrics.json, figures (``scenario.outputs.plots``),
-    animation.gif (``outputs.animation``) and report.html (``outputs.report``) into out.
-
-    on_progress(t_sim, steps, wall): called as the simulation advances (see
-    :mod:`phalanx.cli.progress`); on_stage(text): told what is being written after it.
-    artifacts: a dict that receives the result, the figure paths and the report's
-    animation, for a report over several runs. pool: a
-    :class:`phalanx.cli.render_worker.RenderPool` whose helper processes draw the figures
-    (the same files). Returns the metrics.
+    Returns
+    -------
+    dict
+        The run's metrics.
     """
     from phalanx import runner
-    from phalanx.cli.render_worker import output_pieces, write_piece
     from phalanx.config.scenario import build
+    from phalanx.io import outputs
 
-    # the output modules (xarray, h5netcdf; matplotlib where this process draws) import
+    plan = outputs.plan_outputs(scenario.outputs, fmt=fmt, source=source)
+    # the writers' modules (xarray, h5netcdf; matplotlib where this process draws) import
     # while XLA compiles the run, which releases the interpreter. This thread imports
     # nothing until that thread is done: two threads importing one package at once can
     # fail on the package's own import cycles.
-    draw = pool is None or pool.draws_locally
     built = build(scenario)
-    warm = threading.Thread(target=_import_outputs, args=(scenario.outputs, draw, pool is None),
-                            daemon=True)
+    expected = plan if pool is None else pool.expected_local(plan)
+    warm = threading.Thread(target=outputs.import_writers, args=(list(expected),), daemon=True)
     warm.start()
     if on_progress is None:
         traj, wall = runner.simulate_built(built)
@@ -134,38 +214,21 @@ def run_to_folder(scenario, out: Path, *, quiet: bool = True, fmt: str = "png", 
         traj, wall = simulate_chunked(built, on_progress)
     warm.join()
     result = runner.result_of(built, traj, wall)
-    stage = on_stage or (lambda text: None)
-    pieces = ["netcdf", *output_pieces(scenario.outputs)]
-    local = pieces if pool is None else pool.submit(result, pieces, out, fmt)
-    stage("writing result.nc and figures")
-    result.write_metrics(out / "metrics.json")
-    done = {}
-    try:
-        for piece in local:  # result.nc first, when it is this process's
-            if piece == "animation":
-                stage("writing animation.gif")
-            done[piece] = write_piece(result, piece, out, fmt)
-    finally:  # also when a figure failed here: the helpers' files, and the data, are kept
-        if pool is not None:
-            done.update(pool.collect())
-        if "netcdf" not in done:
-            done["netcdf"] = write_piece(result, "netcdf", out, fmt)
-    for piece in pieces:  # whatever the helpers did not deliver
-        if piece not in done:
-            done[piece] = write_piece(result, piece, out, fmt)
-    figures = None
-    if scenario.outputs.plots:
-        figures = {p.split(":", 1)[1]: done[p] for p in pieces
-                   if p.startswith("figure:") and done[p] is not None}
-    anim = None
-    if scenario.outputs.report:
-        from phalanx.io.report import write_report
-
-        stage("writing report.html")
-        anim = done["report_animation"]
-        write_report(result, out, figures=figures, animation=anim, source=source)
+    done = outputs.write_outputs(result, plan, out, helpers=pool, on_stage=on_stage)
     if artifacts is not None:
-        artifacts.update(result=result, figures=figures, animation=anim, source=source)
+        figures = None
+        if scenario.outputs.plots:
+            figures = {
+                p.name: done[p]
+                for p in plan
+                if isinstance(p, outputs.Figure) and done[p] is not None
+            }
+        artifacts.update(
+            result=result,
+            figures=figures,
+            animation=done.get(outputs.ReportAnimation()),
+            source=source,
+        )
     return result.metrics
 
 
@@ -180,10 +243,13 @@ def _report_divergence(metrics: dict, name: str) -> None:
 
 @app.command()
 def run(
+    ctx: typer.Context,
     scenario: Annotated[Path, typer.Argument(help="Scenario TOML file.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("out"),
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON on stdout (and nothing else).")] = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the metrics as JSON on stdout (and nothing else).")
+    ] = False,
 ):
     """Run a scenario; write result.nc, metrics.json, figures and report.html into OUT.
 
@@ -195,20 +261,32 @@ def run(
     from phalanx.config.scenario import load_scenario
 
     STATE["fast_exit"] = True  # see console()
-    pool = RenderPool.start()  # first: the helpers import matplotlib while this process imports JAX
+    # first: the helpers import matplotlib while this process imports JAX
+    pool = RenderPool.start(enabled=_settings(ctx).render_worker)
     try:
         s = load_scenario(scenario)
         out = _out_dir(out)
         _enable_x64()
         quiet = quiet or as_json
-        _say(f"running {s.name} ({s.robots.count} robots, {s.simulation.duration:g} s, {s.simulation.loop} loop)", quiet)
+        _say(
+            f"running {s.name} ({s.robots.count} robots, {s.simulation.duration:g} s, "
+            f"{s.simulation.loop} loop)",
+            quiet,
+        )
         if show_progress(quiet, as_json):
             from phalanx.cli.progress import ProgressBar
 
             with ProgressBar() as bar:
                 cb = bar.start_run(s.name, s.simulation.duration, s.simulation.n_steps)
-                metrics = run_to_folder(s, out, quiet=quiet, on_progress=cb, source=str(scenario),
-                                        on_stage=bar.stage, pool=pool)
+                metrics = run_to_folder(
+                    s,
+                    out,
+                    quiet=quiet,
+                    on_progress=cb,
+                    source=str(scenario),
+                    on_stage=bar.stage,
+                    pool=pool,
+                )
                 bar.finish_run()
         else:
             metrics = run_to_folder(s, out, quiet=quiet, source=str(scenario), pool=pool)
@@ -252,8 +330,10 @@ def validate(scenario: Annotated[Path, typer.Argument(help="Scenario TOML file."
     from phalanx.config.scenario import load_scenario
 
     s = load_scenario(scenario)
-    typer.echo(f"{scenario}: ok ({s.name}: {s.robots.count} robots, {s.formation.shape}, "
-               f"{s.controller_config().kind}, {s.simulation.loop} loop, {s.simulation.n_steps} steps)")
+    typer.echo(
+        f"{scenario}: ok ({s.name}: {s.robots.count} robots, {s.formation.shape}, "
+        f"{s.controller_config().kind}, {s.simulation.loop} loop, {s.simulation.n_steps} steps)"
+    )
 
 
 def paper_examples_dir() -> Path:
@@ -265,18 +345,36 @@ def paper_examples_dir() -> Path:
 
 
 SUMMARY_KEYS = (
-    "final_potential", "settling_time_s", "shape_error", "min_distance", "peak_force",
-    "peak_torque", "hinf_ratio", "wall_time_s", "diverged",
+    "final_potential",
+    "settling_time_s",
+    "shape_error",
+    "min_distance",
+    "peak_force",
+    "peak_torque",
+    "hinf_ratio",
+    "wall_time_s",
+    "diverged",
 )
 
 
 @app.command()
 def reproduce(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("reproduce"),
-    examples: Annotated[Path | None, typer.Option(help="Folder of scenario files (default: the paper's examples).")] = None,
+    examples: Annotated[
+        Path | None, typer.Option(help="Folder of scenario files (default: the paper's examples).")
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout (and nothing else).")] = False,
-    adaptation: Annotated[bool, typer.Option(help="Also compare Example II's adaptive controller with feedback linearization given the same wrong model (OUT/adaptation).")] = True,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the summary as JSON on stdout (and nothing else).")
+    ] = False,
+    adaptation: Annotated[
+        bool,
+        typer.Option(
+            help="Also compare Example II's adaptive controller with feedback linearization "
+            "given the same wrong model (OUT/adaptation)."
+        ),
+    ] = True,
 ):
     """Run every example of the paper; write summary.md, summary.json and report.html.
 
@@ -284,13 +382,15 @@ def reproduce(
     example with the paper's claims; OUT/adaptation shows what adaptation buys.
     """
     from phalanx.cli.render_worker import RenderPool
-    from phalanx.io.report import compare_with_paper, write_reproduce_report
     from phalanx.config.scenario import load_scenario
+    from phalanx.io.report import compare_with_paper, write_reproduce_report
 
     STATE["fast_exit"] = True  # see console()
     folder = examples or paper_examples_dir()
     if not Path(folder).is_dir():
-        raise UsageError(f"--examples {folder}: no such folder: give a folder of .toml scenario files")
+        raise UsageError(
+            f"--examples {folder}: no such folder: give a folder of .toml scenario files"
+        )
     files = sorted(Path(folder).glob("*.toml"))
     if not files:
         raise UsageError(f"--examples {folder}: no .toml scenario files there")
@@ -305,16 +405,24 @@ def reproduce(
         from phalanx.cli.progress import ProgressBar
 
         bar = ProgressBar(total_runs=len(scenarios)).__enter__()
-    pool = RenderPool.start()
+    pool = RenderPool.start(enabled=_settings(ctx).render_worker)
     try:
-        for f, s in zip(files, scenarios):
+        for f, s in zip(files, scenarios, strict=True):
             if bar is None:
                 _say(f"running {s.name} ...", quiet)
             sub = _out_dir(out / s.name)
             art: dict = {}
             cb = bar.start_run(s.name, s.simulation.duration, s.simulation.n_steps) if bar else None
-            m = run_to_folder(s, sub, quiet=quiet, on_progress=cb, source=str(f), artifacts=art,
-                              on_stage=bar.stage if bar else None, pool=pool)
+            m = run_to_folder(
+                s,
+                sub,
+                quiet=quiet,
+                on_progress=cb,
+                source=str(f),
+                artifacts=art,
+                on_stage=bar.stage if bar else None,
+                pool=pool,
+            )
             if bar:
                 bar.finish_run()
             cmp = compare_with_paper(art["result"]) or {}
@@ -333,16 +441,27 @@ def reproduce(
         if bar is not None:
             bar.__exit__(None, None, None)
     write_summary(rows, out)
-    ex2 = [s for s in scenarios if s.name == "example2" and s.controller_config().kind == "adaptive_fuzzy_hinf"]
+    ex2 = [
+        s
+        for s in scenarios
+        if s.name == "example2" and s.controller_config().kind == "adaptive_fuzzy_hinf"
+    ]
     if adaptation and ex2:
         from phalanx.studies.adaptation import adaptation_study
 
-        _say("running the adaptation study (example2 against feedback linearization, same guess) ...", quiet)
+        _say(
+            "running the adaptation study (example2 against feedback linearization, "
+            "same guess) ...",
+            quiet,
+        )
         adaptation_study(ex2[0], out / "adaptation")
     wall = time.perf_counter() - t0
     if runs:
         write_reproduce_report(runs, out, wall_s=wall)
-    _say(f"wrote {out}/summary.md, summary.json{' and report.html' if runs else ''} ({wall:.1f} s)", quiet)
+    _say(
+        f"wrote {out}/summary.md, summary.json{' and report.html' if runs else ''} ({wall:.1f} s)",
+        quiet,
+    )
     if as_json:
         typer.echo(json.dumps(_json_safe(rows)))
     elif not quiet:
@@ -401,16 +520,25 @@ def _usage_line(e) -> str:
     return f"error: {msg}{where}"
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Console entry point: user errors as one line on stderr with exit code 2."""
+def main(argv: list[str] | None = None, settings: Settings | None = None) -> None:
+    """Run the command line: user errors as one line on stderr with exit code 2.
+
+    Parameters
+    ----------
+    argv : list of str or None
+        The arguments; None: ``sys.argv[1:]``.
+    settings : Settings or None
+        What the environment says; None: read it now (:meth:`Settings.from_env`).
+    """
     args = list(sys.argv[1:] if argv is None else argv)
+    settings = Settings.from_env() if settings is None else settings
     debug = "--debug" in args
     if debug:  # accepted anywhere, not only before the command
         args = [a for a in args if a != "--debug"]
         STATE["debug"] = True
     click_errors = _click_exception_types()
     try:
-        rc = app(args=args, prog_name="phalanx", standalone_mode=False)
+        rc = app(args=args, prog_name="phalanx", standalone_mode=False, obj=settings)
         if isinstance(rc, int) and rc:
             sys.exit(rc)
     except PhalanxError as e:
@@ -445,18 +573,20 @@ def main(argv: list[str] | None = None) -> None:
 
 def console() -> None:
     """The ``phalanx`` executable: :func:`main`, then, after ``run`` and ``reproduce``, an
-    exit without the interpreter's teardown. With JAX loaded the teardown frees every
-    module, cache and backend one by one: 0.3 s of a 3.5 s ``phalanx run``, for memory the
-    system takes back anyway. Output is flushed, JAX's pending effects are waited for,
-    logging is shut down, every file is closed already; ``PHALANX_FAST_EXIT=0`` (or
-    running under coverage) exits the usual way."""
+    exit without the interpreter's teardown.
+
+    With JAX loaded the teardown frees every module, cache and backend one by one, for
+    memory the system takes back anyway. Output is flushed, JAX's pending effects are
+    waited for, logging is shut down, every file is closed already;
+    ``PHALANX_FAST_EXIT=0`` (:attr:`Settings.fast_exit`), or running under coverage,
+    exits the usual way."""
+    settings = Settings.from_env()
     try:
-        main()
+        main(settings=settings)
         rc = 0
     except SystemExit as e:
         rc = e.code
-    if not STATE.get("fast_exit") or os.environ.get("PHALANX_FAST_EXIT", "1") == "0" \
-            or "coverage" in sys.modules:
+    if not STATE.get("fast_exit") or not settings.fast_exit or "coverage" in sys.modules:
         sys.exit(rc)
     if rc is None:
         rc = 0

@@ -1,24 +1,14 @@
 """Progress of long runs: the simulation in chunks, and a rich progress bar on a terminal.
 
-A run is one compiled ``lax.scan`` (:func:`phalanx.sim.core.simulate`), which says
-nothing until it ends. :func:`simulate_chunked` runs the same loop as a sequence of
-shorter runs of :func:`phalanx.sim.core.simulate`, each starting from the state where
-the previous one stopped (time, plant, controller state, divergence status and step
-counter, so the PRNG keys are those of one long run), all with one compiled program,
-and reports the simulated time after each. Its trajectory is that of the one-call run
-(the tests check it to rounding).
-
-The simulator has no public way to start from a given state yet, so the chunk program
-is traced with :func:`phalanx.sim.core.initial_carry` answering with the state carried
-over (for this thread only, while tracing). If the simulator's loop state ever gains
-fields (or its trajectory record fields) this module does not know, chunking turns itself
-off and runs stay one call (with a pulsing bar instead); ``chunking_supported()`` says which,
-and the tests fail when it is off. A public way to resume :func:`~phalanx.sim.core.simulate`
-from a state would remove this coupling.
+A run is one compiled loop, which says nothing until it ends. :func:`simulate_chunked`
+runs it as a sequence of :func:`phalanx.sim.run` calls of ``length`` records each, every
+one resuming from the carry the previous one returned (one compiled program for all
+chunks), and reports the simulated time after each. Its trajectory is that of the
+one-call run (the PRNG draws of step k come from ``fold_in(key, k)``; the tests check it).
 
 Short runs gain nothing from a bar: runs under :data:`MIN_CHUNKED_STEPS` steps, or whose
-record count has no divisor giving :data:`MIN_CHUNKS`-:data:`MAX_CHUNKS` chunks (one
-compilation for all chunks), are one call.
+record count has no divisor giving :data:`MIN_CHUNKS`-:data:`MAX_CHUNKS` chunks, are one
+call.
 
 :class:`ProgressBar` draws the bars (simulated time, steps per second, time left) with
 rich on standard error; the CLI uses it only on a terminal, never with ``--quiet`` or
@@ -27,10 +17,7 @@ rich on standard error; the CLI uses it only on a terminal, never with ``--quiet
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import inspect
-import threading
 import time
 from collections.abc import Callable
 
@@ -38,33 +25,10 @@ import numpy as np
 
 MIN_CHUNKED_STEPS = 2000
 MIN_CHUNKS, TARGET_CHUNKS, MAX_CHUNKS = 20, 100, 400
-_CARRY_FIELDS = {"t", "plant", "cstate", "status", "t_fail", "robot_fail", "step"}
 _SERIES = ("t", "plant", "u_cmd", "u", "d", "potential", "aux")  # per-record fields, joined
-_TRAJECTORY_FIELDS = {*_SERIES, "cstate", "status", "t_fail", "robot_fail", "n_valid"}
 
 ProgressCallback = Callable[[float, int, float], None]
 """on_progress(simulated time reached [s], steps done, wall time so far [s])."""
-
-_tls = threading.local()
-_patch_lock = threading.Lock()
-
-
-def _sim():
-    from phalanx.sim import core as simulate
-
-    return simulate
-
-
-def chunking_supported() -> bool:
-    """Whether :func:`simulate_chunked` can split runs with this version of the simulator."""
-    S = _sim()
-    carry_cls = getattr(S, "_Carry", None)
-    traj_cls = getattr(S, "Trajectory", None)
-    return (
-        callable(getattr(S, "initial_carry", None)) and callable(getattr(S, "simulate", None))
-        and carry_cls is not None and set(getattr(carry_cls, "_fields", ())) == _CARRY_FIELDS
-        and traj_cls is not None and set(getattr(traj_cls, "_fields", ())) == _TRAJECTORY_FIELDS
-    )
 
 
 def chunk_length(n_records: int) -> int | None:
@@ -77,98 +41,57 @@ def chunk_length(n_records: int) -> int | None:
     return None if best is None else n_records // best
 
 
-_patch_depth = [0]
-
-
-@contextlib.contextmanager
-def _start_from(carry):
-    """While tracing in this thread, ``simulate.initial_carry`` returns ``carry``; other
-    threads (and this one outside the block) get the original. The original is put back
-    when the last block ends."""
-    S = _sim()
-    with _patch_lock:
-        if _patch_depth[0] == 0:
-            original = S.initial_carry
-
-            def initial_carry(system, plant0, *args, **kwargs):
-                c = getattr(_tls, "carry", None)
-                return original(system, plant0, *args, **kwargs) if c is None else c
-
-            initial_carry._original = original
-            S.initial_carry = initial_carry
-        _patch_depth[0] += 1
-    _tls.carry = carry
-    try:
-        yield
-    finally:
-        _tls.carry = None
-        with _patch_lock:
-            _patch_depth[0] -= 1
-            if _patch_depth[0] == 0:
-                S.initial_carry = S.initial_carry._original
-
-
 @functools.lru_cache(maxsize=16)
-def _chunk_program(cfg, features):
+def _chunk_program(cfg, steps: int):
+    """``(system, carry) -> (carry, Trajectory)``: :func:`phalanx.sim.run` of ``steps``
+    steps, compiled."""
     import jax
 
-    S = _sim()
-    kw = {} if features is None else {"features": features}
+    from phalanx import sim
 
-    def chunk(system, key, carry):
-        with _start_from(carry):
-            return S.simulate(system, carry.plant, key, cfg, **kw)
-
-    return jax.jit(chunk)
-
-
-def _features(system):
-    S = _sim()
-    if "features" in inspect.signature(S.simulate).parameters and hasattr(S, "system_features"):
-        return S.system_features(system)
-    return None
+    return jax.jit(lambda system, carry: sim.run(system, carry, cfg, steps))
 
 
 def plan_chunks(built) -> int | None:
     """Records per chunk for this run, or None when it runs as one call."""
     cfg = built.cfg
-    if cfg.n_steps < MIN_CHUNKED_STEPS or not chunking_supported():
+    if cfg.n_steps < MIN_CHUNKED_STEPS:
         return None
     return chunk_length(cfg.n_records)
 
 
 def simulate_chunked(built, on_progress: ProgressCallback | None = None, length: int | None = None):
-    """Simulate a :class:`phalanx.config.scenario.BuiltRun` in chunks of ``length`` records (default
-    :func:`plan_chunks`), calling ``on_progress(t, steps, wall)`` after each; returns
-    (Trajectory, wall seconds including compilation) like :func:`phalanx.runner.simulate_built`.
-    Runs that are not split are one call, with a single report at the end."""
+    """Simulate a :class:`phalanx.config.scenario.BuiltRun` in chunks of ``length`` records
+    (default :func:`plan_chunks`), calling ``on_progress(t, steps, wall)`` after each.
+
+    Returns
+    -------
+    (Trajectory, wall seconds including compilation), as :func:`phalanx.runner.simulate_built`.
+    Runs that are not split are one call, with a single report at the end.
+    """
     import jax
 
-    S = _sim()
+    from phalanx import sim
+    from phalanx.runner import once, simulate_built
+
     cfg = built.cfg
     t0 = time.perf_counter()
     length = length or plan_chunks(built)
     if length is None or cfg.n_records % length:
-        from phalanx.runner import simulate_built
-
         traj, wall = simulate_built(built)
         if on_progress is not None:
             on_progress(float(np.asarray(traj.t)[-1]), cfg.n_steps, wall)
         return traj, wall
-    system, key = built.system, built.key
-    from phalanx.runner import once
-
-    program = _chunk_program(once(cfg)._replace(n_records=length), _features(system))
-    carry = S.initial_carry(system, built.plant0)
+    system = built.system
+    run_cfg = once(cfg)
+    if run_cfg.features is None:
+        run_cfg = run_cfg._replace(features=sim.system_features(system))
+    program = _chunk_program(run_cfg, length * cfg.record_every)
+    carry = jax.jit(sim.init, static_argnames="cfg")(system, built.plant0, built.key, cfg=run_cfg)
     parts, done = [], 0
     while done < cfg.n_records:
-        traj = program(system, key, carry)
+        carry, traj = program(system, carry)
         done += length
-        carry = carry._replace(
-            t=traj.t[-1], plant=traj.plant[-1], cstate=traj.cstate, status=traj.status,
-            t_fail=traj.t_fail, robot_fail=traj.robot_fail,
-            step=carry.step + length * cfg.record_every,
-        )
         parts.append(jax.tree.map(np.asarray, traj))
         if on_progress is not None:
             on_progress(float(parts[-1].t[-1]), done * cfg.record_every, time.perf_counter() - t0)

@@ -1,27 +1,28 @@
-"""Outputs of a run written by a helper process, beside the main one.
+"""Helper processes that write part of a run's outputs beside the main process.
 
-After its simulation, ``phalanx run`` spends about two seconds in single-threaded
-Python: result.nc, seven figures and the report's animation (matplotlib holds the
-interpreter lock, so threads cannot share that work). On a machine with a second
-core, a helper (:class:`RenderWorker`, in a :class:`RenderPool` started with the
-command: one helper per core beyond the first, at most :data:`POOL_MAX`) takes part of
-it. The helper process imports matplotlib and xarray while the main process imports
-JAX and compiles the run, receives the finished :class:`~phalanx.io.results.Result`
-through a pipe, and writes its share of the files while the main process writes the
-rest.
+After its simulation, ``phalanx run`` spends seconds in single-threaded Python writing
+result.nc, the figures and the report's animation (matplotlib holds the interpreter
+lock, so threads cannot share that work). On a machine with a second core, helpers
+(:class:`RenderWorker`, in a :class:`RenderPool` started with the command: one helper per
+core beyond the first, at most :data:`POOL_MAX`) take part of it. A helper imports
+matplotlib and xarray while the main process imports JAX and compiles the run, receives
+the finished :class:`~phalanx.io.results.Result` and its share of the run's
+:class:`~phalanx.io.outputs.OutputPlan` (piece objects) through a pipe, and writes them
+with :func:`phalanx.io.outputs.write_outputs` while the main process writes the rest.
 
-The helper changes nothing but the time. It draws with the same code, style and data,
-so its files are byte for byte those the main process would write
+A helper changes nothing but the time. It draws with the same code, style and data, so
+its files are byte for byte those the main process would write
 (``tests/test_render_worker.py``). Whatever it does not deliver (it could not start,
-failed on a piece, crashed or was killed) the main process writes itself, and then an
-error is raised where it would have been without a helper. It is not started on one
-core, or when ``PHALANX_RENDER_WORKER=0``.
+failed on a piece, crashed or was killed) the main process writes itself, and an error
+is then raised where it would have been without a helper.
 
-The pieces are split by their measured cost (:data:`COSTS`, seconds on one core of
-the benchmark machine for Example I), the longest first, each to the side with less
-work so far. result.nc is the first helper's first piece; if it is not delivered, or
-anything fails in the main process, the main process waits for the helpers and then
-writes result.nc itself (see :func:`phalanx.cli.app.run_to_folder`).
+Pieces are shared by their measured cost (:func:`cost`: seconds on one core for
+Example I, 3001 records), the longest first, each to the side with the least work so
+far. result.nc is the first helper's first piece (that helper is idle while the main
+process compiles, and the main process then needs neither h5netcdf nor dask). With two
+helpers or more the main process draws nothing: it writes metrics.json and the report.
+The main process always writes metrics.json and report.html (the page needs every
+figure).
 """
 
 from __future__ import annotations
@@ -32,64 +33,91 @@ import struct
 import subprocess
 import sys
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 
-#: seconds each piece takes on one core (Example I, 3001 records, the benchmark machine);
-#: ``figure:NAME`` is one figure of :data:`phalanx.io.plotting.FIGURES`
-COSTS = {
-    "netcdf": 0.08,
-    "report_animation": 0.60,
-    "animation": 3.0,
-    "figure:trajectory": 0.17,
-    "figure:potential": 0.10,
-    "figure:shape_error": 0.16,
-    "figure:distances": 0.25,
-    "figure:inputs": 0.18,
-    "figure:speeds": 0.17,
-    "figure:controller": 0.25,
+from phalanx.io.outputs import (
+    Animation,
+    Figure,
+    NetCDF,
+    OutputPlan,
+    Piece,
+    Report,
+    ReportAnimation,
+)
+
+#: seconds each kind of piece takes on one core (Example I, 3001 records)
+COSTS: dict[type, float] = {NetCDF: 0.08, ReportAnimation: 0.60, Animation: 3.0}
+#: seconds each figure (:class:`~phalanx.io.outputs.Figure` by name) takes, likewise
+FIGURE_COSTS: dict[str, float] = {
+    "trajectory": 0.17,
+    "potential": 0.10,
+    "shape_error": 0.16,
+    "distances": 0.25,
+    "inputs": 0.18,
+    "speeds": 0.17,
+    "controller": 0.25,
 }
-#: what handing a result to the helper costs the main process (pickling, the pipe)
+#: the cost assumed for a figure not in :data:`FIGURE_COSTS` [s]
+DEFAULT_COST = 0.2
+#: what handing a result to a helper costs the main process (pickling, the pipe) [s]
 HANDOVER_COST = 0.02
-#: the figures of :data:`phalanx.io.plotting.FIGURES`, named here so that splitting the work
-#: does not import matplotlib
-FIGURE_NAMES = ("trajectory", "potential", "shape_error", "distances", "inputs", "speeds",
-                "controller")
-#: most helpers a :class:`RenderPool` starts: one per core beyond the main process's
-#: (on 2 cores, 1 helper: 3.2 s for ``phalanx run`` of Example I; 2 helpers: 3.7 s, their
-#: imports slowing the compilation)
+#: the kinds of pieces a helper writes; the others are the main process's
+SHAREABLE = (NetCDF, Figure, Animation, ReportAnimation)
+#: most helpers a :class:`RenderPool` starts (one per core beyond the main process's)
 POOL_MAX = 3
 _HEADER = struct.Struct("<Q")
 
 
 def available_cores() -> int:
+    """The number of cores this process may run on."""
     try:
         return len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         return os.cpu_count() or 1
 
 
-def split(pieces: list[str], loads: list[float]) -> list[list[str]]:
-    """The pieces over ``len(loads)`` sides that start with ``loads`` seconds of other
-    work, balanced by :data:`COSTS`: the longest first, each to the side with the least
-    work so far (ties to the first). Each list keeps the order of ``pieces``."""
+def cost(piece: Piece) -> float:
+    """Seconds writing ``piece`` takes on one core (:data:`COSTS`, :data:`FIGURE_COSTS`).
+
+    Parameters
+    ----------
+    piece : phalanx.io.outputs.Piece
+
+    Returns
+    -------
+    float
+    """
+    if isinstance(piece, Figure):
+        return FIGURE_COSTS.get(piece.name, DEFAULT_COST)
+    return COSTS.get(type(piece), DEFAULT_COST)
+
+
+def split(pieces: Sequence[Piece], loads: Sequence[float]) -> list[list[Piece]]:
+    """Share pieces over sides that start with other work, balanced by :func:`cost`.
+
+    The longest piece first, each to the side with the least work so far (ties to the
+    first side).
+
+    Parameters
+    ----------
+    pieces : sequence of Piece
+        Each piece once.
+    loads : sequence of float
+        Seconds of work each side has already, one per side.
+
+    Returns
+    -------
+    list of list of Piece
+        One list per side, each in the order of ``pieces``.
+    """
     load = list(loads)
     side = {}
-    for p in sorted(pieces, key=lambda p: -COSTS.get(p, 0.2)):
+    for p in sorted(pieces, key=lambda p: -cost(p)):
         k = min(range(len(load)), key=lambda i: (load[i], i))
         side[p] = k
-        load[k] += COSTS.get(p, 0.2)
+        load[k] += cost(p)
     return [[p for p in pieces if side[p] == k] for k in range(len(load))]
-
-
-def output_pieces(outputs) -> list[str]:
-    """What a run writes besides result.nc and metrics.json (``outputs``: a scenario's
-    [outputs]), as pieces of :func:`write_piece`, in the order they are written."""
-    pieces = [f"figure:{name}" for name in FIGURE_NAMES] if outputs.plots else []
-    if outputs.animation:
-        pieces.append("animation")
-    if outputs.report:
-        pieces.append("report_animation")
-    return pieces
 
 
 def _frame(obj) -> bytes:
@@ -113,34 +141,12 @@ def _read_frame(stream):
     return pickle.loads(data)
 
 
-def write_piece(result, piece: str, out: Path, fmt: str = "png"):
-    """Write one piece of a run's outputs into folder out; returns what the caller keeps:
-    the file's path (``None`` for a figure the run has no data for), or the report
-    animation's GIF bytes."""
-    if piece == "netcdf":
-        return result.save(out / "result.nc")
-    if piece == "report_animation":
-        from phalanx.io.report import report_animation
-
-        return report_animation(result)
-    if piece == "animation":
-        from phalanx.io.animation import animate
-
-        animate(result, out / "animation.gif")
-        return out / "animation.gif"
-    if piece.startswith("figure:"):
-        from phalanx.io.plotting import write_all_figures
-
-        name = piece.split(":", 1)[1]
-        return write_all_figures(result.dataset, out, fmt, names=[name]).get(name)
-    raise ValueError(f"output piece {piece!r}: not one of {', '.join(COSTS)}")
-
-
 class RenderWorker:
     """A helper process writing part of each run's outputs (see the module docstring;
-    :class:`RenderPool` runs several). Per run: :meth:`submit` the result and the
-    helper's pieces, write the others, and :meth:`collect` what the helper wrote.
-    :meth:`close` (or ``with``) ends the helper.
+    :class:`RenderPool` runs several).
+
+    Per run: :meth:`submit` the result and the helper's pieces, write the others, and
+    :meth:`collect` what the helper wrote. :meth:`close` (or ``with``) ends the helper.
     """
 
     def __init__(self):
@@ -153,14 +159,31 @@ class RenderWorker:
         self._used = False
         self._broken = False
 
-    def submit(self, result, pieces: list[str], out: Path, fmt: str = "png") -> bool:
-        """Hand the helper a result and its pieces; returns at once (the data go through
-        the pipe from a thread, as the helper may still be importing)."""
+    def submit(self, result, pieces: Sequence[Piece], out_dir: Path) -> bool:
+        """Hand the helper a result and the pieces it writes; returns at once.
+
+        The data go through the pipe from a thread, as the helper may still be importing.
+
+        Parameters
+        ----------
+        result : phalanx.io.results.Result
+            The run.
+        pieces : sequence of phalanx.io.outputs.Piece
+            What the helper writes, in this order.
+        out_dir : Path
+            The output folder.
+
+        Returns
+        -------
+        bool
+            Whether the helper took them (False: it is broken, busy, or there is nothing
+            to do; the caller writes them).
+        """
         if self._broken or self._sent or not pieces:
             return False
         try:
-            # pickled here (3 ms for Example I), so that the thread only writes bytes
-            frame = _frame((result, list(pieces), str(out), fmt))
+            # pickled here, so that the thread only writes bytes
+            frame = _frame((result, tuple(pieces), str(out_dir)))
         except (pickle.PicklingError, TypeError, AttributeError):
             return False
         self._sender = threading.Thread(target=self._send, args=(frame,), daemon=True)
@@ -176,8 +199,14 @@ class RenderWorker:
             self._broken = True
 
     def collect(self) -> dict:
-        """{piece: what :func:`write_piece` returned} for every piece the helper wrote
-        (failed pieces are left out); waits for the helper to finish."""
+        """What the helper wrote; waits for it to finish.
+
+        Returns
+        -------
+        dict
+            {piece: the value of :func:`phalanx.io.outputs.write_piece`} for every piece
+            it wrote (failed pieces are left out).
+        """
         if not self._sent:
             return {}
         self._sent = False
@@ -220,12 +249,16 @@ class RenderWorker:
 
 
 class RenderPool:
-    """Helpers (:class:`RenderWorker`) sharing each run's outputs.
+    """Helpers (:class:`RenderWorker`) sharing each run's outputs with the main process.
 
     With two helpers or more the main process draws nothing (it writes metrics.json and
-    the report); with one it takes a share. ``RenderPool.start()``
-    returns a pool, or ``None`` where helpers would not help (one core,
-    ``PHALANX_RENDER_WORKER=0``).
+    the report); with one it takes a share. Implements
+    :class:`phalanx.io.outputs.Helpers`: pass it to :func:`phalanx.io.outputs.write_outputs`.
+
+    Parameters
+    ----------
+    workers : list of RenderWorker
+        The started helpers.
     """
 
     def __init__(self, workers: list[RenderWorker]):
@@ -233,8 +266,22 @@ class RenderPool:
         self._submitted: list[RenderWorker] = []
 
     @classmethod
-    def start(cls, size: int | None = None) -> RenderPool | None:
-        if os.environ.get("PHALANX_RENDER_WORKER", "1") == "0" or available_cores() < 2:
+    def start(cls, size: int | None = None, *, enabled: bool = True) -> RenderPool | None:
+        """Start helpers where they help.
+
+        Parameters
+        ----------
+        size : int or None
+            How many helpers; None: one per core beyond the first, at most :data:`POOL_MAX`.
+        enabled : bool
+            False: start none (the command line's ``PHALANX_RENDER_WORKER=0``).
+
+        Returns
+        -------
+        RenderPool or None
+            None when not enabled, on one core, or when no helper could be started.
+        """
+        if not enabled or available_cores() < 2:
             return None
         workers = []
         for _ in range(min(POOL_MAX, available_cores() - 1) if size is None else size):
@@ -249,30 +296,54 @@ class RenderPool:
         """Whether the main process takes a share of the drawing."""
         return len(self.workers) < 2
 
-    def submit(self, result, pieces: list[str], out: Path, fmt: str = "png") -> list[str]:
-        """Hand the helpers their shares; returns the pieces the main process writes (its
-        share, and the share of a helper that could not take it). ``netcdf`` goes first
-        to the first helper, which is idle while the main process compiles: the main
-        process then needs neither h5netcdf nor dask (0.3 s of imports)."""
+    def expected_local(self, plan: OutputPlan) -> OutputPlan:
+        """The pieces of ``plan`` the main process may write, known before the run ends
+        (for importing their writers while it compiles): not result.nc, and with two
+        helpers or more only what no helper writes."""
+        if self.draws_locally:
+            return plan.only(lambda p: not isinstance(p, NetCDF))
+        return plan.only(lambda p: not isinstance(p, SHAREABLE))
+
+    def submit(self, result, plan: OutputPlan, out_dir: Path) -> OutputPlan:
+        """Hand the helpers their shares of a run's outputs.
+
+        Only pieces of the :data:`SHAREABLE` kinds go to helpers, split by :func:`cost`;
+        result.nc goes first to the first helper.
+
+        Parameters
+        ----------
+        result : phalanx.io.results.Result
+            The run.
+        plan : phalanx.io.outputs.OutputPlan
+            Everything left to write.
+        out_dir : Path
+            The output folder.
+
+        Returns
+        -------
+        phalanx.io.outputs.OutputPlan
+            What the main process writes: its share, the pieces no helper writes, and the
+            share of a helper that could not take it; in the order of ``plan``.
+        """
         helpers = [w for w in self.workers if not w._broken]
         if not helpers:
-            return list(pieces)
-        pinned = [p for p in pieces if p == "netcdf"]
-        rest = [p for p in pieces if p != "netcdf"]
-        loads = [COSTS["netcdf"] * len(pinned)] + [0.0] * (len(helpers) - 1)
+            return plan
+        shared = [p for p in plan if isinstance(p, SHAREABLE)]
+        pinned = [p for p in shared if isinstance(p, NetCDF)]
+        rest = [p for p in shared if not isinstance(p, NetCDF)]
+        loads = [sum(cost(p) for p in pinned)] + [0.0] * (len(helpers) - 1)
         if self.draws_locally:
-            groups = split(rest, [HANDOVER_COST, *loads])
-            local, groups = groups[0], groups[1:]
+            groups = split(rest, [HANDOVER_COST, *loads])[1:]  # the first share stays here
         else:
-            local, groups = [], split(rest, loads)
+            groups = split(rest, loads)
         groups[0] = pinned + groups[0]
         self._submitted = []
-        for w, group in zip(helpers, groups):
-            if group and w.submit(result, group, out, fmt):
+        given: set[Piece] = set()
+        for w, group in zip(helpers, groups, strict=True):
+            if group and w.submit(result, group, out_dir):
                 self._submitted.append(w)
-            else:
-                local += group
-        return [p for p in pieces if p in local]
+                given.update(group)
+        return plan.without(given)
 
     def collect(self) -> dict:
         """What every helper delivered (see :meth:`RenderWorker.collect`)."""
@@ -283,6 +354,7 @@ class RenderPool:
         return done
 
     def close(self) -> None:
+        """End every helper (see :meth:`RenderWorker.close`)."""
         for w in self.workers:
             w.close()
 
@@ -294,30 +366,27 @@ class RenderPool:
 
 
 def _serve(inp, out) -> None:
-    """The helper's loop: a (result, pieces, folder, fmt) frame in, {piece: (ok, value)} out."""
-    from phalanx.io import plotting  # noqa: F401 - imported while the run compiles
-    from phalanx.io import report
-    from phalanx.io import results
-    from phalanx.io.results import _import_netcdf_writer
+    """The helper's loop: a (result, pieces, folder) frame in, {piece: (ok, value)} out."""
+    from phalanx.io.outputs import import_writers, write_outputs
 
-    _import_netcdf_writer()
-    plotting.warm_up()
+    # imported while the main process compiles the run
+    import_writers([NetCDF(), Figure("trajectory"), Report()])
 
     while True:
         msg = _read_frame(inp)
         if msg is None:
             return
-        result, pieces, folder, fmt = msg
-        reply = {}
-        for piece in pieces:
-            try:
-                reply[piece] = (True, write_piece(result, piece, Path(folder), fmt))
-            except Exception as e:  # noqa: BLE001 - the main process writes it again and reports
-                reply[piece] = (False, f"{type(e).__name__}: {e}")
+        result, pieces, folder = msg
+        written, failed = {}, {}
+        write_outputs(result, OutputPlan(tuple(pieces)), Path(folder), done=written, errors=failed)
+        reply = {p: (True, v) for p, v in written.items()}
+        reply.update({p: (False, e) for p, e in failed.items()})
         _write_frame(out, reply)
 
 
 def main() -> None:
+    """The helper process (``python -m phalanx.cli.render_worker``): frames on stdin,
+    replies on stdout."""
     # the pipe to the main process is a copy of fd 1; fd 1 itself goes to stderr, so that
     # nothing printed while drawing can reach the pipe
     out = os.fdopen(os.dup(1), "wb")

@@ -1,5 +1,11 @@
 """Scenario settings of the adaptive fuzzy H-infinity controller (``kind = "adaptive_fuzzy_hinf"``).
 
+The schema of its ``[controller]`` table: the gains of the error dynamics (27), the
+adaptation rates of (43)-(44), the attenuation r and rho of (42), (45)-(46), the weight Q
+of (45), the parameter bounds of the projection and the fuzzy rule bases of (29)-(30);
+:meth:`AdaptiveFuzzyConfig.build` makes the controller
+(:func:`phalanx.controllers.adaptive_fuzzy.adaptive_fuzzy`).
+
 Example (the defaults, i.e. Example II)::
 
     [controller]
@@ -31,12 +37,16 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from phalanx.config.controllers import ControllerConfig, Gain, ModelGuess
+from phalanx.config._common import ControllerConfig, Gain, ModelGuess, NonNeg
 
-NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+__all__ = ["AdaptiveFuzzyConfig", "FuzzyBasisSpec", "FuzzySetSpec", "RuleGridSpec"]
 
 
 class FuzzySetSpec(BaseModel):
+    """One membership function: ``name``, the input ``variable`` it reads, its ``kind`` and
+    ``params`` (see :func:`phalanx.model.fuzzy.fuzzy_set`; positions in m, velocities in
+    m/s, angles in rad)."""
+
     model_config = ConfigDict(extra="forbid")
     name: str
     variable: str
@@ -45,6 +55,8 @@ class FuzzySetSpec(BaseModel):
 
 
 class RuleGridSpec(BaseModel):
+    """A grid of rules: every combination of one set per variable of ``variables``."""
+
     model_config = ConfigDict(extra="forbid")
     variables: list[str]
     sets: list[list[str]]
@@ -59,19 +71,42 @@ class FuzzyBasisSpec(BaseModel):
     normalize: bool = True
 
     def build(self, variables: tuple[str, ...]):
+        """The :class:`phalanx.model.fuzzy.FuzzyBasis` of this spec.
+
+        Parameters
+        ----------
+        variables : tuple of str
+            The basis's input names in order (``H_VARIABLES`` or ``G_VARIABLES``).
+
+        Returns
+        -------
+        FuzzyBasis
+            Raises ValueError (one line) for an unknown set or variable name.
+        """
         from phalanx.model.fuzzy import FuzzyBasis, RuleGrid, fuzzy_set
 
         return FuzzyBasis(
             variables=variables,
             sets=tuple(fuzzy_set(s.name, s.variable, s.kind, *s.params) for s in self.sets),
-            groups=tuple(RuleGrid(tuple(g.variables), tuple(tuple(x) for x in g.sets)) for g in self.groups),
+            groups=tuple(
+                RuleGrid(tuple(g.variables), tuple(tuple(x) for x in g.sets)) for g in self.groups
+            ),
             angles=("theta",) if "theta" in variables else (),
             normalize=self.normalize,
         )
 
 
 class AdaptiveFuzzyConfig(ControllerConfig):
-    """Controller (31) with (42)-(44); see :mod:`phalanx.controllers.adaptive_fuzzy`."""
+    """Controller (31) with (42)-(44); see :mod:`phalanx.controllers.adaptive_fuzzy`.
+
+    k1, k2 [1/s, 1/s^2]: gains of (27); gamma1, gamma2: adaptation rates of (43), (44);
+    r, rho: attenuation of (42), (45)-(46) (``2 rho^2 >= r``); Q: (4,) diagonal or (4, 4)
+    weight of (45); D_H, D_G: radii of the projection balls of phi_H and of the scaled
+    phi_G; eps: the det Ghat floor (default from the guess); pull [1/s]: return rate into
+    the balls; law, g_margin, g_start, leak_H, leak_G [1/s], normalize_g_update, projection,
+    g_scaling: see :func:`phalanx.controllers.adaptive_fuzzy.adaptive_fuzzy`; error_start:
+    ``paper`` or ``zero`` (24); model: the guess of m, J; fuzzy_h, fuzzy_g: other rule bases.
+    """
 
     kind: Literal["adaptive_fuzzy_hinf"]
     k1: Gain = 15.0
@@ -99,6 +134,7 @@ class AdaptiveFuzzyConfig(ControllerConfig):
     fuzzy_g: FuzzyBasisSpec | None = None
 
     def Q_matrix(self) -> np.ndarray:
+        """Q of (45) as a (4, 4) array (the identity by default)."""
         if self.Q is None:
             return np.eye(4)
         q = np.asarray(self.Q, dtype=float)
@@ -111,7 +147,9 @@ class AdaptiveFuzzyConfig(ControllerConfig):
 
         q = np.asarray(self.Q if self.Q is not None else np.ones(4), dtype=float)
         if q.ndim == 1 and q.shape != (4,):
-            raise ValueError(f"Q has {q.size} entries: give the 4 diagonal entries or a 4 x 4 table")
+            raise ValueError(
+                f"Q has {q.size} entries: give the 4 diagonal entries or a 4 x 4 table"
+            )
         solve_riccati(self.k1, self.k2, self.Q_matrix(), self.r, self.rho)  # one-line ValueError
         if self.fuzzy_h is not None:
             self.fuzzy_h.build(H_VARIABLES)
@@ -120,8 +158,8 @@ class AdaptiveFuzzyConfig(ControllerConfig):
         return self
 
     def build(self, *, m_true, J_true, L, n, dtype):
-        from phalanx.model.fuzzy import G_VARIABLES, H_VARIABLES
         from phalanx.controllers.adaptive_fuzzy import adaptive_fuzzy
+        from phalanx.model.fuzzy import G_VARIABLES, H_VARIABLES
 
         m, J = self.model.values(m_true, J_true)
         return adaptive_fuzzy(

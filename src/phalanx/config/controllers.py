@@ -1,46 +1,63 @@
-"""Controller settings in scenario files: one pydantic model per controller kind.
+"""Controller settings in scenario files: one pydantic model per controller kind, and the registry.
 
 ``[controller] kind = "..."`` picks the model; the rest of the table is validated
-against it (unknown keys rejected). Each model's ``build`` receives the true robot
-parameters only to derive the controller's *model guess* (``model`` table); the
-controller it returns holds the guess, never the plant.
+against it (unknown keys rejected, errors in one line naming the key). Each model's
+``build`` receives the true robot parameters only to derive the controller's *model
+guess* (``model`` table); the controller it returns holds the guess, never the plant.
 
-To add a controller: write a config class with ``kind: Literal["name"]`` and a
-``build`` method, and add it to :data:`CONFIGS`.
+Built-in kinds: ``feedback_linearization`` (alias ``fl``, eq. (28), Example I),
+``adaptive_fuzzy_hinf`` (alias ``adaptive``, (31) with (42)-(44), Examples II-III,
+:mod:`phalanx.config.adaptive`) and the baselines ``kinematic``, ``pd_gradient`` and
+``fuzzy_smc``.
+
+Other kinds plug in without editing phalanx, in two ways:
+
+- from Python, :func:`register_controller` with a subclass of :class:`ControllerConfig`
+  that declares ``kind: Literal["my_kind"]`` and ``build``;
+- from an installed package, an entry point of the group ``phalanx.controllers``
+  (:data:`ENTRY_POINT_GROUP`) named after the kind, whose object is such a class.
+  Entry points are read only when a scenario names a kind that is neither built in nor
+  registered, so runs of the built-in kinds never scan the installed packages.
+
+See ``docs/custom_controller.md`` for a worked example.
 """
 
 from __future__ import annotations
 
+import typing
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, field_validator
 
 from phalanx.arrays import const
+from phalanx.config._common import ControllerConfig, Gain, ModelGuess, NonNeg, PositiveOrInf
+from phalanx.config.adaptive import AdaptiveFuzzyConfig
 from phalanx.errors import ScenarioError, pydantic_one_line
 
-Gain = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-
-
-class ModelGuess(BaseModel):
-    """The controller's model of each robot: m [kg], J [kg m^2] given directly, or as relative
-    errors of the truth (``m_error = -0.5``: half the true mass). Default: the truth (Example I)."""
-
-    model_config = ConfigDict(extra="forbid")
-    m: Gain | None = None
-    J: Gain | None = None
-    m_error: Annotated[float, Field(gt=-1, allow_inf_nan=False)] = 0.0
-    J_error: Annotated[float, Field(gt=-1, allow_inf_nan=False)] = 0.0
-
-    def values(self, m_true: np.ndarray, J_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        n = m_true.shape[0]
-        m = np.full(n, self.m) if self.m is not None else np.asarray(m_true) * (1 + self.m_error)
-        J = np.full(n, self.J) if self.J is not None else np.asarray(J_true) * (1 + self.J_error)
-        return m, J
-
-
-class ControllerConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+__all__ = [
+    "ALIASES",
+    "BUILTIN_CONFIGS",
+    "CONFIGS",
+    "ENTRY_POINT_GROUP",
+    "AdaptiveFuzzyConfig",
+    "ControllerConfig",
+    "FeedbackLinearizationConfig",
+    "FuzzySMCConfig",
+    "Gain",
+    "KinematicConfig",
+    "ModelGuess",
+    "NonNeg",
+    "PDGradientConfig",
+    "PositiveOrInf",
+    "config_class",
+    "controller_kinds",
+    "parse_controller",
+    "register_controller",
+    "unregister_controller",
+]
 
 
 class FeedbackLinearizationConfig(ControllerConfig):
@@ -63,8 +80,6 @@ class FeedbackLinearizationConfig(ControllerConfig):
             L=const(L, dtype), error_start=self.error_start,
         )
 
-
-PositiveOrInf = Annotated[float, Field(gt=0)]
 
 
 class KinematicConfig(ControllerConfig):
@@ -100,8 +115,8 @@ class KinematicConfig(ControllerConfig):
         return v
 
     def build(self, *, m_true, J_true, L, n, dtype):
-        from phalanx.model.robots import PRESETS
         from phalanx.controllers.kinematic import KinematicLookahead
+        from phalanx.model.robots import PRESETS
 
         p = PRESETS.get(self.limits)
 
@@ -183,33 +198,245 @@ class FuzzySMCConfig(ControllerConfig):
         )
 
 
-CONFIGS: dict[str, type[ControllerConfig]] = {
+# --- The registry ---------------------------------------------------------------------
+
+ENTRY_POINT_GROUP = "phalanx.controllers"
+
+BUILTIN_CONFIGS: Mapping[str, type[ControllerConfig]] = MappingProxyType({
     "feedback_linearization": FeedbackLinearizationConfig,
+    "adaptive_fuzzy_hinf": AdaptiveFuzzyConfig,
     "kinematic": KinematicConfig,
     "pd_gradient": PDGradientConfig,
     "fuzzy_smc": FuzzySMCConfig,
-}
-ALIASES = {"fl": "feedback_linearization"}
+})
+
+CONFIGS: dict[str, type[ControllerConfig]] = dict(BUILTIN_CONFIGS)
+"""Every kind a scenario can name now: built in, registered, or loaded from an entry point."""
+
+ALIASES: Mapping[str, str] = MappingProxyType(
+    {"fl": "feedback_linearization", "adaptive": "adaptive_fuzzy_hinf"}
+)
+
+_SOURCES: dict[str, str] = {}  # kind -> where a kind that is not built in came from
+DEFAULT_KIND = "feedback_linearization"
+
+
+def config_kind(cls) -> str:
+    """The kind a config class declares: the one value of its ``kind: Literal[...]`` field.
+
+    Parameters
+    ----------
+    cls : type
+        A subclass of :class:`ControllerConfig`.
+
+    Returns
+    -------
+    str
+        The kind. Raises TypeError (one line) when ``cls`` is no such class, has no
+        ``kind`` field of one string literal, allows unknown keys or has no ``build``.
+    """
+    name = getattr(cls, "__name__", repr(cls))
+    if not (isinstance(cls, type) and issubclass(cls, ControllerConfig)):
+        raise TypeError(
+            f"{name} is not a controller config: subclass "
+            "phalanx.config.controllers.ControllerConfig"
+        )
+    field = cls.model_fields.get("kind")
+    args = typing.get_args(field.annotation) if field is not None else ()
+    if (field is None or typing.get_origin(field.annotation) is not Literal or len(args) != 1
+            or not isinstance(args[0], str) or not args[0]):
+        raise TypeError(f"{name} needs one kind: declare the field kind: Literal['my_kind']")
+    if cls.model_config.get("extra") != "forbid":
+        raise TypeError(
+            f"{name} allows unknown keys (extra={cls.model_config.get('extra')!r}): keep "
+            "extra='forbid' so that misspelt settings are rejected"
+        )
+    if cls.build is ControllerConfig.build:
+        raise TypeError(
+            f"{name} has no build method: add build(self, *, m_true, J_true, L, n, dtype)"
+        )
+    return args[0]
+
+
+def register_controller(cls: type[ControllerConfig], *, replace: bool = False):
+    """Make ``[controller] kind = "<its kind>"`` run the controller of ``cls``.
+
+    Usable as a class decorator. The kind's table is then validated like a built-in one
+    (unknown keys rejected, one-line errors naming the key).
+
+    Parameters
+    ----------
+    cls : type
+        A subclass of :class:`ControllerConfig` with ``kind: Literal["my_kind"]`` and
+        ``build(self, *, m_true, J_true, L, n, dtype)``.
+    replace : bool
+        Allow replacing a kind that exists (built in or registered); without it that is an
+        error.
+
+    Returns
+    -------
+    type
+        ``cls`` itself. Raises TypeError for a class that is no controller config (see
+        :func:`config_kind`) and ValueError for a kind that exists (or is an alias) unless
+        ``replace``.
+    """
+    kind = config_kind(cls)
+    if kind in ALIASES:
+        raise ValueError(
+            f"kind {kind!r} is an alias of {ALIASES[kind]!r}: give the controller another kind"
+        )
+    if kind in CONFIGS and CONFIGS[kind] is not cls and not replace:
+        where = "built in" if kind in BUILTIN_CONFIGS and kind not in _SOURCES else _SOURCES[kind]
+        raise ValueError(
+            f"controller kind {kind!r} exists ({where}, {CONFIGS[kind].__name__}): pick another "
+            "kind or pass replace=True"
+        )
+    CONFIGS[kind] = cls
+    _SOURCES[kind] = f"registered, {cls.__module__}.{cls.__qualname__}"
+    return cls
+
+
+def unregister_controller(kind: str) -> None:
+    """Undo :func:`register_controller` (or an entry point's load) of ``kind``.
+
+    A built-in kind that was replaced gets its built-in class back. Raises ValueError for a
+    kind that is built in and not replaced, or unknown.
+    """
+    if kind not in _SOURCES:
+        what = "built in" if kind in BUILTIN_CONFIGS else "not registered"
+        raise ValueError(
+            f"controller kind {kind!r} is {what}: only registered kinds can be removed"
+        )
+    del _SOURCES[kind]
+    if kind in BUILTIN_CONFIGS:
+        CONFIGS[kind] = BUILTIN_CONFIGS[kind]
+    else:
+        del CONFIGS[kind]
+
+
+def controller_kinds() -> dict[str, str]:
+    """Every kind a scenario can name now, and where it comes from.
+
+    Returns
+    -------
+    dict
+        kind -> ``"built in"``, ``"registered, <module.Class>"`` or ``"entry point ..."``.
+        Kinds of entry points not yet loaded are not listed (that would scan the installed
+        packages).
+    """
+    return {k: _SOURCES.get(k, "built in") for k in CONFIGS}
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    line = text[0] if text else ""
+    line = line if len(line) <= 120 else line[:117] + "..."
+    return f"{type(e).__name__}: {line}" if line else type(e).__name__
+
+
+def _installed(kind: str) -> tuple[type[ControllerConfig] | None, list[str]]:
+    """The config class of ``kind`` from the entry points of ENTRY_POINT_GROUP (loaded and
+    registered), or None with the names of the kinds installed."""
+    import importlib.metadata
+
+    try:
+        eps = list(importlib.metadata.entry_points(group=ENTRY_POINT_GROUP))
+    except Exception as e:  # unreadable metadata of some installed package
+        raise ScenarioError(
+            f"controller.kind = {kind!r}: the installed packages' entry points of group "
+            f"{ENTRY_POINT_GROUP!r} cannot be read ({_first_line(e)}): repair the environment"
+        ) from None
+    matches = [ep for ep in eps if ep.name == kind]
+    if not matches:
+        return None, sorted({ep.name for ep in eps})
+
+    def package(ep) -> str:
+        dist = getattr(ep, "dist", None)
+        return getattr(dist, "name", None) or "an unknown package"
+
+    if len({(package(ep), ep.value) for ep in matches}) > 1:
+        owners = ", ".join(sorted(f"'{package(ep)}' ({ep.value})" for ep in matches))
+        raise ScenarioError(
+            f"controller.kind = {kind!r}: installed by several packages ({owners}): "
+            "uninstall all but one"
+        )
+    ep = matches[0]
+    where = f"entry point '{ep.name} = {ep.value}' of package '{package(ep)}'"
+    try:
+        cls = ep.load()
+    except Exception as e:  # anything a third-party import can raise
+        raise ScenarioError(
+            f"controller.kind = {kind!r}: {where} cannot be loaded ({_first_line(e)}): "
+            "fix or reinstall that package"
+        ) from None
+    try:
+        declared = config_kind(cls)
+    except TypeError as e:
+        raise ScenarioError(f"controller.kind = {kind!r}: {where}: {e}") from None
+    if declared != kind:
+        raise ScenarioError(
+            f"controller.kind = {kind!r}: {where} loads a config of kind {declared!r}: "
+            "name the entry point after the kind its class declares"
+        )
+    CONFIGS[kind] = cls
+    _SOURCES[kind] = f"{where}"
+    return cls, []
+
+
+def config_class(kind: str) -> type[ControllerConfig]:
+    """The config class of a kind (or alias): built in, registered, or from an entry point.
+
+    Parameters
+    ----------
+    kind : str
+        A ``[controller] kind``.
+
+    Returns
+    -------
+    type
+        Its :class:`ControllerConfig` subclass. Raises ScenarioError (one line) for an
+        unknown kind, listing the kinds there are, and for a broken entry point, naming it
+        and its package.
+    """
+    if not isinstance(kind, str):
+        raise ScenarioError(f"controller.kind = {kind!r}: must be a string, e.g. {DEFAULT_KIND!r}")
+    kind = ALIASES.get(kind, kind)
+    if kind in CONFIGS:
+        return CONFIGS[kind]
+    cls, installed = _installed(kind)
+    if cls is not None:
+        return cls
+    groups = [", ".join(sorted(BUILTIN_CONFIGS)) + " (built in)"]
+    registered = sorted(k for k in CONFIGS if k in _SOURCES and k not in BUILTIN_CONFIGS)
+    if registered:
+        groups.append(", ".join(registered) + " (registered)")
+    if installed:
+        groups.append(", ".join(installed) + " (installed)")
+    raise ScenarioError(
+        f"controller.kind = {kind!r}: unknown controller: use one of {'; '.join(groups)}, or "
+        "register it (phalanx.config.controllers.register_controller)"
+    )
 
 
 def parse_controller(data: dict) -> ControllerConfig:
-    """Validate a ``[controller]`` table; raises ScenarioError with one line."""
+    """Validate a ``[controller]`` table.
+
+    Parameters
+    ----------
+    data : dict
+        The table; ``kind`` defaults to ``"feedback_linearization"``, aliases are resolved.
+
+    Returns
+    -------
+    ControllerConfig
+        The validated settings of its kind. Raises ScenarioError with one line.
+    """
     if not isinstance(data, dict):
         raise ScenarioError(f"controller = {data!r}: must be a table with a 'kind' key")
     data = dict(data)
-    kind = ALIASES.get(data.get("kind", "feedback_linearization"), data.get("kind", "feedback_linearization"))
-    data["kind"] = kind
-    if kind not in CONFIGS:
-        raise ScenarioError(
-            f"controller.kind = {kind!r}: unknown controller: use one of {', '.join(sorted(CONFIGS))}"
-        )
+    cls = config_class(data.get("kind", DEFAULT_KIND))
+    data["kind"] = config_kind(cls)
     try:
-        return CONFIGS[kind].model_validate(data)
+        return cls.model_validate(data)
     except ValidationError as e:
         raise ScenarioError(pydantic_one_line(e, loc_prefix="controller")) from None
-
-
-from phalanx.config.adaptive import AdaptiveFuzzyConfig  # after CONFIGS: it imports from here
-
-CONFIGS["adaptive_fuzzy_hinf"] = AdaptiveFuzzyConfig
-ALIASES["adaptive"] = "adaptive_fuzzy_hinf"

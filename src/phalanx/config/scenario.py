@@ -406,7 +406,7 @@ def build(s: Scenario) -> BuiltRun:
     from phalanx.model.events import Disturbance, Failures
     from phalanx.model.robots import PRESETS, RobotParams
     from phalanx.model.sensing import sensing_from_snr
-    from phalanx.sim.core import SimConfig, System
+    from phalanx.sim.types import SimConfig, System
 
     dtype = jnp.float64 if s.simulation.dtype == "float64" else jnp.float32
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:

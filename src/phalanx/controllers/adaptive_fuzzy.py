@@ -18,53 +18,31 @@ is ``z'' = -H + G u`` with the corrected ``G = Gamma`` of (13) and ``H = omega (
 ``law="literal"`` is the paper as printed: phi(0) = 0, W = I, n(u) = 1, no leakage, no
 projection. It cannot work: Ghat(0) = 0 has no inverse, the damped inverse gives u = 0,
 and (44) is proportional to u^T, so phi_G never moves and the robots never move (a
-test shows it). ``law="robust"`` (default) is what was made to work, each piece measured
-(Example II: six robots, plant m = 0.2, J = 1, L = 0.1, continuous loop, dt = 0.01 s, 30 s;
-Example III: the same with 20 dB noise and robot 3 failed, 90 s):
+test shows it). ``law="robust"`` (default) changes four things:
 
 - **Nominal start with a margin.** phi_G(0) = least-squares fit of Ghat(theta) to
   Gamma(theta; m_guess / c_F, J_guess / c_tau, L) over a theta grid, c = ``g_margin``
-  = (2, 2); phi_H(0) = 0 (H vanishes at rest and does not depend on m, J). Why the
-  margin: with K = G Ghat^-1 the loop's fastest mode is about -K (lambda_max(Hessian F)
-  + k1) ~ -K (170 + 15) 1/s, and RK4 at dt = 0.01 s is stable only for |lambda| dt < 2.8,
-  i.e. K < ~1.5. Feedback linearization with m, J 1.6x too large already diverges in
-  0.07 s at dt = 0.01 (1.4x converges). The three-set theta basis cannot represent
-  sin theta, so the fit's det drops to ~0.1 L/(m J) near theta = +-pi/2 and K there
-  reaches ~2.5 even with the true m, J. With c = 1 (all else default) the run for
-  m_guess = 0.3, J_guess = 2 diverges at 6.3 s and m_guess = 0.3, J_guess = 0.5 needs
-  28 s to get F below 1e-3; with c = 2 every guess tried, (m, J) in {(0.2, 1), (0.3, 2),
-  (0.1, 0.5), (0.1, 2), (0.3, 0.5)}, converges (c = 2 puts K in about [0.25, 1] away
-  from theta = +-pi/2 for guesses within a factor 2).
+  = (2, 2) (:func:`nominal_phi_G`); phi_H(0) = 0 (H vanishes at rest and does not depend
+  on m, J). The margin keeps the loop gain K = G Ghat^-1 small enough for RK4 at the run's
+  step wherever the three-set theta basis fits Gamma poorly (near theta = +-pi/2).
 - **Scaled, normalised G update.** The law runs on psi = phi_G S with S = diag(m_guess,
-  J_guess / L) and the input u_s = S^-1 u [m/s^2]: phi_G' = gamma2 zeta_G s u_s^T S^-1 /
-  (1 + |u_s|^2), i.e. (44) with the adaptation gain W = S^-2 (the proof of (46) holds for
-  any constant W > 0, with |phi~_G S|^2 / gamma2 in (47)) and normalised. Why: the
-  columns of G have scales 1/m = 5 and L/J = 0.1 and u has F ~ 1e2 N, tau ~ 1e3 N m;
-  unscaled, the (1 + |u|^2) normalisation moves the small tau column by 80 % within
-  0.6 s and det Ghat to ~0 (diverged at 1.3 s with the true m, J, c = 1, gamma1 = 0);
-  unnormalised, (44) is ~1e3 times too fast (``law="literal", g_start="nominal"``
-  diverges within 0.1-7 s).
+  J_guess / L) (N, 2) and the input u_s = S^-1 u [m/s^2]: phi_G' = gamma2 zeta_G s u_s^T
+  S^-1 / (1 + |u_s|^2), i.e. (44) with the adaptation gain W = S^-2 (the proof of (46)
+  holds for any constant W > 0, with |phi~_G S|^2 / gamma2 in (47)) and normalised, so
+  that the columns of G, of scales 1/m and L/J, adapt at comparable rates.
 - **Leakage** (sigma-modification, Ioannou and Kokotovic 1983) ``leak_H = leak_G = 1``
-  1/s, towards phi_H = 0 and phi_G(0). Why: under noise u is correlated with s, the
-  mean of s u^T pushes Ghat towards singular (d det Ghat/dt ~ -det tr(Ghat^-1
-  Ghat^-T) < 0) and H adaptation integrates noise: without leakage 7 of 32 Example III
-  runs survive 90 s, with it 32 of 32. It also ends the slow wind-down of Hhat: final F
-  of Example II 1e-19 instead of 1e-5 to 1e-8 with gamma1 = 15 and no leakage.
+  1/s, towards phi_H = 0 and phi_G(0): under noise u is correlated with s, and the mean
+  of s u^T would push Ghat towards singular (d det Ghat/dt ~ -det tr(Ghat^-1 Ghat^-T) < 0).
 - **Projection** (Wang 1997, :func:`project_ball`, :func:`project_det`): phi_H in
   |phi_H| <= D_H, psi in |psi| <= D_G, and the G update frozen while det Ghat(theta) < eps
-  and the update would lower it. Switches in the derivative: the same in both loops. With
-  the leakage on, none of them binds in Examples II and III (|phi_H| <= 3.5 of 20,
-  |psi| <= 4.8 of 18, det Ghat >= 0.066 against eps = 0.017 for m = 0.3, J = 2): they are
-  the safety net for other settings, e.g. ``leak_G = 0``.
+  and the update would lower it. The safety net for other settings, e.g. ``leak_G = 0``.
 
 Not in the paper's proof: the leakage, the normalisation and the margin change (47)-(49)
 (leakage adds -sigma phi~^T (phi - phi_0), bounded but not sign-definite), so the bound
 (46) is checked on runs (:mod:`phalanx.analysis.hinf`), not guaranteed.
 
-Measured with the defaults (float64, CPU; see the tests and the report of this change):
-Example II final potential 1.5e-19 to 4.7e-19 and F < 1e-3 from 4.7 to 5.6 s for the
-guesses above; Example III final shape error 0.017 to 0.045 m (mean 0.027 m) over
-32 noise seeds, none diverged.
+Shapes: N robots, n_H rules of the H basis (21 for Table 3a), n_G of the G basis (3 for
+Table 3b); per robot z, z', e, e', s, u are (2,) (u = (F [N], tau [N m])).
 """
 
 from __future__ import annotations
@@ -79,12 +57,24 @@ import numpy as np
 from jax import Array
 
 from phalanx.arrays import const
-from phalanx.model.fuzzy import FuzzyBasis, basis_matrix, basis_vector, h_inputs, paper_g_basis, paper_h_basis
+from phalanx.controllers.base import Signals
+from phalanx.controllers.feedback_linearization import (
+    ERROR_STARTS,
+    ErrorState,
+    formation_error,
+    init_error_state,
+)
+from phalanx.model.fuzzy import (
+    FuzzyBasis,
+    basis_matrix,
+    basis_vector,
+    h_inputs,
+    paper_g_basis,
+    paper_h_basis,
+)
 from phalanx.model.lookahead import h_term, input_matrix
 from phalanx.model.riccati import solve_riccati
 from phalanx.model.sensing import Measurement
-from phalanx.controllers.base import Signals
-from phalanx.controllers.feedback_linearization import ERROR_STARTS, ErrorState, formation_error, init_error_state
 
 LAWS = ("robust", "literal")
 G_STARTS = ("nominal", "zero")
@@ -149,6 +139,7 @@ def ghat(zeta_G: Array, phi_G: Array) -> Array:
 
 
 def det2(M: Array) -> Array:
+    """Determinant () of a 2x2 matrix M (2, 2)."""
     return M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
 
 
@@ -176,7 +167,10 @@ def project_det(phi_G: Array, dphi_G: Array, zeta_G: Array, eps: Array) -> Array
 
 
 def damped_solve(G: Array, v: Array) -> Array:
-    """G^-1 v as adj(G) v det / (det^2 + DET_DAMP^2): exact unless |det G| ~ DET_DAMP; 0 at G = 0."""
+    """G^-1 v (2,) for G (2, 2), as adj(G) v det / (det^2 + DET_DAMP^2).
+
+    Exact unless |det G| ~ DET_DAMP; 0 at G = 0.
+    """
     d = det2(G)
     return adj2(G) @ v * (d / (d**2 + DET_DAMP**2))
 
@@ -214,7 +208,11 @@ def nominal_phi_G(g_basis: FuzzyBasis, m: Array, J: Array, L: Array, n_grid: int
 
 
 def _ball_lstsq(X: np.ndarray, Y: np.ndarray, radius: float | None) -> np.ndarray:
-    """argmin |X phi - Y|_F subject to |phi|_F <= radius (ridge with the multiplier found by bisection)."""
+    """argmin |X phi - Y|_F subject to |phi|_F <= radius.
+
+    A ridge regression whose multiplier is found by bisection. X (K, n), Y (K, q);
+    returns (n, q).
+    """
     phi = np.linalg.lstsq(X, Y, rcond=None)[0]
     if radius is None or np.linalg.norm(phi) <= radius:
         return phi
@@ -369,6 +367,7 @@ class AdaptiveFuzzy:
         return phi_H, phi_G * jnp.broadcast_to(self.g_margin, (2,))
 
     def init(self, meas: Measurement, signals: Signals) -> AdaptiveState:
+        """The error state (24) and phi_H(0), phi_G(0) (:meth:`initial_parameters`)."""
         n = meas.z.shape[0]
         phi_H, phi_G = self.initial_parameters(n)
         return AdaptiveState(init_error_state(meas, self.error_start), phi_H, phi_G, phi_G)
@@ -379,6 +378,7 @@ class AdaptiveFuzzy:
         return jnp.where(self.g_scaling, S, jnp.ones_like(S))
 
     def step(self, t, state: AdaptiveState, meas: Measurement, signals: Signals):
+        """u of (31) and the rates (43)-(44). See ``Controller.step``."""
         e, edot = formation_error(state.error, meas, signals)
         BtP = jnp.asarray(self.P)[jnp.array([1, 3]), :]  # B^T P, (2, 4)
 
@@ -443,23 +443,56 @@ def adaptive_fuzzy(
 ) -> AdaptiveFuzzy:
     """Build :class:`AdaptiveFuzzy`, solving (45) for P (SciPy, once).
 
-    m_guess, J_guess, L: the controller's model, scalars or (N,) (``n`` gives N for scalars).
-    k1, k2, gamma1, gamma2: the paper's 15, 4, 15, 15. Q (default I4), r = 0.05, rho = 0.2:
-    (45) (the paper gives none; 2 rho^2 >= r is checked).
+    Parameters
+    ----------
+    m_guess, J_guess, L : float or array_like, shape (N,)
+        The controller's model: mass [kg], inertia [kg m^2], look-ahead distance [m].
+    n : int, optional
+        Number of robots N (needed when all three are scalars).
+    k1, k2 : float
+        Gains of the error dynamics (27) [1/s, 1/s^2]; the paper's 15 and 4.
+    gamma1, gamma2 : float
+        Adaptation rates of (43) and (44); the paper's 15 and 15.
+    Q : array_like, shape (4, 4), optional
+        Weight of (45) (default the identity).
+    r, rho : float
+        Attenuation of (42), (45)-(46); ``2 rho^2 >= r`` is checked.
+    law : {"robust", "literal"}
+        ``"literal"`` is the paper as printed (zero start, W = I, no normalisation, no
+        leakage, no projection); ``"robust"`` the module docstring's changes.
+    g_start : {"nominal", "zero"}, optional
+        phi_G(0): the fit of :func:`nominal_phi_G` or 0 (default by ``law``).
+    g_margin : float or (2,)
+        Margins (c_F, c_tau) of the nominal start (default 2 for both columns).
+    normalize_g_update, projection, g_scaling : bool, optional
+        Switches of the robust law (default by ``law``).
+    leak_H, leak_G : float, optional
+        Leakage rates [1/s] of (43), (44) (default 1 for ``"robust"``, 0 for ``"literal"``).
+    s_deadzone : float
+        Dead-zone on |s| for the adaptation (0: none).
+    D_H : float
+        Radius of the ball Omega_H of phi_H: |Hhat| <= D_H |zeta_H| [m/s^2]. The default
+        20 holds the offline optimum of H of (32) for |z'| <= 1 m/s.
+    D_G : float, optional
+        Radius of Omega_G of psi = phi_G S; default 4 |psi(0)| of the largest nominal
+        start (it then holds the true psi* for guesses off by up to 4x).
+    eps : float, optional
+        Lower bound kept on det Ghat [1/(kg^2 m)]; default a quarter of the smallest
+        det Ghat(theta) of the nominal start over the theta grid.
+    pull : float
+        Radial return rate [1/s] into a ball after a discrete step overshoots it.
+    error_start : {"paper", "zero"}
+        e(0) = z(0) (the centroid is driven to the origin) or e(0) = 0, eq. (24).
+    h_basis, g_basis : FuzzyBasis, optional
+        Rule bases of (29) and (30) (default Tables 3a and 3b).
+    dtype : dtype
+        Float type of the controller's arrays.
 
-    law: ``"robust"`` (default) or ``"literal"`` (the paper as printed: zero start, W = I,
-    no normalisation, no leakage, no projection). Each of g_start (``"nominal"`` /
-    ``"zero"``), normalize_g_update, projection, g_scaling, leak_H, leak_G overrides the
-    law's choice. Robust defaults: g_margin = 2 for both columns, leak_H = leak_G = 1 1/s,
-    scaled and normalised G update, projection on (module docstring: why, with numbers).
-
-    D_H = 20: |Hhat| <= D_H |zeta_H| <= 20 sqrt(2) m/s^2, above the H of the transients
-    (|phi_H| peaks at about 10 in Example II without leakage), and it holds the offline
-    optimum of H (|phi_H*| = 2.7 over |z'| <= 0.5 m/s, 10.7 over |z'| <= 1 m/s). D_G: default 4 |psi(0)| of the largest
-    nominal start (psi = phi_G S; it then holds the true psi* for guesses off by up to 4x).
-    eps: default a quarter of the smallest det Ghat(theta) of the nominal start over the
-    theta grid (the adaptation may not make Ghat more singular than that at the heading it
-    is at). pull = 10 1/s: radial return into a ball after a discrete step overshoots.
+    Returns
+    -------
+    AdaptiveFuzzy
+        Raises ValueError (one line) for an unknown law, start or basis, sizes that do not
+        match, or values out of range.
     """
     if law not in LAWS:
         raise ValueError(f"law={law!r}: use one of {LAWS}")

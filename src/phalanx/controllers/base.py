@@ -1,4 +1,4 @@
-"""The controller interface shared by every controller in phalanx.
+"""The controller interface shared by every controller in phalanx, and its inputs.
 
 A controller is an immutable pytree with two methods:
 
@@ -36,8 +36,46 @@ class Signals(NamedTuple):
 class Controller(Protocol):
     """init + step; see the module docstring."""
 
-    def init(self, meas: Measurement, signals: Signals) -> Any: ...
+    def init(self, meas: Measurement, signals: Signals) -> Any:
+        """The controller's state at t = 0 (a pytree; ``()`` for none).
+
+        Parameters
+        ----------
+        meas : Measurement
+            The first measurement (arrays with leading axis N).
+        signals : Signals
+            f and f' of that measurement, (N, 2) each.
+
+        Returns
+        -------
+        state
+            Any pytree of arrays.
+        """
+        ...
 
     def step(
         self, t: Array, state: Any, meas: Measurement, signals: Signals
-    ) -> tuple[Array, Any, dict[str, Array]]: ...
+    ) -> tuple[Array, Any, dict[str, Array]]:
+        """The command and the state's rate at time t.
+
+        Parameters
+        ----------
+        t : Array, shape ()
+            Time [s].
+        state : pytree
+            The controller's state (as made by ``init``).
+        meas : Measurement
+            What the robots measure now (possibly noisy).
+        signals : Signals
+            f (5) and f' (26) from ``meas``, (N, 2) each.
+
+        Returns
+        -------
+        u : Array, shape (N, 2)
+            (F [N], tau [N m]) of every robot, before the actuators.
+        dstate : pytree
+            d state / dt, the same structure as ``state``.
+        aux : dict of Array
+            Diagnostics with leading axis N, recorded by the simulator.
+        """
+        ...

@@ -24,9 +24,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from phalanx.controllers.base import Signals
 from phalanx.model.lookahead import h_term, input_matrix_inverse
 from phalanx.model.sensing import Measurement
-from phalanx.controllers.base import Signals
 
 ERROR_STARTS = ("paper", "zero")
 
@@ -39,12 +39,41 @@ class ErrorState(NamedTuple):
 
 
 def init_error_state(meas: Measurement, error_start: str) -> ErrorState:
+    """The error state at t = 0, eq. (24).
+
+    Parameters
+    ----------
+    meas : Measurement
+        The first measurement; ``meas.z`` is (N, 2) [m].
+    error_start : {"paper", "zero"}
+        ``"paper"``: z_ref = 0, so e(0) = z(0); ``"zero"``: z_ref = z(0), so e(0) = 0.
+
+    Returns
+    -------
+    ErrorState
+        integral = 0 (N, 2) [m^3 s] and z_ref (N, 2) [m].
+    """
     z_ref = jnp.zeros_like(meas.z) if error_start == "paper" else meas.z
     return ErrorState(jnp.zeros_like(meas.z), z_ref)
 
 
 def formation_error(es: ErrorState, meas: Measurement, signals: Signals) -> tuple[Array, Array]:
-    """(e, e') of eqs (24)-(25), each (N, 2)."""
+    """The formation error and its rate, eqs (24)-(25).
+
+    Parameters
+    ----------
+    es : ErrorState
+        integral (N, 2) of f and z_ref (N, 2).
+    meas : Measurement
+        z, zdot (N, 2) [m, m/s].
+    signals : Signals
+        f (N, 2).
+
+    Returns
+    -------
+    e, edot : Array, shape (N, 2)
+        e = z - z_ref + int f dt and e' = z' + f.
+    """
     e = meas.z - es.z_ref + es.integral
     edot = meas.zdot + signals.f
     return e, edot
@@ -52,7 +81,12 @@ def formation_error(es: ErrorState, meas: Measurement, signals: Signals) -> tupl
 
 @dataclasses.dataclass(frozen=True)
 class FeedbackLinearization:
-    """Controller (28). k1, k2: gains of (27); m_model, J_model, L: (N,) model [kg, kg m^2, m]."""
+    """Controller (28).
+
+    k1 [1/s], k2 [1/s^2]: gains of (27); m_model [kg], J_model [kg m^2], L [m]: (N,) the
+    controller's model. Static: error_start (``"paper"`` or ``"zero"``, see
+    :func:`init_error_state`). State: :class:`ErrorState`; aux: e, edot, integral (N, 2).
+    """
 
     k1: Array
     k2: Array
@@ -62,9 +96,11 @@ class FeedbackLinearization:
     error_start: str = "paper"
 
     def init(self, meas: Measurement, signals: Signals) -> ErrorState:
+        """See :meth:`phalanx.controllers.base.Controller.init`."""
         return init_error_state(meas, self.error_start)
 
     def step(self, t, state: ErrorState, meas: Measurement, signals: Signals):
+        """u of (28); see :meth:`phalanx.controllers.base.Controller.step`."""
         e, edot = formation_error(state, meas, signals)
         v = -signals.fdot - self.k1 * edot - self.k2 * e
 

@@ -44,21 +44,42 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from phalanx.controllers.base import Signals
 from phalanx.model.lookahead import input_matrix_inverse
 from phalanx.model.sensing import Measurement
-from phalanx.controllers.base import Signals
 
 
 def swarm_inputs(meas: Measurement) -> Array:
-    """X (4N,): every robot's (z_x, z_y, z'_x, z'_y), robot after robot."""
+    """The fuzzy approximator's inputs X.
+
+    Parameters
+    ----------
+    meas : Measurement
+        z, zdot (N, 2) [m, m/s].
+
+    Returns
+    -------
+    Array, shape (4N,)
+        Every robot's (z_x, z_y, z'_x, z'_y), robot after robot.
+    """
     return jnp.concatenate([meas.z, meas.zdot], axis=1).reshape(-1)
 
 
 def rule_strengths(X: Array, slopes: Array) -> Array:
-    """xi (8N,): normalised strengths of the 8N single-antecedent rules for inputs X (4N,).
+    """Normalised strengths xi of the 8N single-antecedent rules.
 
-    Entry 2k is "X_k is N", 2k + 1 is "X_k is P"; slopes (4N,) per input [1/unit].
-    The two sets of one input sum to 1, so xi sums to 1 (centre-average defuzzification).
+    Parameters
+    ----------
+    X : Array, shape (4N,)
+        Inputs (:func:`swarm_inputs`).
+    slopes : Array, shape (4N,)
+        Sigmoid slope of each input [1/m or s/m].
+
+    Returns
+    -------
+    Array, shape (8N,)
+        Entry 2k is "X_k is N", 2k + 1 is "X_k is P". The two sets of one input sum to 1,
+        so xi sums to 1 (centre-average defuzzification).
     """
     mu_p = jax.nn.sigmoid(slopes * X)
     mu = jnp.stack([1.0 - mu_p, mu_p], axis=1).reshape(-1)
@@ -93,6 +114,7 @@ class FuzzySMC:
         return 8 * n
 
     def slopes(self, n: int) -> Array:
+        """(4N,) sigmoid slopes of the inputs of :func:`swarm_inputs`."""
         one = jnp.stack([self.position_slope, self.position_slope,
                          self.velocity_slope, self.velocity_slope])
         return jnp.tile(one, n)
@@ -103,6 +125,7 @@ class FuzzySMC:
         return jnp.zeros((n, self.rules_per_robot(n), 2), meas.z.dtype)
 
     def step(self, t, state: Array, meas: Measurement, signals: Signals):
+        """u = M_hat v and Theta'; aux: s, w_hat (N, 2). See ``Controller.step``."""
         n = meas.z.shape[0]
         s = meas.zdot + self.lam * signals.f  # (N, 2)
         xi = rule_strengths(swarm_inputs(meas), self.slopes(n))  # (8N,), the same for all

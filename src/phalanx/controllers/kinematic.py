@@ -21,8 +21,8 @@ k_i): k_v = 10 1/s, k_i = 25 1/s^2 put a double pole at -5 1/s, and b = 0.5 puts
 on it, so the speed follows a step of v_ref as 5 / (s + 5), without overshoot (with b = 1
 it overshoots by 14 %, and a command held at the wheel speed limit would be exceeded).
 The integrals reject constant disturbances; they are frozen while |I| >= integral_limit
-and growing (anti-windup). The actuator limits of the scenario act on (F, tau) after this, as for every
-controller.
+and growing (anti-windup). The actuator limits of the scenario act on (F, tau) after this,
+as for every controller.
 
 Unlike (28) this controller has no formation-error integral (24): it leaves the centroid
 where it is (sum_i f_i = 0) and it needs no f'.
@@ -36,12 +36,27 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from phalanx.model.sensing import Measurement
 from phalanx.controllers.base import Signals
+from phalanx.model.sensing import Measurement
 
 
 def velocity_command(zdot_ref: Array, theta: Array, L: Array) -> tuple[Array, Array]:
-    """(v_ref [m/s], w_ref [rad/s]) that move the look-ahead point at zdot_ref (2,), eq. (18)."""
+    """The speed and turn rate that move the look-ahead point at zdot_ref, eq. (18).
+
+    Parameters
+    ----------
+    zdot_ref : Array, shape (2,)
+        Wanted velocity of the look-ahead point [m/s].
+    theta : Array, shape ()
+        Heading [rad].
+    L : Array, shape ()
+        Look-ahead distance [m].
+
+    Returns
+    -------
+    v_ref, w_ref : Array, shape ()
+        Forward speed [m/s] and turn rate [rad/s].
+    """
     c, s = jnp.cos(theta), jnp.sin(theta)
     return zdot_ref[0] * c + zdot_ref[1] * s, (-zdot_ref[0] * s + zdot_ref[1] * c) / L
 
@@ -52,7 +67,21 @@ def limit_velocity(
 ) -> tuple[Array, Array]:
     """Scale (v, w) by one factor c <= 1 so that |v|, |w| and both wheel speeds are in limits.
 
-    wheel_radius = 0 means no wheel geometry (wheel limit ignored); inf limits are off.
+    Parameters
+    ----------
+    v, w : Array, shape (N,)
+        Forward speeds [m/s] and turn rates [rad/s].
+    max_speed, max_turn_rate : Array, shape (N,)
+        Limits [m/s], [rad/s]; inf: off.
+    wheel_radius, track : Array, shape (N,)
+        Wheel geometry [m]; wheel_radius = 0: none (wheel limit ignored).
+    max_wheel_speed : Array, shape (N,)
+        Wheel speed limit [rad/s]; inf: off.
+
+    Returns
+    -------
+    v, w : Array, shape (N,)
+        c v and c w; the curvature w / v is kept.
     """
     has_wheels = wheel_radius > 0
     R = jnp.where(has_wheels, wheel_radius, 1.0)
@@ -98,7 +127,7 @@ class KinematicLookahead:
     track: Array
 
     def init(self, meas: Measurement, signals: Signals) -> Array:
-        """State: (N, 2) integrals of the speed and turn-rate errors [m, rad]."""
+        """State: (N, 2) integrals of the speed and turn-rate errors [m, rad], zero."""
         return jnp.zeros_like(meas.z)
 
     def commands(self, meas: Measurement, signals: Signals) -> tuple[Array, Array]:
@@ -109,6 +138,10 @@ class KinematicLookahead:
                               self.wheel_radius, self.track, self.max_wheel_speed)
 
     def step(self, t, state: Array, meas: Measurement, signals: Signals):
+        """(F, tau) of the PI velocity loop; aux: v_ref, w_ref (N,), velocity_error (N, 2).
+
+        See :meth:`phalanx.controllers.base.Controller.step`.
+        """
         v_ref, w_ref = self.commands(meas, signals)
         err = jnp.stack([v_ref - meas.v, w_ref - meas.omega], axis=1)  # (N, 2)
         kp = jnp.stack([jnp.broadcast_to(self.k_v, v_ref.shape),

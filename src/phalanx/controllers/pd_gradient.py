@@ -30,14 +30,29 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from phalanx.model.sensing import Measurement
 from phalanx.controllers.base import Signals
+from phalanx.model.sensing import Measurement
 
 SCALINGS = ("model", "none")
 
 
 def jacobian_transpose_input(a: Array, theta: Array, m: Array, J: Array, L: Array) -> Array:
-    """u = diag(m, J / L^2) T(theta)^T a (2,): the (F, tau) of an acceleration a (2,) of z."""
+    """The (F, tau) of an acceleration of the look-ahead point: u = diag(m, J / L^2) T^T a.
+
+    Parameters
+    ----------
+    a : Array, shape (2,)
+        Acceleration of z [m/s^2].
+    theta : Array, shape ()
+        Heading [rad].
+    m, J, L : Array, shape ()
+        Model mass [kg], inertia [kg m^2], look-ahead distance [m].
+
+    Returns
+    -------
+    Array, shape (2,)
+        (F [N], tau [N m]); with the true m, J it is M(theta) a of (15).
+    """
     c, s = jnp.cos(theta), jnp.sin(theta)
     F = m * (c * a[0] + s * a[1])
     tau = (J / L**2) * L * (-s * a[0] + c * a[1])
@@ -65,6 +80,7 @@ class PDGradient:
         return ()
 
     def step(self, t, state, meas: Measurement, signals: Signals):
+        """u = D T^T a; aux: a_ref (N, 2). See :meth:`phalanx.controllers.base.Controller.step`."""
         a = -self.k_p * signals.f - self.k_d * meas.zdot
         if self.scaling == "model":
             m, J = self.m_model, self.J_model

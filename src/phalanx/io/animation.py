@@ -143,29 +143,51 @@ class FrameRenderer:
         self.bodies, self.wheels, self.crosses = [], [], []
         for i in range(self.n):
             col = P.robot_color(i)
-            b = Polygon(np.zeros((5, 2)), closed=True, facecolor=col, edgecolor="k", lw=0.7, zorder=4)
+            b = Polygon(np.zeros((5, 2)), closed=True, facecolor=col, edgecolor="k", lw=0.7,
+                        zorder=4)
             ax.add_patch(b)
             self.bodies.append(b)
-            ws = [Polygon(np.zeros((4, 2)), closed=True, facecolor="k", edgecolor="k", lw=0.4,
-                          zorder=4) for _ in range(2)]
+            ws = [
+                Polygon(
+                    np.zeros((4, 2)), closed=True, facecolor="k", edgecolor="k", lw=0.4, zorder=4
+                )
+                for _ in range(2)
+            ]
             for w in ws:
                 ax.add_patch(w)
             self.wheels.append(ws)
         self.rods = LineCollection([], colors="0.25", linewidths=0.7, zorder=5)
         ax.add_collection(self.rods)
-        self.look = ax.scatter(np.zeros(self.n), np.zeros(self.n), s=14, zorder=6,
-                               c=[P.robot_color(i) for i in range(self.n)], edgecolors="k",
-                               linewidths=0.5)
+        self.look = ax.scatter(
+            np.zeros(self.n),
+            np.zeros(self.n),
+            s=14,
+            zorder=6,
+            c=[P.robot_color(i) for i in range(self.n)],
+            edgecolors="k",
+            linewidths=0.5,
+        )
         (self.cross,) = ax.plot([], [], "x", color="crimson", ms=10, mew=2.2, zorder=7)
-        self.text = ax.text(0.02, 0.98, "", transform=ax.transAxes, va="top", ha="left",
-                            fontsize=9, family="monospace", zorder=8,
-                            bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none", "pad": 2})
+        self.text = ax.text(
+            0.02,
+            0.98,
+            "",
+            transform=ax.transAxes,
+            va="top",
+            ha="left",
+            fontsize=9,
+            family="monospace",
+            zorder=8,
+            bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none", "pad": 2},
+        )
         handles = [
             Line2D([], [], color="k", ls="--", lw=1.0, label="target (fitted)"),
             Line2D([], [], marker="o", ls="none", mfc="w", mec="k", ms=4, label="look-ahead point"),
         ]
         if np.isfinite(self.fail_time).any():
-            handles.append(Line2D([], [], marker="x", ls="none", color="crimson", mew=2, label="failed"))
+            handles.append(
+                Line2D([], [], marker="x", ls="none", color="crimson", mew=2, label="failed")
+            )
         ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.8, frameon=True)
         # potential strip
         pot = P._positive(self.pot)
@@ -184,8 +206,18 @@ class FrameRenderer:
         self._t_decimals = int(min(4, max(1, math.ceil(-math.log10(max(step, 1e-9)) - 1e-6))))
         # Blitting: draw the static parts (axes, ticks, legend, grey F(t)) once, then only the
         # moving artists on a copy of that background in each frame.
-        self.moving = [self.ring, self.trails, *self.bodies, *(w for ws in self.wheels for w in ws),
-                       self.rods, self.look, self.cross, self.text, self.pot_done, self.pot_dot]
+        self.moving = [
+            self.ring,
+            self.trails,
+            *self.bodies,
+            *(w for ws in self.wheels for w in ws),
+            self.rods,
+            self.look,
+            self.cross,
+            self.text,
+            self.pot_done,
+            self.pot_dot,
+        ]
         for a in self.moving:
             a.set_animated(True)
         fig.canvas.draw()
@@ -206,8 +238,9 @@ class FrameRenderer:
             # (robot, segment, end, xy) -> one segment list; colours as one (n, 4) array
             p = np.stack([self.x[idx].T, self.y[idx].T], -1)
             segs = np.stack([p[:, :-1], p[:, 1:]], 2).reshape(-1, 2, 2)
-            cols = np.concatenate([np.repeat(self._rgb, len(alpha), 0),
-                                   np.tile(alpha, self.n)[:, None]], 1)
+            cols = np.concatenate(
+                [np.repeat(self._rgb, len(alpha), 0), np.tile(alpha, self.n)[:, None]], 1
+            )
             self.trails.set_segments(segs)
             self.trails.set_color(cols)
         else:
@@ -217,7 +250,7 @@ class FrameRenderer:
             xi, yi, ti = self.x[k, i], self.y[k, i], self.th[k, i]
             self.bodies[i].set_xy(P.robot_outline(xi, yi, ti, self.rsize))
             self.bodies[i].set_facecolor(P.FAILED_COLOR if failed[i] else P.robot_color(i))
-            for w, pts in zip(self.wheels[i], P.robot_wheels(xi, yi, ti, self.rsize)):
+            for w, pts in zip(self.wheels[i], P.robot_wheels(xi, yi, ti, self.rsize), strict=True):
                 w.set_xy(pts)
         zk = self.z[k]
         self.rods.set_segments(np.stack([np.stack([self.x[k], self.y[k]], 1), zk], 1))
@@ -250,11 +283,23 @@ def _gif_bytes(frames, fps: float) -> bytes:
 
     ms = max(20, round(100.0 / fps) * 10)  # GIF delays are in 1/100 s; 20 ms is the floor
     # Adaptive palette per frame, quantised as frames arrive (P images are a third of RGB).
-    ims = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
-           for f in frames]
+    ims = [
+        Image.fromarray(f).quantize(
+            colors=255, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE
+        )
+        for f in frames
+    ]
     buf = io.BytesIO()
-    ims[0].save(buf, format="GIF", save_all=True, append_images=ims[1:], duration=ms, loop=0,
-                optimize=False, disposal=1)
+    ims[0].save(
+        buf,
+        format="GIF",
+        save_all=True,
+        append_images=ims[1:],
+        duration=ms,
+        loop=0,
+        optimize=False,
+        disposal=1,
+    )
     return buf.getvalue()
 
 
@@ -262,13 +307,22 @@ def _write_mp4(frames, path: Path, fps: float, size: int) -> None:
     import imageio_ffmpeg
 
     w = imageio_ffmpeg.write_frames(
-        str(path), (size, size), fps=fps, codec="libx264", pix_fmt_in="rgb24",
-        pix_fmt_out="yuv420p", quality=7, macro_block_size=16, ffmpeg_log_level="error",
+        str(path),
+        (size, size),
+        fps=fps,
+        codec="libx264",
+        pix_fmt_in="rgb24",
+        pix_fmt_out="yuv420p",
+        quality=7,
+        macro_block_size=16,
+        ffmpeg_log_level="error",
         output_params=["-movflags", "+faststart"],
     )
     with warnings.catch_warnings():
         # JAX warns on every fork; this one is fork + exec of ffmpeg (no Python in the child)
-        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+        warnings.filterwarnings(
+            "ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning
+        )
         w.send(None)  # starts ffmpeg
     try:
         for f in frames:
@@ -280,15 +334,23 @@ def _write_mp4(frames, path: Path, fps: float, size: int) -> None:
 def _check_output(path: Path) -> str:
     fmt = path.suffix.lower().lstrip(".")
     if fmt not in FORMATS:
-        raise AnimationError(f"--out {path}: unknown animation format '{path.suffix}': end the name with .gif or .mp4")
+        raise AnimationError(
+            f"--out {path}: unknown animation format '{path.suffix}': "
+            "end the name with .gif or .mp4"
+        )
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise AnimationError(f"--out {path}: cannot create the folder {path.parent} ({e.strerror}): choose a writable path")
+        raise AnimationError(
+            f"--out {path}: cannot create the folder {path.parent} ({e.strerror}): "
+            "choose a writable path"
+        ) from e
     import os
 
     if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        raise AnimationError(f"--out {path}: the folder {path.parent} is not writable: choose a writable path")
+        raise AnimationError(
+            f"--out {path}: the folder {path.parent} is not writable: choose a writable path"
+        )
     return fmt
 
 
@@ -311,34 +373,74 @@ def _prepare(run, *, fps, duration, max_frames, size, trail, until):
     if until is not None:
         if not (until > t[0] and math.isfinite(until)):
             raise AnimationError(f"until = {until}: use a time [s] after the start of the run")
-        # times are sums of dt: allow for the rounding of "until = 1.0" against t = 1.0000000000000007
+        # times are sums of dt: allow for the rounding of "until = 1.0" against
+        # t = 1.0000000000000007
         cut = int(np.searchsorted(t, until + 1e-9 * max(1.0, abs(until)), side="right"))
         ds = ds.isel(time=slice(0, cut))
         t = ds["time"].values
-    idx, fps, length = frame_plan(len(t), float(t[-1]) if len(t) else 0.0, fps=fps,
-                                  duration=duration, max_frames=int(max_frames))
+    idx, fps, length = frame_plan(
+        len(t),
+        float(t[-1]) if len(t) else 0.0,
+        fps=fps,
+        duration=duration,
+        max_frames=int(max_frames),
+    )
     return ds, idx, fps, length, size
 
 
 def render_animation(
-    run, fmt: str = "gif", *, fps: float = DEFAULT_FPS, duration: float | None = None,
-    max_frames: int = DEFAULT_MAX_FRAMES, size: int = 640, trail: float | None = None,
-    until: float | None = None, on_frame: Callable[[int, int], None] | None = None,
+    run,
+    fmt: str = "gif",
+    *,
+    fps: float = DEFAULT_FPS,
+    duration: float | None = None,
+    max_frames: int = DEFAULT_MAX_FRAMES,
+    size: int = 640,
+    trail: float | None = None,
+    until: float | None = None,
+    on_frame: Callable[[int, int], None] | None = None,
 ) -> tuple[bytes, AnimationInfo]:
-    """An animation of a run as bytes (``fmt`` = ``gif`` or ``mp4``) and what it holds.
+    """An animation of a run as bytes, and what it holds.
 
-    run: a Dataset, a :class:`phalanx.io.results.Result` or a result.nc path. fps: frames per
-    second; duration: length [s] (default: the simulated time, at most 15 s); max_frames:
-    bound on the frame count; size: frame side [px] (rounded to a multiple of 16); trail:
-    length of the fading trails [s] (default a quarter of the run); until: animate only
-    up to this simulated time [s]; on_frame(i, n): called after each frame. See the module
-    docstring for how the frame count is chosen.
+    See the module docstring for how the frame count is chosen.
+
+    Parameters
+    ----------
+    run : xarray.Dataset, Result or path
+        The run (a Dataset, a :class:`phalanx.io.results.Result` or a result.nc path).
+    fmt : str
+        ``gif`` or ``mp4``.
+    fps : float
+        Frames per second [1/s].
+    duration : float or None
+        Length [s]; None: the simulated time, at most :data:`DEFAULT_MAX_DURATION`.
+    max_frames : int
+        Bound on the frame count.
+    size : int
+        Frame side [px], rounded to a multiple of 16.
+    trail : float or None
+        Length of the fading trails [s of simulated time]; None: a quarter of the run.
+    until : float or None
+        Animate only up to this simulated time [s].
+    on_frame : callable or None
+        ``on_frame(i, n)``, called after each frame.
+
+    Returns
+    -------
+    tuple
+        ``(bytes, AnimationInfo)`` (the info's ``path`` is None).
+
+    Raises
+    ------
+    AnimationError
+        One line, for an unknown format or a bad option.
     """
     fmt = fmt.lower()
     if fmt not in FORMATS:
         raise AnimationError(f"format {fmt!r}: use gif or mp4")
-    ds, idx, fps, length, size = _prepare(run, fps=fps, duration=duration, max_frames=max_frames,
-                                          size=size, trail=trail, until=until)
+    ds, idx, fps, length, size = _prepare(
+        run, fps=fps, duration=duration, max_frames=max_frames, size=size, trail=trail, until=until
+    )
     r = FrameRenderer(ds, size=size, trail=trail)
     try:
         if fmt == "gif":
@@ -354,20 +456,43 @@ def render_animation(
 
 
 def animate(
-    run, path: str | Path, *, fps: float = DEFAULT_FPS, duration: float | None = None,
-    max_frames: int = DEFAULT_MAX_FRAMES, size: int = 640, trail: float | None = None,
-    until: float | None = None, on_frame: Callable[[int, int], None] | None = None,
+    run,
+    path: str | Path,
+    *,
+    fps: float = DEFAULT_FPS,
+    duration: float | None = None,
+    max_frames: int = DEFAULT_MAX_FRAMES,
+    size: int = 640,
+    trail: float | None = None,
+    until: float | None = None,
+    on_frame: Callable[[int, int], None] | None = None,
 ) -> AnimationInfo:
-    """Write an animation of a run to ``path`` (``.gif`` or ``.mp4``, the folder is created);
-    returns its :class:`AnimationInfo` (frame count, frame rate, length).
+    """Write an animation of a run to a file.
 
-    Options as in :func:`render_animation`. Raises :class:`AnimationError` (one line) for
-    an unknown suffix, a bad option or an unwritable folder.
+    Parameters
+    ----------
+    run : xarray.Dataset, Result or path
+        The run.
+    path : str or Path
+        ``.gif`` or ``.mp4``; its folder is created.
+    fps, duration, max_frames, size, trail, until, on_frame
+        As in :func:`render_animation`.
+
+    Returns
+    -------
+    AnimationInfo
+        The path, frame count, frame rate and length.
+
+    Raises
+    ------
+    AnimationError
+        One line, for an unknown suffix, a bad option or an unwritable folder.
     """
     path = Path(path)
     fmt = _check_output(path)
-    ds, idx, fps, length, size = _prepare(run, fps=fps, duration=duration, max_frames=max_frames,
-                                          size=size, trail=trail, until=until)
+    ds, idx, fps, length, size = _prepare(
+        run, fps=fps, duration=duration, max_frames=max_frames, size=size, trail=trail, until=until
+    )
     r = FrameRenderer(ds, size=size, trail=trail)
     try:
         if fmt == "mp4":  # ffmpeg writes the file itself, frames streamed to it

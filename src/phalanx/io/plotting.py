@@ -68,9 +68,9 @@ def style():
 
 
 def warm_up() -> None:
-    """Draw a small figure nobody sees: the first figure of a process otherwise spends
-    about 0.12 s loading fonts and building the mathtext parser. Meant for a thread while
-    a run compiles (it touches no pyplot state and no rcParams)."""
+    """Draw a small figure nobody sees, so that the first real figure of the process does
+    not load the fonts and build the mathtext parser. Meant for a thread while a run
+    compiles (it touches no pyplot state and no rcParams)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -169,7 +169,8 @@ _polygon_order = polygon_order  # older name
 
 
 def fitted_target_ring(ds, z: np.ndarray) -> np.ndarray:
-    """Closed outline (N + 1, 2) [m] of the target shape fitted (rotation, translation) to z (N, 2)."""
+    """Closed outline (N + 1, 2) [m] of the target shape fitted (rotation, translation) to
+    z (N, 2) [m]."""
     tp = ds["target_points"].values
     target = fit_similarity(z, tp)
     order = polygon_order(tp)
@@ -212,9 +213,17 @@ def plot_trajectory(ds, ax=None, title: str | None = None):
         failed = failed_by(ds, t_end)
         for i in range(n):
             col = robot_color(i)
-            ax.plot(x[:, i], y[:, i], color=col, lw=1.2, label=f"robot {i + 1}" if n <= MAX_ROBOT_LINES else None)
+            ax.plot(
+                x[:, i],
+                y[:, i],
+                color=col,
+                lw=1.2,
+                label=f"robot {i + 1}" if n <= MAX_ROBOT_LINES else None,
+            )
             draw_robot(ax, x[0, i], y[0, i], th[0, i], size, col, filled=False, wheels=n <= 50)
-            draw_robot(ax, x[-1, i], y[-1, i], th[-1, i], size, col, failed=bool(failed[i]), wheels=n <= 50)
+            draw_robot(
+                ax, x[-1, i], y[-1, i], th[-1, i], size, col, failed=bool(failed[i]), wheels=n <= 50
+            )
         ring = fitted_target_ring(ds, ds["z"].values[-1])
         ax.plot(ring[:, 0], ring[:, 1], "k--", lw=1.0, label="target shape (fitted)")
         if failed.any():
@@ -235,10 +244,19 @@ def _mark_failures(ax, ds):
     shown = False
     for i, tf in enumerate(fail):
         if 0 < tf <= t_end:
-            ax.axvline(tf, color="crimson", ls=":", lw=1.0,
-                       label=None if shown else "robot failure")
-            ax.annotate(f"robot {i + 1} fails", (tf, 1), xycoords=("data", "axes fraction"),
-                        fontsize=7, color="crimson", rotation=90, va="top", ha="right")
+            ax.axvline(
+                tf, color="crimson", ls=":", lw=1.0, label=None if shown else "robot failure"
+            )
+            ax.annotate(
+                f"robot {i + 1} fails",
+                (tf, 1),
+                xycoords=("data", "axes fraction"),
+                fontsize=7,
+                color="crimson",
+                rotation=90,
+                va="top",
+                ha="right",
+            )
             shown = True
 
 
@@ -317,8 +335,13 @@ def plot_distances(ds, ax=None, title: str | None = None):
             sel = targets == lev
             d = np.linalg.norm(z[:, i[sel]] - z[:, j[sel]], axis=-1)
             ax.plot(t, d, color=col, lw=0.8, alpha=0.8)
-            ax.axhline(lev, color=col, ls="--", lw=1.2,
-                       label=f"target {lev:.3g} m ({sel.sum()} pairs)" if len(levels) <= 8 else None)
+            ax.axhline(
+                lev,
+                color=col,
+                ls="--",
+                lw=1.2,
+                label=f"target {lev:.3g} m ({sel.sum()} pairs)" if len(levels) <= 8 else None,
+            )
         ax.set_xlabel("time [s]")
         ax.set_ylabel("distance $|z_i - z_j|$ [m]")
         ax.set_title(_title(ds, "pair distances of the look-ahead points", title))
@@ -337,7 +360,9 @@ def _per_robot_lines(ax, t, a, ylabel, *, dashed=None, symlog=False):
             if dashed is not None and not np.allclose(dashed[:, i], a[:, i]):
                 ax.plot(t, dashed[:, i], color=robot_color(i), lw=0.8, ls="--")
     else:
-        ax.fill_between(t, a.min(1), a.max(1), color="C0", alpha=0.25, lw=0, label=f"range over {n} robots")
+        ax.fill_between(
+            t, a.min(1), a.max(1), color="C0", alpha=0.25, lw=0, label=f"range over {n} robots"
+        )
         ax.plot(t, np.median(a, 1), color="C0", label="median")
     ax.set_ylabel(ylabel)
     peak = float(np.nanmax(np.abs(a))) if a.size else 0.0
@@ -394,10 +419,11 @@ def plot_controller(ds, title: str | None = None):
     if not names:
         return None
     with style():
-        fig, axes = plt.subplots(len(names), 1, figsize=(5.8, 1.9 * len(names) + 0.6), sharex=True,
-                                 squeeze=False)
+        fig, axes = plt.subplots(
+            len(names), 1, figsize=(5.8, 1.9 * len(names) + 0.6), sharex=True, squeeze=False
+        )
         t = ds["time"].values
-        for ax, name in zip(axes[:, 0], names):
+        for ax, name in zip(axes[:, 0], names, strict=True):
             a = ds[name].values.reshape(len(t), ds.sizes["robot"], -1)
             norm = np.linalg.norm(a, axis=-1)
             _per_robot_lines(ax, t, _positive(norm), f"|{name[5:]}|")
@@ -411,13 +437,25 @@ def plot_controller(ds, title: str | None = None):
 
 #: name -> (function, caption). The order is the order in reports.
 FIGURES = {
-    "trajectory": (plot_trajectory, ("Paths of the robot centres, start (hollow) and end (filled) "
-                   "poses, and the target polygon fitted to the final look-ahead points "
-                   "(like Fig. 3a/4a/5a of the paper).")),
-    "potential": (plot_potential, ("Formation potential F(z) of (51) on a log axis "
-                  "(like Fig. 3b/4b/5b of the paper).")),
-    "shape_error": (plot_shape_error, ("RMS shape error with the settling threshold "
-                    "(2 % of the largest target distance) and the settling time.")),
+    "trajectory": (
+        plot_trajectory,
+        (
+            "Paths of the robot centres, start (hollow) and end (filled) "
+            "poses, and the target polygon fitted to the final look-ahead points "
+            "(like Fig. 3a/4a/5a of the paper)."
+        ),
+    ),
+    "potential": (
+        plot_potential,
+        ("Formation potential F(z) of (51) on a log axis (like Fig. 3b/4b/5b of the paper)."),
+    ),
+    "shape_error": (
+        plot_shape_error,
+        (
+            "RMS shape error with the settling threshold "
+            "(2 % of the largest target distance) and the settling time."
+        ),
+    ),
     "distances": (plot_distances, "Distance of every pair of look-ahead points with its target."),
     "inputs": (plot_inputs, "Force and torque reaching each robot (after the actuators)."),
     "speeds": (plot_speeds, "Forward speed and turn rate of each robot."),
@@ -452,7 +490,21 @@ def save_figure(fig, path: str | Path) -> Path:
 
 
 def write_run_figures(ds, out: str | Path, fmt: str = "png") -> list[Path]:
-    """trajectory.<fmt> and potential.<fmt> of a run into folder out."""
+    """Write trajectory.<fmt> and potential.<fmt> of a run into a folder.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset, Result or path
+        The run.
+    out : str or Path
+        The folder (it exists).
+    fmt : str
+        ``png``, ``svg`` or ``pdf``.
+
+    Returns
+    -------
+    list of Path
+    """
     ds = as_dataset(ds)
     out = Path(out)
     return [
@@ -462,9 +514,25 @@ def write_run_figures(ds, out: str | Path, fmt: str = "png") -> list[Path]:
 
 
 def write_all_figures(ds, out: str | Path, fmt: str = "png", names=None) -> dict[str, Path]:
-    """Every figure of :data:`FIGURES` (or those in names) of a run into folder out as
-    ``<name>.<fmt>`` (png, svg or pdf); returns {name: path}. Figures a run has no data for
-    (``controller`` without diagnostics) are skipped."""
+    """Write figures of a run into a folder as ``<name>.<fmt>``.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset, Result or path
+        The run.
+    out : str or Path
+        The folder (it exists).
+    fmt : str
+        ``png``, ``svg`` or ``pdf``.
+    names : iterable of str or None
+        Which figures of :data:`FIGURES`; None: all, in order.
+
+    Returns
+    -------
+    dict
+        {name: path} of the figures written; figures a run has no data for
+        (``controller`` without diagnostics) are skipped.
+    """
     if fmt not in FORMATS:
         raise ValueError(f"figure format {fmt!r}: use one of {', '.join(FORMATS)}")
     ds = as_dataset(ds)

@@ -123,25 +123,50 @@ def _check_failure_noise(ds, metrics):
     thr = metrics.get("settling_threshold_m") or 0.0
     working = int(np.sum(~(fail <= ds["time"].values[-1])))
     parts = [
-        (f"robot 3 {'fails at t = ' + format(fail[2], '.3g') + ' s' if np.isfinite(fail[2]) else 'never fails'}"
-        f" and moves {moved3:.2g} m"),
+        (
+            "robot 3 "
+            + (f"fails at t = {fail[2]:.3g} s" if np.isfinite(fail[2]) else "never fails")
+            + f" and moves {moved3:.2g} m"
+        ),
         f"{working} working robots",
         f"noise SNR = {snr} dB" if snr is not None else "no measurement noise",
         f"mean shape error over the last 10 % of the run {err_tail:.3g} m (threshold {thr:.3g} m)",
     ]
-    ok = bool(np.isfinite(fail[2]) and fail[2] <= 1e-9 and moved3 < 1e-6 and working == 5
-              and snr is not None and abs(snr - 20) < 1e-9 and err_tail <= thr)
+    ok = bool(
+        np.isfinite(fail[2])
+        and fail[2] <= 1e-9
+        and moved3 < 1e-6
+        and working == 5
+        and snr is not None
+        and abs(snr - 20) < 1e-9
+        and err_tail <= thr
+    )
     return "; ".join(parts), ok
 
 
 PAPER_CLAIMS = {
-    "Fig. 3": PaperClaim("Example I", "Fig. 3", "Sect. 5.1",
-                         "the potential is stabilised in less than 20 s", _check_stabilised(20.0)),
-    "Fig. 4": PaperClaim("Example II", "Fig. 4", "Sect. 5.2",
-                         "the potential is stabilised within the first 30 s", _check_stabilised(30.0)),
-    "Fig. 5": PaperClaim("Example III", "Fig. 5", "Sect. 5.3",
-                         "with robot 3 stationary and 20 dB measurement noise, the five working "
-                         "robots form the hexagon around it", _check_failure_noise),
+    "Fig. 3": PaperClaim(
+        "Example I",
+        "Fig. 3",
+        "Sect. 5.1",
+        "the potential is stabilised in less than 20 s",
+        _check_stabilised(20.0),
+    ),
+    "Fig. 4": PaperClaim(
+        "Example II",
+        "Fig. 4",
+        "Sect. 5.2",
+        "the potential is stabilised within the first 30 s",
+        _check_stabilised(30.0),
+    ),
+    "Fig. 5": PaperClaim(
+        "Example III",
+        "Fig. 5",
+        "Sect. 5.3",
+        "with robot 3 stationary and 20 dB measurement noise, the five working "
+        "robots form the hexagon around it",
+        _check_failure_noise,
+    ),
 }
 _NAME_TO_FIGURE = {"example1": "Fig. 3", "example2": "Fig. 4", "example3": "Fig. 5"}
 
@@ -168,8 +193,14 @@ def compare_with_paper(run) -> dict | None:
         measured, ok = claim.check(ds, metrics)
     except Exception as e:  # noqa: BLE001 - a claim that cannot be checked is reported, not fatal
         measured, ok = f"could not be checked ({e.__class__.__name__}: {e})", None
-    return {"example": claim.example, "figure": claim.figure, "section": claim.section,
-            "claim": claim.claim, "measured": measured, "reproduced": ok}
+    return {
+        "example": claim.example,
+        "figure": claim.figure,
+        "section": claim.section,
+        "claim": claim.claim,
+        "measured": measured,
+        "reproduced": ok,
+    }
 
 
 # --- helpers --------------------------------------------------------------------
@@ -181,7 +212,9 @@ def _ds_metrics(run):
     ds = as_dataset(run)
     # a Result carries its metrics; a Dataset has them as JSON in its attributes (and an
     # xarray attribute lookup would give that string for ds.metrics)
-    metrics = run.metrics if (ds is not run and isinstance(getattr(run, "metrics", None), dict)) else None
+    metrics = (
+        run.metrics if (ds is not run and isinstance(getattr(run, "metrics", None), dict)) else None
+    )
     if metrics is None:
         metrics = json.loads(ds.attrs.get("metrics", "{}"))
     return ds, metrics
@@ -215,8 +248,11 @@ def _toml_value(v) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v if x is not None) + "]"
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()
-                               if x is not None) + "}"
+        return (
+            "{"
+            + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items() if x is not None)
+            + "}"
+        )
     raise TypeError(f"cannot write {type(v).__name__} as TOML")
 
 
@@ -230,8 +266,13 @@ def scenario_toml(scenario: dict) -> str:
     lines: list[str] = []
 
     def table(d: dict, prefix: str):
-        scalars = {k: v for k, v in d.items() if v is not None and not isinstance(v, dict)
-                   and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))}
+        scalars = {
+            k: v
+            for k, v in d.items()
+            if v is not None
+            and not isinstance(v, dict)
+            and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))
+        }
         for k, v in scalars.items():
             lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
         for k, v in d.items():
@@ -280,8 +321,9 @@ def _png_bytes(fig) -> bytes:
 
     buf = io.BytesIO()
     with style():
-        fig.savefig(buf, format="png", bbox_inches=None if fig.get_layout_engine() else "tight",
-                    dpi=110)
+        fig.savefig(
+            buf, format="png", bbox_inches=None if fig.get_layout_engine() else "tight", dpi=110
+        )
     plt.close(fig)
     return buf.getvalue()
 
@@ -291,7 +333,9 @@ def _figure_images(ds, figures) -> list[tuple[str, bytes, str, str]]:
     drawn now (also for pdf files, which a page cannot show inline)."""
     from phalanx.io.plotting import FIGURES
 
-    if figures is None or any(Path(p).suffix.lstrip(".").lower() not in _MIME for p in figures.values()):
+    if figures is None or any(
+        Path(p).suffix.lstrip(".").lower() not in _MIME for p in figures.values()
+    ):
         out = []
         for name, (fn, caption) in FIGURES.items():
             fig = fn(ds)
@@ -299,26 +343,35 @@ def _figure_images(ds, figures) -> list[tuple[str, bytes, str, str]]:
                 out.append((name, _png_bytes(fig), "image/png", caption))
         return out
     return [
-        (name, Path(p).read_bytes(), _MIME[Path(p).suffix.lstrip(".").lower()],
-         FIGURES.get(name, (None, name))[1])
+        (
+            name,
+            Path(p).read_bytes(),
+            _MIME[Path(p).suffix.lstrip(".").lower()],
+            FIGURES.get(name, (None, name))[1],
+        )
         for name, p in figures.items()
     ]
 
 
-CSS = """
-body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;max-width:1100px;margin:2em auto;
-padding:0 1em;color:#1d1d1f;line-height:1.45}
-h1{font-size:1.6em;margin-bottom:.2em}h2{font-size:1.25em;margin-top:1.8em;border-bottom:1px solid #ddd}
-h3{font-size:1.05em}
-table{border-collapse:collapse;margin:.6em 0}td,th{border:1px solid #ccc;padding:.25em .6em;vertical-align:top}
-th{background:#f3f3f5;text-align:left}td.num{text-align:right;font-variant-numeric:tabular-nums}
-.ok{color:#0a7a2f;font-weight:600}.bad{color:#b00020;font-weight:600}.na{color:#666}
-figure{display:inline-block;margin:.6em;vertical-align:top;max-width:520px}
-figure img{max-width:100%;height:auto;border:1px solid #eee}
-figcaption{font-size:.85em;color:#444}
-pre{background:#f6f8fa;padding:.8em;overflow-x:auto;font-size:.85em;border-radius:4px}
-.muted{color:#666;font-size:.9em}.warn{background:#fff4e5;border-left:4px solid #f0a020;padding:.5em 1em}
-"""
+CSS = (
+    "\n"
+    'body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;max-width:1100px;'
+    "margin:2em auto;\n"
+    "padding:0 1em;color:#1d1d1f;line-height:1.45}\n"
+    "h1{font-size:1.6em;margin-bottom:.2em}"
+    "h2{font-size:1.25em;margin-top:1.8em;border-bottom:1px solid #ddd}\n"
+    "h3{font-size:1.05em}\n"
+    "table{border-collapse:collapse;margin:.6em 0}"
+    "td,th{border:1px solid #ccc;padding:.25em .6em;vertical-align:top}\n"
+    "th{background:#f3f3f5;text-align:left}td.num{text-align:right;font-variant-numeric:tabular-nums}\n"
+    ".ok{color:#0a7a2f;font-weight:600}.bad{color:#b00020;font-weight:600}.na{color:#666}\n"
+    "figure{display:inline-block;margin:.6em;vertical-align:top;max-width:520px}\n"
+    "figure img{max-width:100%;height:auto;border:1px solid #eee}\n"
+    "figcaption{font-size:.85em;color:#444}\n"
+    "pre{background:#f6f8fa;padding:.8em;overflow-x:auto;font-size:.85em;border-radius:4px}\n"
+    ".muted{color:#666;font-size:.9em}"
+    ".warn{background:#fff4e5;border-left:4px solid #f0a020;padding:.5em 1em}\n"
+)
 
 
 def _verdict(ok) -> str:
@@ -345,20 +398,29 @@ def _metrics_html(metrics: dict, ds) -> str:
     rows = []
     m = dict(metrics)
     if "potential_settling_time_s" not in m:
-        m["potential_settling_time_s"] = potential_settling_time(ds["time"].values, ds["potential"].values)
+        m["potential_settling_time_s"] = potential_settling_time(
+            ds["time"].values, ds["potential"].values
+        )
     for k, v in m.items():
         if isinstance(v, dict):
             continue
         label, unit, meaning = METRIC_INFO.get(k, (k, "", ""))
-        rows.append(f"<tr><td>{esc(label)}</td><td class='num'>{esc(_fmt(v))}</td><td>{esc(unit)}</td>"
-                    f"<td><code>{esc(k)}</code></td><td>{esc(meaning)}</td></tr>")
-    out = ("<table><tr><th>metric</th><th>value</th><th>unit</th><th>key</th><th>meaning</th></tr>"
-           + "".join(rows) + "</table>")
+        rows.append(
+            f"<tr><td>{esc(label)}</td><td class='num'>{esc(_fmt(v))}</td><td>{esc(unit)}</td>"
+            f"<td><code>{esc(k)}</code></td><td>{esc(meaning)}</td></tr>"
+        )
+    out = (
+        "<table><tr><th>metric</th><th>value</th><th>unit</th><th>key</th><th>meaning</th></tr>"
+        + "".join(rows)
+        + "</table>"
+    )
     d = metrics.get("divergence")
     if isinstance(d, dict):
-        out = (f"<p class='warn'>The run <b>diverged</b> at t = {esc(_fmt(d.get('time_s')))} s, "
-               f"robot {esc(d.get('robot'))} ({esc(d.get('cause'))}): {esc(d.get('advice'))}. "
-               "Everything below is up to the divergence.</p>") + out
+        out = (
+            f"<p class='warn'>The run <b>diverged</b> at t = {esc(_fmt(d.get('time_s')))} s, "
+            f"robot {esc(d.get('robot'))} ({esc(d.get('cause'))}): {esc(d.get('advice'))}. "
+            "Everything below is up to the divergence.</p>"
+        ) + out
     return out
 
 
@@ -366,18 +428,35 @@ def _provenance_html(ds, source: str | None) -> str:
     import jax
 
     rows = [
-        ("result written by", (f"phalanx {ds.attrs.get('phalanx_version', '?')} "
-                              f"(result format {ds.attrs.get('format_version', '?')})")),
+        (
+            "result written by",
+            (
+                f"phalanx {ds.attrs.get('phalanx_version', '?')} "
+                f"(result format {ds.attrs.get('format_version', '?')})"
+            ),
+        ),
         ("report written by", f"phalanx {__version__}"),
-        ("JAX / NumPy / Python", f"{jax.__version__} / {np.__version__} / {platform.python_version()}"),
+        (
+            "JAX / NumPy / Python",
+            f"{jax.__version__} / {np.__version__} / {platform.python_version()}",
+        ),
         ("machine", f"{platform.system()} {platform.machine()}"),
-        ("loop, step", (f"{ds.attrs.get('loop', '?')}, dt = {ds.attrs.get('dt', '?')} s, "
-                       f"{ds.attrs.get('substeps', '?')} RK4 sub-steps")),
+        (
+            "loop, step",
+            (
+                f"{ds.attrs.get('loop', '?')}, dt = {ds.attrs.get('dt', '?')} s, "
+                f"{ds.attrs.get('substeps', '?')} RK4 sub-steps"
+            ),
+        ),
         ("written", _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")),
     ]
     if source:
         rows.insert(0, ("scenario file", source))
-    return "<table>" + "".join(f"<tr><th>{esc(a)}</th><td>{esc(b)}</td></tr>" for a, b in rows) + "</table>"
+    return (
+        "<table>"
+        + "".join(f"<tr><th>{esc(a)}</th><td>{esc(b)}</td></tr>" for a, b in rows)
+        + "</table>"
+    )
 
 
 def _run_section(run, *, figures=None, animation=True, source=None, level: int = 2) -> str:
@@ -392,22 +471,27 @@ def _run_section(run, *, figures=None, animation=True, source=None, level: int =
     parts.append(f"<{h}>Metrics</{h}>" + _metrics_html(metrics, ds))
     anim = _animation_bytes(run, animation)
     if anim:
-        parts.append(f"<{h}>Animation</{h}><figure style='max-width:500px'>"
-                     + _image(anim, "image/gif", f"animation of {scen.get('name', 'the run')}", "anim")
-                     + "<figcaption>Robots as differential-drive bodies with their look-ahead points "
-                       "(dots), fading trails, the target shape fitted to the current positions "
-                       "(dashed), and the potential F(t) below. A preview (at most "
-                       f"{REPORT_ANIMATION['max_frames']} frames, {REPORT_ANIMATION['size']} px); "
-                       "<code>phalanx animate result.nc</code> makes the full animation."
-                       "</figcaption></figure>")
+        parts.append(
+            f"<{h}>Animation</{h}><figure style='max-width:500px'>"
+            + _image(anim, "image/gif", f"animation of {scen.get('name', 'the run')}", "anim")
+            + "<figcaption>Robots as differential-drive bodies with their look-ahead points "
+            "(dots), fading trails, the target shape fitted to the current positions "
+            "(dashed), and the potential F(t) below. A preview (at most "
+            f"{REPORT_ANIMATION['max_frames']} frames, {REPORT_ANIMATION['size']} px); "
+            "<code>phalanx animate result.nc</code> makes the full animation."
+            "</figcaption></figure>"
+        )
     figs = "".join(
-        f"<figure>{_image(data, mime, name)}<figcaption><b>{esc(name)}</b>: {esc(cap)}</figcaption></figure>"
+        f"<figure>{_image(data, mime, name)}<figcaption><b>{esc(name)}</b>: {esc(cap)}"
+        "</figcaption></figure>"
         for name, data, mime, cap in _figure_images(ds, figures)
     )
     parts.append(f"<{h}>Figures</{h}>" + figs)
-    parts.append(f"<{h}>Scenario as run</{h}><p class='muted'>Every setting, defaults filled in: "
-                 "save it as a .toml file to run it again.</p>"
-                 f"<pre>{esc(scenario_toml(scen))}</pre>")
+    parts.append(
+        f"<{h}>Scenario as run</{h}><p class='muted'>Every setting, defaults filled in: "
+        "save it as a .toml file to run it again.</p>"
+        f"<pre>{esc(scenario_toml(scen))}</pre>"
+    )
     parts.append(f"<{h}>Versions</{h}>" + _provenance_html(ds, source))
     return "\n".join(p for p in parts if p)
 
@@ -449,33 +533,74 @@ def report_html(run, *, figures=None, animation=True, source: str | None = None)
     """The report page of one run as a string (see :func:`write_report`)."""
     ds, _ = _ds_metrics(run)
     name = ds.attrs.get("title", "run")
-    body = f"<h1>phalanx run: {esc(name)}</h1>" + _run_section(run, figures=figures,
-                                                                animation=animation, source=source)
+    body = f"<h1>phalanx run: {esc(name)}</h1>" + _run_section(
+        run, figures=figures, animation=animation, source=source
+    )
     return _page(f"phalanx: {name}", body)
 
 
-def write_report(run, out: str | Path, *, figures: dict | None = None, animation=True,
-                 source: str | None = None, filename: str = "report.html") -> Path:
-    """Write ``report.html`` of a run into folder ``out``; returns its path.
+def write_report(
+    run,
+    out: str | Path,
+    *,
+    figures: dict | None = None,
+    animation=True,
+    source: str | None = None,
+    filename: str = "report.html",
+) -> Path:
+    """Write the report page of a run into a folder.
 
-    run: a :class:`phalanx.io.results.Result`, its Dataset or a result.nc path.
-    figures: {name: path} of figures already written (png or svg; see
-    :func:`phalanx.io.plotting.write_all_figures`); default: drawn now.
-    animation: True (render a small GIF now), GIF bytes or a .gif path, or False for none.
-    source: the scenario file's path, shown in the report.
+    Parameters
+    ----------
+    run : Result, xarray.Dataset or path
+        The run (a :class:`phalanx.io.results.Result`, its Dataset or a result.nc path).
+    out : str or Path
+        The folder (it exists).
+    figures : dict or None
+        {name: path} of figures already written (png or svg; see
+        :func:`phalanx.io.plotting.write_all_figures`); None: drawn now.
+    animation : bool, bytes or path
+        True: render the preview GIF now (:func:`report_animation`); GIF bytes or a .gif
+        path; False: none.
+    source : str or None
+        The scenario file's path, shown in the report.
+    filename : str
+        The page's file name.
+
+    Returns
+    -------
+    Path
     """
     out = Path(out)
     path = out / filename
-    path.write_text(report_html(run, figures=figures, animation=animation, source=source),
-                    encoding="utf-8")
+    path.write_text(
+        report_html(run, figures=figures, animation=animation, source=source), encoding="utf-8"
+    )
     return path
 
 
-def write_reproduce_report(runs: list[dict], out: str | Path, *, wall_s: float | None = None,
-                           filename: str = "report.html") -> Path:
-    """One page for ``phalanx reproduce``: a table of every example against the paper's claim,
-    then each example's section. runs: [{"result": Result, "figures": {...} | None,
-    "animation": bytes | None, "source": str | None}, ...]."""
+def write_reproduce_report(
+    runs: list[dict], out: str | Path, *, wall_s: float | None = None, filename: str = "report.html"
+) -> Path:
+    """Write one page for ``phalanx reproduce``: a table of every example against the
+    paper's claim, then each example's section.
+
+    Parameters
+    ----------
+    runs : list of dict
+        ``[{"result": Result, "figures": {...} | None, "animation": bytes | None,
+        "source": str | None}, ...]``.
+    out : str or Path
+        The folder (it exists).
+    wall_s : float or None
+        Wall time of the whole reproduction [s], shown on the page.
+    filename : str
+        The page's file name.
+
+    Returns
+    -------
+    Path
+    """
     rows, sections = [], []
     for r in runs:
         ds, metrics = _ds_metrics(r["result"])
@@ -483,23 +608,34 @@ def write_reproduce_report(runs: list[dict], out: str | Path, *, wall_s: float |
         cmp = compare_with_paper(r["result"]) or {}
         anchor = "run-" + re.sub(r"[^A-Za-z0-9_-]", "_", str(name))
         rows.append(
-            f"<tr><td><a href='#{esc(anchor)}'>{esc(name)}</a></td><td>{esc(cmp.get('figure', ''))}</td>"
+            f"<tr><td><a href='#{esc(anchor)}'>{esc(name)}</a></td>"
+            f"<td>{esc(cmp.get('figure', ''))}</td>"
             f"<td>{esc(cmp.get('claim', ''))}</td><td>{esc(cmp.get('measured', ''))}</td>"
             f"<td>{_verdict(cmp.get('reproduced')) if cmp else ''}</td>"
             f"<td class='num'>{esc(_fmt(metrics.get('final_potential')))}</td>"
             f"<td class='num'>{esc(_fmt(metrics.get('settling_time_s')))}</td></tr>"
         )
-        sections.append(f"<h2 id='{esc(anchor)}'>{esc(name)}</h2>"
-                        + _run_section(r["result"], figures=r.get("figures"),
-                                       animation=r.get("animation", True), source=r.get("source"),
-                                       level=3))
-    table = ("<table><tr><th>example</th><th>paper figure</th><th>the paper claims</th>"
-             "<th>this reproduction</th><th>verdict</th><th>final F [m⁴]</th>"
-             "<th>settling time [s]</th></tr>" + "".join(rows) + "</table>")
-    intro = ("<p>The examples of Ranjbarsahraei, Roopaei, Khosravi, <i>Adaptive fuzzy formation "
-             "control for a swarm of nonholonomic differentially driven vehicles: an H∞-based "
-             "robust control design</i>, Nonlinear Dynamics (2011), run with the errata "
-             "corrected (see the README).</p>")
+        sections.append(
+            f"<h2 id='{esc(anchor)}'>{esc(name)}</h2>"
+            + _run_section(
+                r["result"],
+                figures=r.get("figures"),
+                animation=r.get("animation", True),
+                source=r.get("source"),
+                level=3,
+            )
+        )
+    table = (
+        "<table><tr><th>example</th><th>paper figure</th><th>the paper claims</th>"
+        "<th>this reproduction</th><th>verdict</th><th>final F [m⁴]</th>"
+        "<th>settling time [s]</th></tr>" + "".join(rows) + "</table>"
+    )
+    intro = (
+        "<p>The examples of Ranjbarsahraei, Roopaei, Khosravi, <i>Adaptive fuzzy formation "
+        "control for a swarm of nonholonomic differentially driven vehicles: an H∞-based "
+        "robust control design</i>, Nonlinear Dynamics (2011), run with the errata "
+        "corrected (see the README).</p>"
+    )
     if wall_s is not None:
         intro += f"<p class='muted'>All runs took {wall_s:.1f} s.</p>"
     body = "<h1>phalanx reproduce</h1>" + intro + table + "\n".join(sections)

@@ -8,7 +8,8 @@ Layout of ``result.nc`` (dimensions ``time``, ``robot`` numbered from 1, ``axis`
 - ``u_cmd``, ``u``, ``d`` (time, robot, input): commands, inputs after the actuators, disturbances;
 - ``potential``, ``shape_error`` (time): F(z) and the RMS shape error [m];
 - ``ctrl_*``: the controller's recorded diagnostics;
-- ``target_points`` (robot, axis), ``target_distance`` (robot, robot_j), ``fail_time`` (robot), ``L`` (robot);
+- ``target_points`` (robot, axis), ``target_distance`` (robot, robot_j), ``fail_time`` (robot),
+  ``L`` (robot);
 - attributes: ``scenario`` (JSON), ``phalanx_version``, ``format_version``, ``metrics`` (JSON),
   ``status``, and the simulation settings.
 """
@@ -48,17 +49,36 @@ def _clean(obj):
 
 @dataclass
 class Result:
-    """One run: its dataset and its metrics."""
+    """One run: its dataset and its metrics.
+
+    Parameters
+    ----------
+    dataset : xarray.Dataset
+        The trajectory (layout in the module docstring).
+    metrics : dict
+        Metric name -> value (see :mod:`phalanx.analysis.metrics`).
+    """
 
     dataset: xr.Dataset
     metrics: dict
 
     @property
     def diverged(self) -> bool:
+        """Whether the run diverged (the metric ``diverged``)."""
         return bool(self.metrics.get("diverged"))
 
     def save(self, path: str | Path) -> Path:
-        """Write the dataset (metrics in its attributes) to NetCDF (h5netcdf)."""
+        """Write the dataset, metrics in its attributes, to NetCDF (h5netcdf).
+
+        Parameters
+        ----------
+        path : str or Path
+            The file to write (``result.nc``).
+
+        Returns
+        -------
+        Path
+        """
         path = Path(path)
         ds = self.dataset.copy()
         ds.attrs["metrics"] = json.dumps(_clean(self.metrics))
@@ -66,19 +86,31 @@ class Result:
         return path
 
     def write_metrics(self, path: str | Path) -> Path:
+        """Write the metrics as strict JSON (NaN and inf as null), indented.
+
+        Parameters
+        ----------
+        path : str or Path
+            The file to write (``metrics.json``).
+
+        Returns
+        -------
+        Path
+        """
         path = Path(path)
         path.write_text(json.dumps(_clean(self.metrics), indent=2) + "\n")
         return path
 
     @property
     def scenario(self) -> dict:
+        """The scenario of the run, every default filled in (the attribute ``scenario``)."""
         return json.loads(self.dataset.attrs.get("scenario", "{}"))
 
 
 def _import_netcdf_writer() -> None:
     """Import what writing a result.nc needs, e.g. in a thread while a run compiles:
     h5netcdf and h5py, and dask.array, which xarray's encoding of the string attributes
-    imports to check whether an array is a dask array (together about 0.3 s)."""
+    imports to check whether an array is a dask array."""
     import h5netcdf  # noqa: F401
     from xarray.backends import H5NetCDFStore  # noqa: F401
 
@@ -94,10 +126,10 @@ def _import_netcdf_writer() -> None:
 
 
 def _write_netcdf(ds: xr.Dataset, path: Path) -> None:
-    """``ds.to_netcdf(path, engine="h5netcdf")``, the same file, without the ~0.4 s that
-    ``to_netcdf`` spends importing dask.distributed (an optional dependency) to find out
-    which lock a dask scheduler needs: the data here are NumPy arrays, written under
-    xarray's HDF5 lock. Falls back to ``to_netcdf`` if xarray's store API changes."""
+    """``ds.to_netcdf(path, engine="h5netcdf")``, the same file, without importing
+    dask.distributed (an optional dependency), which ``to_netcdf`` does to find out which
+    lock a dask scheduler needs: the data here are NumPy arrays, written under xarray's
+    HDF5 lock. Falls back to ``to_netcdf`` if xarray's store API changes."""
     try:
         from xarray.backends import H5NetCDFStore
         from xarray.backends.locks import HDF5_LOCK
@@ -118,7 +150,7 @@ def _write_netcdf(ds: xr.Dataset, path: Path) -> None:
 
 def _variable(dims, data, attrs=None) -> xr.Variable:
     """A Variable of a NumPy array as it is (``fastpath``): the checks xarray would make
-    (is it a dask array? a masked array? a pandas object?) import dask.array (~0.5 s)."""
+    (is it a dask array? a masked array? a pandas object?) import dask.array."""
     data = np.asarray(data)
     if data.dtype.kind in "OMm":  # objects, dates: let xarray convert them
         return xr.Variable(dims, data, attrs)
@@ -126,28 +158,70 @@ def _variable(dims, data, attrs=None) -> xr.Variable:
 
 
 def load_result(path: str | Path) -> Result:
-    """Read a result.nc written by :meth:`Result.save`; one-line error when it cannot be used."""
+    """Read a result.nc written by :meth:`Result.save`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    Result
+
+    Raises
+    ------
+    ResultFileError
+        One line, when the file is missing, unreadable, not a phalanx result or of
+        another format version.
+    """
     path = Path(path)
     if not path.exists():
         raise ResultFileError(f"{path}: no such file: give the result.nc of a run")
     try:
         ds = xr.open_dataset(path, engine="h5netcdf").load()
     except Exception as e:  # noqa: BLE001 - any reader failure is the file's fault here
-        raise ResultFileError(f"{path}: not a readable NetCDF result ({e.__class__.__name__}): give the result.nc of a run")
+        raise ResultFileError(
+            f"{path}: not a readable NetCDF result ({e.__class__.__name__}): "
+            "give the result.nc of a run"
+        ) from e
     ver = ds.attrs.get("format_version")
     if ver is None or "phalanx_version" not in ds.attrs:
-        raise ResultFileError(f"{path}: not a phalanx result (no phalanx_version attribute): give the result.nc of a run")
+        raise ResultFileError(
+            f"{path}: not a phalanx result (no phalanx_version attribute): "
+            "give the result.nc of a run"
+        )
     if int(ver) != FORMAT_VERSION:
         raise ResultFileError(
-            f"{path}: result format {ver} (phalanx {ds.attrs['phalanx_version']}) is not readable by "
-            f"phalanx {__version__} (format {FORMAT_VERSION}): rerun the scenario with this version"
+            f"{path}: result format {ver} (phalanx {ds.attrs['phalanx_version']}) is not "
+            f"readable by phalanx {__version__} (format {FORMAT_VERSION}): rerun the scenario "
+            "with this version"
         )
     metrics = json.loads(ds.attrs.get("metrics", "{}"))
     return Result(ds, metrics)
 
 
-def trajectory_to_dataset(traj, built, metrics: dict, extra_attrs: dict | None = None) -> xr.Dataset:
-    """Valid records of a Trajectory as a Dataset (records after a divergence are dropped)."""
+def trajectory_to_dataset(
+    traj, built, metrics: dict, extra_attrs: dict | None = None
+) -> xr.Dataset:
+    """The valid records of a trajectory as a Dataset (records after a divergence are dropped).
+
+    Parameters
+    ----------
+    traj : phalanx.sim.core.Trajectory
+        The recorded trajectory, R records of N robots.
+    built : phalanx.config.scenario.BuiltRun
+        The run as built from its scenario.
+    metrics : dict
+        Its metrics, stored as the attribute ``metrics`` (JSON).
+    extra_attrs : dict or None
+        Further attributes.
+
+    Returns
+    -------
+    xarray.Dataset
+        The layout of the module docstring.
+    """
     from phalanx.analysis.metrics import lookahead_points, shape_error_series
 
     s = built.scenario
@@ -158,7 +232,9 @@ def trajectory_to_dataset(traj, built, metrics: dict, extra_attrs: dict | None =
     L = np.asarray(built.system.robots.L)
     z = lookahead_points(plant, L)
     th, v, om = plant[..., 2], plant[..., 3], plant[..., 4]
-    zdot = np.stack([v * np.cos(th) - L * om * np.sin(th), v * np.sin(th) + L * om * np.cos(th)], -1)
+    zdot = np.stack(
+        [v * np.cos(th) - L * om * np.sin(th), v * np.sin(th) + L * om * np.cos(th)], -1
+    )
     pairs = built.system.formation.shape_pairs()
     tp = built.target_points
     if tp is None:
@@ -173,14 +249,42 @@ def trajectory_to_dataset(traj, built, metrics: dict, extra_attrs: dict | None =
         "v": (("time", "robot"), plant[..., 3], {"units": "m/s", "long_name": "forward speed"}),
         "omega": (("time", "robot"), plant[..., 4], {"units": "rad/s", "long_name": "turn rate"}),
         "z": (("time", "robot", "axis"), z, {"units": "m", "long_name": "look-ahead point"}),
-        "zdot": (("time", "robot", "axis"), zdot, {"units": "m/s", "long_name": "look-ahead velocity"}),
-        "u_cmd": (("time", "robot", "input"), np.asarray(traj.u_cmd)[:nv], {"long_name": "commanded (F [N], tau [N m])"}),
-        "u": (("time", "robot", "input"), np.asarray(traj.u)[:nv], {"long_name": "applied (F [N], tau [N m])"}),
-        "d": (("time", "robot", "input"), np.asarray(traj.d)[:nv], {"long_name": "disturbance (F [N], tau [N m])"}),
-        "potential": (("time",), np.asarray(traj.potential)[:nv], {"long_name": "formation potential F"}),
-        "shape_error": (("time",), shape_error_series(z, pairs), {"units": "m", "long_name": "RMS shape error"}),
+        "zdot": (
+            ("time", "robot", "axis"),
+            zdot,
+            {"units": "m/s", "long_name": "look-ahead velocity"},
+        ),
+        "u_cmd": (
+            ("time", "robot", "input"),
+            np.asarray(traj.u_cmd)[:nv],
+            {"long_name": "commanded (F [N], tau [N m])"},
+        ),
+        "u": (
+            ("time", "robot", "input"),
+            np.asarray(traj.u)[:nv],
+            {"long_name": "applied (F [N], tau [N m])"},
+        ),
+        "d": (
+            ("time", "robot", "input"),
+            np.asarray(traj.d)[:nv],
+            {"long_name": "disturbance (F [N], tau [N m])"},
+        ),
+        "potential": (
+            ("time",),
+            np.asarray(traj.potential)[:nv],
+            {"long_name": "formation potential F"},
+        ),
+        "shape_error": (
+            ("time",),
+            shape_error_series(z, pairs),
+            {"units": "m", "long_name": "RMS shape error"},
+        ),
         "target_points": (("robot", "axis"), np.asarray(tp), {"units": "m"}),
-        "target_distance": (("robot", "robot_j"), np.asarray(built.system.formation.target_distance), {"units": "m"}),
+        "target_distance": (
+            ("robot", "robot_j"),
+            np.asarray(built.system.formation.target_distance),
+            {"units": "m"},
+        ),
         "fail_time": (("robot",), np.asarray(built.system.failures.fail_time), {"units": "s"}),
         "L": (("robot",), L, {"units": "m"}),
     }
@@ -190,8 +294,10 @@ def trajectory_to_dataset(traj, built, metrics: dict, extra_attrs: dict | None =
         if a.ndim >= 3 and a.shape[2] == 2 and a.ndim == 3:
             dims = ("time", "robot", "axis")
         data[f"ctrl_{k}"] = (dims, a)
-    ds = xr.Dataset({k: _variable(*v) for k, v in data.items()},
-                    coords={k: _variable((k,), v) for k, v in coords.items()})
+    ds = xr.Dataset(
+        {k: _variable(*v) for k, v in data.items()},
+        coords={k: _variable((k,), v) for k, v in coords.items()},
+    )
     cfg = built.cfg
     ds.attrs.update(
         {

@@ -33,7 +33,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from phalanx.sim._fast import lanes
 from phalanx.arrays import const
 from phalanx.model.geometry import fit_similarity, points_from_distances  # noqa: F401 - part of this module's API
 
@@ -100,26 +99,22 @@ class PolynomialFormation:
         return 4.0 * jnp.einsum("ij,ijk->ik", s, zij) + 4.0 * g[:, None] * z
 
     def gradient_rate(self, z: Array, zdot: Array) -> tuple[Array, Array]:
-        """(f, f') in closed form: the gradient and its time derivative along zdot. (N, 2) each.
+        """(f, f') in closed form: the gradient (5) and its time derivative along zdot.
+
+        Parameters
+        ----------
+        z, zdot : (N, 2) look-ahead points [m] and their velocities [m/s].
+
+        Returns
+        -------
+        (f, fdot), (N, 2) each.
 
         The sums over j are written as ``sum_j a_ij (x_i - x_j) = x_i sum_j a_ij - (a x)_i``
         (a weighted graph Laplacian): one matrix product instead of a reduction over an
-        (N, N, 2) array, which XLA:CPU compiles several times faster at every N (see
-        ``bench/README.md``); the two forms agree to round-off.
+        (N, N, 2) array, which XLA:CPU compiles several times faster at every N.
         """
         zx, zy, vx, vy = z[:, 0], z[:, 1], zdot[:, 0], zdot[:, 1]
-        ax, ay = zx[:, None] - zx[None, :], zy[:, None] - zy[None, :]
-        bx, by = vx[:, None] - vx[None, :], vy[:, None] - vy[None, :]
-        s = self.w * (ax * ax + ay * ay - self.d)  # (N, N)
-        sd = self.w * (ax * bx + ay * by)
-        if lanes.TRACING.get():  # sums over the pair axis: vectorised across a lane batch
-            g = self.kappa * (zx * zx + zy * zy - self.c)
-            gd = self.kappa * 2.0 * (zx * vx + zy * vy)
-            fx = 4.0 * (jnp.sum(s * ax, axis=1) + g * zx)
-            fy = 4.0 * (jnp.sum(s * ay, axis=1) + g * zy)
-            fdx = 4.0 * (jnp.sum(2.0 * sd * ax + s * bx, axis=1) + gd * zx + g * vx)
-            fdy = 4.0 * (jnp.sum(2.0 * sd * ay + s * by, axis=1) + gd * zy + g * vy)
-            return jnp.stack([fx, fy], axis=1), jnp.stack([fdx, fdy], axis=1)
+        s, sd = self._pair_weights(z, zdot)
         rs, rsd = jnp.sum(s, axis=1)[:, None], jnp.sum(sd, axis=1)[:, None]
         m1 = s @ jnp.concatenate([z, zdot], axis=1)  # (N, 4)
         m2 = sd @ z
@@ -130,6 +125,29 @@ class PolynomialFormation:
         f = f + 4.0 * g[:, None] * z
         fd = fd + 4.0 * (gd[:, None] * z + g[:, None] * zdot)
         return f, fd
+
+    def gradient_rate_pairwise(self, z: Array, zdot: Array) -> tuple[Array, Array]:
+        """:meth:`gradient_rate` with the sums over j written over the pair axis: the form
+        that vectorises across a trailing batch axis (the simulator's lanes layout uses it).
+        The two agree to round-off."""
+        zx, zy, vx, vy = z[:, 0], z[:, 1], zdot[:, 0], zdot[:, 1]
+        ax, ay = zx[:, None] - zx[None, :], zy[:, None] - zy[None, :]
+        bx, by = vx[:, None] - vx[None, :], vy[:, None] - vy[None, :]
+        s, sd = self._pair_weights(z, zdot)
+        g = self.kappa * (zx * zx + zy * zy - self.c)
+        gd = self.kappa * 2.0 * (zx * vx + zy * vy)
+        fx = 4.0 * (jnp.sum(s * ax, axis=1) + g * zx)
+        fy = 4.0 * (jnp.sum(s * ay, axis=1) + g * zy)
+        fdx = 4.0 * (jnp.sum(2.0 * sd * ax + s * bx, axis=1) + gd * zx + g * vx)
+        fdy = 4.0 * (jnp.sum(2.0 * sd * ay + s * by, axis=1) + gd * zy + g * vy)
+        return jnp.stack([fx, fy], axis=1), jnp.stack([fdx, fdy], axis=1)
+
+    def _pair_weights(self, z: Array, zdot: Array) -> tuple[Array, Array]:
+        """s_ij = w_ij (|z_i - z_j|^2 - d_ij) and its rate sd_ij / 2, each (N, N)."""
+        zx, zy, vx, vy = z[:, 0], z[:, 1], zdot[:, 0], zdot[:, 1]
+        ax, ay = zx[:, None] - zx[None, :], zy[:, None] - zy[None, :]
+        bx, by = vx[:, None] - vx[None, :], vy[:, None] - vy[None, :]
+        return self.w * (ax * ax + ay * ay - self.d), self.w * (ax * bx + ay * by)
 
     def shape_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pairs (i, j, target distance [m]) that the shape metrics compare: all weighted i < j."""

@@ -80,7 +80,12 @@ def draw_noise(key: Array, n: int, dtype=jnp.float64) -> NoiseDraws:
 
 
 def _rms(x: Array) -> Array:
-    return jnp.sqrt(jnp.mean(x**2))
+    """sqrt(mean(x^2)); 0 for an all-zero x, with a finite derivative there (robots at rest
+    at t = 0 have zero velocities: the plain sqrt's derivative would be inf, and 0 * inf a
+    NaN in the gradient of a run even without noise)."""
+    ms = jnp.mean(x**2)
+    positive = ms > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, ms, 1.0)), 0.0)
 
 
 def measure_with_draws(plant: Array, L: Array, scale: Array, xi: NoiseDraws) -> Measurement:

@@ -1,15 +1,15 @@
 """Batched runs: many variants of a scenario in one compiled call (lanes or ``jax.vmap``).
 
 Variants that share a *static signature* (the System pytree's structure and leaf shapes
-and dtypes, the initial state's shape and the :class:`~phalanx.sim.core.SimConfig`: in
+and dtypes, the initial state's shape and the :class:`~phalanx.sim.SimConfig`: in
 scenario terms the robot count, the simulation settings, the controller kind and its
 non-numeric options, the formation's type, the dtype) are stacked along a new leading
-axis B and run as ``jax.vmap`` of :func:`phalanx.sim.core.simulate` over every leaf of
-the System, the initial state and the PRNG key, as :func:`phalanx.sim.core.simulate_batch`
+axis B and run as ``jax.vmap`` of :func:`phalanx.sim.simulate` over every leaf of
+the System, the initial state and the PRNG key, as :func:`phalanx.sim.simulate_batch`
 does (here over the System's flat leaves, see :class:`StackedRuns`). Numeric differences
 (seeds, initial poses, masses, gains, SNR, failure times, model errors) are data, not
 shape, so they share one compilation. The loop's features (noise, failures, actuators:
-:class:`phalanx.sim.core.Features`) are those any member of the group needs, so a batch
+:class:`phalanx.sim.Features`) are those any member of the group needs, so a batch
 that happens to need less does not compile another loop.
 
 Batches of 8 or more members run on lanes where they can (the batch on the minor axis of
@@ -35,7 +35,6 @@ float64 scenarios, as :func:`phalanx.run` does.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -55,7 +54,7 @@ class BatchResult:
     metrics: one metrics dict per real member (padding removed), in input order, each with
     ``status`` (``ok``, ``non-finite state`` or ``state out of bound``) and ``wall_time_s``
     (the batch's wall time, compilation included, divided by its members).
-    trajectories: the members' :class:`~phalanx.sim.core.Trajectory` as NumPy pytrees
+    trajectories: the members' :class:`~phalanx.sim.Trajectory` as NumPy pytrees
     (only when asked for with ``keep_trajectories``).
     wall_s: wall time of the whole call [s]; compile_s: of which compilation [s]
     (0 when the executable was reused).
@@ -157,13 +156,11 @@ def group_by_signature(builts: Sequence) -> dict[tuple, list[int]]:
     return groups
 
 
-def features_hint(builts: Sequence) -> dict | None:
-    """The loop features any of ``builts`` needs (name -> bool), or None when the simulator
-    takes no features (:func:`phalanx.sim.core.system_features`)."""
-    from phalanx.sim import core as sim
+def features_hint(builts: Sequence) -> dict:
+    """The loop features any of ``builts`` needs, name -> bool
+    (:func:`phalanx.sim.system_features`)."""
+    from phalanx import sim
 
-    if not hasattr(sim, "system_features"):
-        return None
     out: dict[str, bool] = {}
     for b in builts:
         for k, v in sim.system_features(b.system)._asdict().items():
@@ -172,14 +169,11 @@ def features_hint(builts: Sequence) -> dict | None:
 
 
 def _features(builts: Sequence, hint: dict | None):
-    """The simulator's Features for these runs, widened by ``hint`` (e.g. a whole sweep
-    group's, so that every batch of the group compiles the same loop); None when the
-    simulator takes none."""
-    from phalanx.sim import core as sim
+    """The loop's Features for these runs, widened by ``hint`` (e.g. a whole sweep group's,
+    so that every batch of the group compiles the same loop)."""
+    from phalanx import sim
 
     need = features_hint(builts)
-    if need is None or not hasattr(sim, "Features"):
-        return None
     for k, v in (hint or {}).items():
         if k in need:
             need[k] = bool(need[k] or v)
@@ -188,43 +182,39 @@ def _features(builts: Sequence, hint: dict | None):
 
 def batched_simulator(treedef, cfg, features=None):
     """``fn(leaves, plant0, keys) -> Trajectory`` with batch axis B: ``jax.vmap`` of
-    :func:`phalanx.sim.core.simulate` over every leaf (not compiled)."""
-    import inspect
-
+    :func:`phalanx.sim.simulate` over every leaf (not compiled)."""
     import jax
 
-    from phalanx.sim.core import simulate
+    from phalanx import sim
 
-    takes_features = "features" in inspect.signature(simulate).parameters
+    if features is not None:
+        cfg = cfg._replace(features=features)
 
     def one(leaves, plant0, key):
-        system = jax.tree.unflatten(treedef, leaves)
-        if takes_features and features is not None:
-            return simulate(system, plant0, key, cfg, features)
-        return simulate(system, plant0, key, cfg)
+        return sim.simulate(jax.tree.unflatten(treedef, leaves), plant0, key, cfg)
 
     return jax.vmap(one)
 
 
 def _lanes_executable(stacked: StackedRuns, cfg, features):
-    """The batch on lanes (:mod:`phalanx.sim._fast.lanes`: members on the minor axis, vectorised
+    """The batch on lanes (:mod:`phalanx.sim.batch`: members on the minor axis, vectorised
     across them), compiled; None where that path does not apply (then vmap).
 
     Every leaf counts as batched, so that one executable serves every batch of a group.
     """
     import jax
 
+    from phalanx.sim import batch as sim_batch
     from phalanx.sim._fast import lanes
-    from phalanx.sim import core as sim
 
-    if (features is None or not sim._lanes_supported(features)
-            or stacked.plant0.shape[0] < sim.LANES_MIN_BATCH):
+    if (features is None or not sim_batch.lanes_supported(features, cfg)
+            or stacked.plant0.shape[0] < sim_batch.LANES_MIN_BATCH):
         return None
     flags = tuple(True for _ in stacked.leaves)
     treedef = stacked.treedef
 
     def fn(leaves, plant0, keys):
-        return sim.simulate_lanes_flat(leaves, treedef, plant0, keys, cfg, features, flags)
+        return sim_batch.simulate_lanes(leaves, treedef, plant0, keys, cfg, features, flags)
 
     try:
         exe = jax.jit(fn).lower(stacked.leaves, stacked.plant0, stacked.keys).compile()
@@ -258,39 +248,30 @@ def compiled_batch(stacked: StackedRuns, cfg, features=None):
 
 
 EXTRA_POLICIES = ("ok", "all", "none")
-_EXTRAS_LOCK = threading.Lock()
 
 
 def member_metrics(built, traj, extra_metrics: str = "ok") -> dict:
     """:func:`phalanx.runner.metrics_of` of one run, with the controller's extra metrics
-    (``runner.EXTRA_METRICS``, e.g. the H-infinity criterion (46) of the adaptive
-    controller) for every run (``"all"``), for runs that did not diverge (``"ok"``, the
-    default) or for none (``"none"``).
+    (:func:`phalanx.analysis.metrics.extra_metrics`, e.g. the H-infinity criterion (46) of
+    the adaptive controller) for every run (``"all"``), for runs that did not diverge
+    (``"ok"``, the default) or for none (``"none"``).
 
-    Why not always: the extra metrics may be far dearer than a run. The H-infinity
-    criterion runs JAX op by op on the run's valid records, so every diverged run (its own
-    length) compiles afresh: about 8 s per diverged run against 0.2-0.5 s for the run
-    itself on this 2-core machine, and its bound says little about a run that diverged.
+    The extra metrics may cost far more than the run: the H-infinity criterion runs JAX op
+    by op on the run's valid records, so every diverged run (its own length) compiles
+    afresh, and its bound says little about a run that diverged.
     """
     from phalanx import runner
-    from phalanx.sim.core import STATUS_OK
+    from phalanx.sim import STATUS_OK
 
     if extra_metrics not in EXTRA_POLICIES:
-        raise ValueError(f"extra_metrics = {extra_metrics!r}: use one of {', '.join(EXTRA_POLICIES)}")
-    if extra_metrics == "all" or (extra_metrics == "ok" and int(traj.status) == STATUS_OK):
-        return runner.metrics_of(built, traj)
-    kind = built.scenario.controller_config().kind
-    with _EXTRAS_LOCK:  # metrics_of without this kind's extras
-        fn = runner.EXTRA_METRICS.pop(kind, None)
-        try:
-            return runner.metrics_of(built, traj)
-        finally:
-            if fn is not None:
-                runner.EXTRA_METRICS[kind] = fn
+        raise ValueError(
+            f"extra_metrics = {extra_metrics!r}: use one of {', '.join(EXTRA_POLICIES)}")
+    extra = extra_metrics == "all" or (extra_metrics == "ok" and int(traj.status) == STATUS_OK)
+    return runner.metrics_of(built, traj, extra=extra)
 
 
 def _status_name(traj) -> str:
-    from phalanx.sim.core import STATUS_NAMES
+    from phalanx.sim import STATUS_NAMES
 
     return STATUS_NAMES[int(traj.status)]
 

@@ -37,7 +37,10 @@ the envelope would be unsound, so there the wheel speed limit is checked
 (``wheel_speed_ok``), not enforced.
 
 Runs of one controller that share a simulation config and shapes are compiled once and
-run as one ``vmap`` batch (:func:`phalanx.sim.core.simulate_batch`).
+run as one ``vmap`` batch (:func:`phalanx.sim.simulate_batch`).
+
+Study files and the variant sets are read and validated by :mod:`phalanx.config.compare`
+(re-exported here).
 """
 
 from __future__ import annotations
@@ -47,20 +50,55 @@ import csv
 import json
 import math
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from phalanx.errors import PhalanxError, ScenarioError, pydantic_one_line
+from phalanx.config.compare import (
+    ROBUSTNESS_VARIANTS,
+    VARIANT_SETS,
+    CompareError,
+    Nominal,
+    Study,
+    StudyHeader,
+    Variant,
+    is_study_file,
+    load_study,
+)
+from phalanx.errors import ScenarioError
 
-
-class CompareError(PhalanxError, ValueError):
-    """A comparison that cannot be run as asked."""
+__all__ = [  # the schema lives in phalanx.config.compare; re-exported for existing imports
+    "ADAPTIVE",
+    "BUILTIN_CONTROLLERS",
+    "ROBUSTNESS_VARIANTS",
+    "VARIANT_SETS",
+    "Case",
+    "CompareError",
+    "Comparison",
+    "ControllerSpec",
+    "Nominal",
+    "Study",
+    "StudyHeader",
+    "Variant",
+    "available_controllers",
+    "build_run",
+    "compare_scenario",
+    "compare_study",
+    "deep_merge",
+    "is_study_file",
+    "load_study",
+    "make_cases",
+    "markdown_tables",
+    "measure_run",
+    "nominal_model",
+    "resolve_controllers",
+    "run_comparison",
+    "write_comparison",
+    "write_comparison_figures",
+]
 
 
 BUILTIN_CONTROLLERS: dict[str, dict[str, Any]] = {
@@ -95,105 +133,6 @@ def available_controllers() -> list[str]:
     from phalanx.config.controllers import CONFIGS
 
     return [n for n, t in BUILTIN_CONTROLLERS.items() if t["kind"] in CONFIGS]
-
-
-# --- Study files ----------------------------------------------------------------------
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class Variant(_Strict):
-    """A change to every scenario of a comparison.
-
-    name: label in the tables; set: a table deep-merged into the scenario (e.g.
-    ``set = {sensing = {snr_db = 20}}``); plant_m_scale, plant_J_scale: factors on the
-    plant's m and J (the controllers keep the nominal model).
-    """
-
-    name: str
-    set: dict[str, Any] = Field(default_factory=dict)
-    plant_m_scale: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.0
-    plant_J_scale: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.0
-
-
-class Nominal(_Strict):
-    """The nominal model shared by the model-based controllers (a ``model`` table)."""
-
-    m: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
-    J: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
-    m_error: Annotated[float, Field(gt=-1, allow_inf_nan=False)] = 0.0
-    J_error: Annotated[float, Field(gt=-1, allow_inf_nan=False)] = 0.0
-
-    def table(self) -> dict:
-        return self.model_dump(exclude_none=True)
-
-
-class StudyHeader(_Strict):
-    name: str = "comparison"
-    description: str = ""
-    scenarios: list[str]
-    controllers: list[str] | None = None
-    include_base: bool = True
-    duration: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
-    set: dict[str, Any] = Field(default_factory=dict)
-
-
-class Study(_Strict):
-    """A study file: ``[study]``, optional ``[nominal]``, ``[controllers.NAME]`` tables and
-    ``[[variants]]``; scenario paths are relative to the study file.
-
-    ``[study]`` keys: name, description, scenarios, controllers, include_base (run each
-    scenario unchanged too), duration (override), set (a table deep-merged into every
-    scenario before the variants, e.g. ``set = {simulation = {dt = 0.005}}``)."""
-
-    study: StudyHeader
-    nominal: Nominal | None = None
-    controllers: dict[str, dict[str, Any]] = Field(default_factory=dict)
-    variants: list[Variant] = Field(default_factory=list)
-
-
-ROBUSTNESS_VARIANTS: tuple[Variant, ...] = (
-    Variant(name="m +50%", plant_m_scale=1.5),
-    Variant(name="m -50%", plant_m_scale=0.5),
-    Variant(name="J +50%", plant_J_scale=1.5),
-    Variant(name="J -50%", plant_J_scale=0.5),
-    Variant(name="constant d", set={"disturbances": [
-        {"kind": "constant", "force": 0.1, "torque": 0.1}]}),
-    Variant(name="sinusoidal d", set={"disturbances": [
-        {"kind": "sinusoid", "force": 0.1, "torque": 0.1, "frequency": 0.5}]}),
-    Variant(name="30 dB", set={"sensing": {"snr_db": 30.0}}),
-    Variant(name="20 dB", set={"sensing": {"snr_db": 20.0}}),
-    Variant(name="10 dB", set={"sensing": {"snr_db": 10.0}}),
-)
-"""The robustness set of the example study: +-50 % mass and inertia, a constant and a
-sinusoidal disturbance (0.1 N, 0.1 N m; 0.5 Hz), and 30/20/10 dB measurement noise."""
-
-VARIANT_SETS = {"none": (), "robustness": ROBUSTNESS_VARIANTS}
-
-
-def load_study(path: str | Path) -> Study:
-    """Read and validate a study TOML file (one line errors)."""
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise CompareError(f"{p}: no such file: check the path") from None
-    except tomllib.TOMLDecodeError as e:
-        raise CompareError(f"{p}: not valid TOML ({e}): fix the syntax") from None
-    try:
-        return Study.model_validate(data)
-    except ValidationError as e:
-        raise CompareError(pydantic_one_line(e, str(p))) from None
-
-
-def is_study_file(path: str | Path) -> bool:
-    """True when the TOML file has a ``[study]`` table (else it is a scenario)."""
-    try:
-        return "study" in tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError):
-        return False
 
 
 # --- Building runs -----------------------------------------------------------------
@@ -432,7 +371,7 @@ def _run_group(builts: list) -> list[tuple[Any, float]]:
     """Run runs sharing a config and shapes: one vmap batch (one compilation); (traj, wall)."""
     import jax
 
-    from phalanx.sim.core import simulate_batch, simulate_jit
+    from phalanx.sim import simulate_batch, simulate_jit
 
     cfg = builts[0].cfg
     if len(builts) == 1:
@@ -571,7 +510,8 @@ def compare_study(path: str | Path, controllers: list[str] | None = None, *,
                        duration or st.study.duration)
     comp = run_comparison(cases, specs, nominal=st.nominal, name=st.study.name,
                           progress=progress)
-    if st.study.controllers and ADAPTIVE in st.study.controllers and ADAPTIVE not in comp.controllers:
+    listed = st.study.controllers or []
+    if ADAPTIVE in listed and ADAPTIVE not in comp.controllers:
         comp.notes.append(f"{ADAPTIVE} is listed but not registered yet: left out")
     return comp
 

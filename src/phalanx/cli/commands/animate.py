@@ -12,19 +12,46 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def animate(
         result: Annotated[Path, typer.Argument(help="A result.nc written by 'phalanx run'.")],
-        out: Annotated[Path | None, typer.Option(
-            "--out", "-o", help="Output file, .gif or .mp4 (default: animation.gif beside RESULT).")] = None,
+        out: Annotated[
+            Path | None,
+            typer.Option(
+                "--out",
+                "-o",
+                help="Output file, .gif or .mp4 (default: animation.gif beside RESULT).",
+            ),
+        ] = None,
         fps: Annotated[float, typer.Option(help="Frames per second.")] = 20.0,
-        duration: Annotated[float | None, typer.Option(
-            help="Length of the animation in seconds (default: the simulated time, at most 15 s).")] = None,
-        max_frames: Annotated[int, typer.Option(
-            help="At most this many frames; above it the frame rate is lowered to keep the length.")] = 300,
-        size: Annotated[int, typer.Option(help="Frame width and height in pixels (a multiple of 16).")] = 640,
-        trail: Annotated[float | None, typer.Option(
-            help="Length of the fading trails in seconds of simulated time (default: a quarter of the run).")] = None,
-        until: Annotated[float | None, typer.Option(
-            help="Animate the run only up to this simulated time, in seconds.")] = None,
-        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+        duration: Annotated[
+            float | None,
+            typer.Option(
+                help="Length of the animation in seconds "
+                "(default: the simulated time, at most 15 s)."
+            ),
+        ] = None,
+        max_frames: Annotated[
+            int,
+            typer.Option(
+                help="At most this many frames; above it the frame rate is lowered "
+                "to keep the length."
+            ),
+        ] = 300,
+        size: Annotated[
+            int, typer.Option(help="Frame width and height in pixels (a multiple of 16).")
+        ] = 640,
+        trail: Annotated[
+            float | None,
+            typer.Option(
+                help="Length of the fading trails in seconds of simulated time "
+                "(default: a quarter of the run)."
+            ),
+        ] = None,
+        until: Annotated[
+            float | None,
+            typer.Option(help="Animate the run only up to this simulated time, in seconds."),
+        ] = None,
+        quiet: Annotated[
+            bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")
+        ] = False,
     ):
         """Animate a run from its result.nc into a GIF or an MP4.
 
@@ -33,25 +60,42 @@ def register(app: typer.Typer) -> None:
         the potential; failed robots are crossed. GIF through Pillow, MP4 (H.264) through
         imageio-ffmpeg's own ffmpeg. Frames are spread evenly over the run.
         """
-        from phalanx.io.animation import animate as make_animation
         from phalanx.cli.app import _say, show_progress
+        from phalanx.io.animation import animate as make_animation
         from phalanx.io.results import load_result
 
         target = out if out is not None else result.parent / "animation.gif"
         res = load_result(result)
-        kw = {"fps": fps, "duration": duration, "max_frames": max_frames, "size": size,
-              "trail": trail, "until": until}
+        kw = {
+            "fps": fps,
+            "duration": duration,
+            "max_frames": max_frames,
+            "size": size,
+            "trail": trail,
+            "until": until,
+        }
         if show_progress(quiet):
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
-            with Progress("[bold]frames", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                          console=Console(stderr=True), transient=True) as p:
+            with Progress(
+                "[bold]frames",
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            ) as p:
                 task = p.add_task("frames", total=None)
-                info = make_animation(res, target, **kw,
-                                      on_frame=lambda i, n: p.update(task, completed=i, total=n))
+                info = make_animation(
+                    res, target, **kw, on_frame=lambda i, n: p.update(task, completed=i, total=n)
+                )
         else:
             info = make_animation(res, target, **kw)
-        _say(f"wrote {info.path} ({info.n_frames} frames at {info.fps:.3g} fps, {info.duration_s:.3g} s, "
-             f"{info.size_px}x{info.size_px} px, t = {info.frame_times[0]:.3g} to "
-             f"{info.frame_times[-1]:.3g} s)", quiet)
+        _say(
+            f"wrote {info.path} ({info.n_frames} frames at {info.fps:.3g} fps, "
+            f"{info.duration_s:.3g} s, "
+            f"{info.size_px}x{info.size_px} px, t = {info.frame_times[0]:.3g} to "
+            f"{info.frame_times[-1]:.3g} s)",
+            quiet,
+        )

@@ -9,6 +9,7 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
+    """Add ``compare`` to the command line ``app``."""
     @app.command()
     def compare(
         scenario: Annotated[Path, typer.Argument(
@@ -29,20 +30,16 @@ def register(app: typer.Typer) -> None:
                  "(0.5: 50 % heavier than the truth).")] = None,
         inertia_error: Annotated[float | None, typer.Option(
             help="Nominal model: relative inertia error (see --mass-error).")] = None,
-        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+        quiet: Annotated[bool, typer.Option(
+            "--quiet", "-q", help="Print nothing but errors.")] = False,
     ):
-        """Run the same scenario under each controller; write comparison.md/.json/.csv and figures."""
+        """Run the same scenario under each controller; write comparison.md/.json/.csv and
+        figures."""
         import jax
 
         from phalanx.cli.app import _out_dir
-        from phalanx.studies.compare import (
-            CompareError,
-            Nominal,
-            compare_scenario,
-            compare_study,
-            is_study_file,
-            write_comparison,
-        )
+        from phalanx.config.compare import CompareError, Nominal, is_study_file
+        from phalanx.studies.compare import compare_scenario, compare_study, write_comparison
 
         if not scenario.exists():
             raise CompareError(f"{scenario}: no such file: check the path")

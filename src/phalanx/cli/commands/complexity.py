@@ -11,12 +11,19 @@ import typer
 def register(app: typer.Typer) -> None:
     @app.command()
     def complexity(
-        out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("complexity"),
-        ns: Annotated[str, typer.Option(
-            help="Comma-separated swarm sizes.")] = "2,4,8,16,32,64,128,256,512",
-        repeats: Annotated[int, typer.Option(help="Timed calls per controller and N (median).")] = 20,
+        out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
+            "complexity"
+        ),
+        ns: Annotated[
+            str, typer.Option(help="Comma-separated swarm sizes.")
+        ] = "2,4,8,16,32,64,128,256,512",
+        repeats: Annotated[
+            int, typer.Option(help="Timed calls per controller and N (median).")
+        ] = 20,
         dtype: Annotated[str, typer.Option(help="float64 or float32.")] = "float64",
-        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+        quiet: Annotated[
+            bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")
+        ] = False,
     ):
         """Reproduce Fig. 2: complexity.png, complexity.md, complexity.json in OUT."""
         from phalanx.cli.app import UsageError, _out_dir
@@ -24,7 +31,9 @@ def register(app: typer.Typer) -> None:
         try:
             sizes = [int(x) for x in ns.split(",") if x.strip()]
         except ValueError:
-            raise UsageError(f"--ns {ns!r}: give whole numbers separated by commas, e.g. 2,4,8") from None
+            raise UsageError(
+                f"--ns {ns!r}: give whole numbers separated by commas, e.g. 2,4,8"
+            ) from None
         if not sizes or min(sizes) < 2 or max(sizes) > 4096:
             raise UsageError(f"--ns {ns!r}: sizes must be between 2 and 4096")
         if repeats < 1:

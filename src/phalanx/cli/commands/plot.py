@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-FIGURE_NAMES = ("trajectory", "potential", "shape_error", "distances", "inputs", "speeds", "controller")
+from phalanx.io.outputs import FIGURE_NAMES
 
 
-class FigureFormat(str, Enum):
+class FigureFormat(StrEnum):
     png = "png"
     svg = "svg"
     pdf = "pdf"
@@ -21,15 +21,31 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def plot(
         result: Annotated[Path, typer.Argument(help="A result.nc written by 'phalanx run'.")],
-        out: Annotated[Path | None, typer.Option(
-            "--out", "-o", help="Output folder (default: the result's folder).")] = None,
-        fmt: Annotated[FigureFormat, typer.Option(
-            "--format", "-f", help="Figure format: png (screen), svg or pdf (print, vector).")] = FigureFormat.png,
-        only: Annotated[list[str] | None, typer.Option(
-            "--figure", help=f"Draw only this figure (repeatable): {', '.join(FIGURE_NAMES)}.")] = None,
-        report: Annotated[bool, typer.Option(
-            "--report", help="Also write report.html (figures, animation, metrics, scenario).")] = False,
-        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+        out: Annotated[
+            Path | None,
+            typer.Option("--out", "-o", help="Output folder (default: the result's folder)."),
+        ] = None,
+        fmt: Annotated[
+            FigureFormat,
+            typer.Option(
+                "--format", "-f", help="Figure format: png (screen), svg or pdf (print, vector)."
+            ),
+        ] = FigureFormat.png,
+        only: Annotated[
+            list[str] | None,
+            typer.Option(
+                "--figure", help=f"Draw only this figure (repeatable): {', '.join(FIGURE_NAMES)}."
+            ),
+        ] = None,
+        report: Annotated[
+            bool,
+            typer.Option(
+                "--report", help="Also write report.html (figures, animation, metrics, scenario)."
+            ),
+        ] = False,
+        quiet: Annotated[
+            bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")
+        ] = False,
     ):
         """Redraw the figures of a run from its result.nc, without rerunning.
 
@@ -41,7 +57,9 @@ def register(app: typer.Typer) -> None:
         names = list(only or FIGURE_NAMES)
         bad = [n for n in names if n not in FIGURE_NAMES]
         if bad:
-            raise UsageError(f"--figure {bad[0]}: no such figure: use one of {', '.join(FIGURE_NAMES)}")
+            raise UsageError(
+                f"--figure {bad[0]}: no such figure: use one of {', '.join(FIGURE_NAMES)}"
+            )
         from phalanx.io.results import load_result
 
         res = load_result(result)
@@ -54,4 +72,8 @@ def register(app: typer.Typer) -> None:
 
             figs = written if fmt.value != "pdf" else None
             written["report"] = write_report(res, folder, figures=figs)
-        _say(f"wrote {len(written)} files into {folder}: " + ", ".join(p.name for p in written.values()), quiet)
+        _say(
+            f"wrote {len(written)} files into {folder}: "
+            + ", ".join(p.name for p in written.values()),
+            quiet,
+        )

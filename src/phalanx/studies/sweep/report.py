@@ -1,4 +1,7 @@
-"""Summaries of a sweep: a table per combination of axis values and plots (``phalanx sweep-report``).
+"""A sweep's report: a summary table per combination of axis values, and plots.
+
+The library behind ``phalanx sweep-report`` (and the end of ``phalanx sweep``); it reads
+the output folder through :mod:`phalanx.studies.sweep.store`.
 
 Written into ``DIR/report/``:
 
@@ -19,13 +22,21 @@ is not empty: the error stayed below 2 % of the largest target distance until th
 
 from __future__ import annotations
 
+import itertools
 import json
 import re
 from pathlib import Path
 
 import numpy as np
 
-DIVERGED = ("non-finite state", "state out of bound")
+from phalanx.config.sweep import SweepError
+from phalanx.studies.sweep.store import (
+    DIVERGED,
+    atomic_write,
+    load_sweep,
+    read_manifest,
+    write_text,
+)
 
 
 def _safe(name: str) -> str:
@@ -33,7 +44,18 @@ def _safe(name: str) -> str:
 
 
 def success_mask(df):
-    """Runs that did not diverge and whose shape error settled."""
+    """Which runs succeeded.
+
+    Parameters
+    ----------
+    df
+        A sweep's table (:func:`~phalanx.studies.sweep.store.load_sweep`).
+
+    Returns
+    -------
+    pandas.Series of bool
+        True for runs whose status is ``ok`` and whose shape error settled.
+    """
     settled = df["settling_time_s"].notna() if "settling_time_s" in df else False
     return (df["status"] == "ok") & settled
 
@@ -56,10 +78,11 @@ def _order(values):
         except ValueError:
             return (2, 0.0, s)
 
-    return sorted(pd_unique(values), key=key)
+    return sorted(_unique(values), key=key)
 
 
-def pd_unique(values):
+def _unique(values):
+    """The distinct values, in their first order."""
     seen, out = set(), []
     for v in values:
         if v not in seen:
@@ -69,15 +92,36 @@ def pd_unique(values):
 
 
 def summary_table(df, axes: list[str], metric: str = "shape_error"):
-    """One row per combination of axis values: counts, success rate, percentiles of ``metric``."""
+    """The summary table: one row per combination of axis values, pooled over seeds.
+
+    Parameters
+    ----------
+    df
+        A sweep's table (:func:`~phalanx.studies.sweep.store.load_sweep`).
+    axes
+        The axis columns to group by (none: one row for all runs).
+    metric
+        The metric whose median and 10th / 90th percentiles are given.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The axis values, ``runs``, ``success_rate``, ``diverged``, ``errors``, the metric's
+        ``_median``, ``_p10``, ``_p90`` over runs that did not diverge, and the medians of
+        final potential, settling time and wall time.
+    """
     import pandas as pd
 
     ok = success_mask(df)
-    d = df.assign(_success=ok, _diverged=df["status"].isin(DIVERGED), _error=df["status"] == "error")
+    d = df.assign(_success=ok, _diverged=df["status"].isin(DIVERGED),
+                  _error=df["status"] == "error")
     good = d["status"] == "ok"
 
     def agg(g):
-        vals = g.loc[good.loc[g.index], metric].astype(float) if metric in g else pd.Series(dtype=float)
+        if metric in g:
+            vals = g.loc[good.loc[g.index], metric].astype(float)
+        else:
+            vals = pd.Series(dtype=float)
         vals = vals[np.isfinite(vals)]
         row = {
             "runs": len(g),
@@ -98,27 +142,28 @@ def summary_table(df, axes: list[str], metric: str = "shape_error"):
     if axes:
         rows = []
         keys = [_order(df[a]) for a in axes]
-        import itertools
-
         for combo in itertools.product(*keys):
             sel = np.ones(len(d), bool)
-            for a, v in zip(axes, combo):
+            for a, v in zip(axes, combo, strict=True):
                 sel &= (d[a] == v).to_numpy()
             if sel.any():
-                rows.append({**dict(zip(axes, combo)), **agg(d[sel]).to_dict()})
+                rows.append({**dict(zip(axes, combo, strict=True)), **agg(d[sel]).to_dict()})
         return pd.DataFrame(rows)
     return pd.DataFrame([agg(d).to_dict()])
 
 
 def _markdown(table, title: str, info: str) -> str:
     cols = list(table.columns)
-    lines = [f"# {title}", "", info, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines = [f"# {title}", "", info, "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for _, r in table.iterrows():
         cells = []
         for c in cols:
             v = r[c]
-            if isinstance(v, float):
-                cells.append("" if not np.isfinite(v) else (f"{v:.3g}" if c != "success_rate" else f"{100 * v:.0f} %"))
+            if isinstance(v, float) and not np.isfinite(v):
+                cells.append("")
+            elif isinstance(v, float):
+                cells.append(f"{v:.3g}" if c != "success_rate" else f"{100 * v:.0f} %")
             else:
                 cells.append(str(v))
         lines.append("| " + " | ".join(cells) + " |")
@@ -133,11 +178,14 @@ def _plot_metric_vs(df, axis: str, other: str | None, metric: str, path: Path) -
 
     good = df[df["status"] == "ok"]
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    groups = [(None, good)] if other is None else [(v, good[good[other] == v]) for v in _order(df[other])]
+    if other is None:
+        groups = [(None, good)]
+    else:
+        groups = [(v, good[good[other] == v]) for v in _order(df[other])]
     cmap = plt.get_cmap("viridis" if len(groups) > 10 else "tab10")
     for k, (label, g) in enumerate(groups):
         xs, med, q = [], [], []
-        for x in sorted(pd_unique(df[axis])):
+        for x in sorted(_unique(df[axis])):
             v = g.loc[g[axis] == x, metric].astype(float).to_numpy()
             v = v[np.isfinite(v)]
             if len(v):
@@ -150,9 +198,11 @@ def _plot_metric_vs(df, axis: str, other: str | None, metric: str, path: Path) -
         color = cmap(k / max(len(groups) - 1, 1)) if len(groups) > 10 else cmap(k % 10)
         name = "all runs" if label is None else f"{other} = {label}"
         ax.plot(xs, med, "o-", color=color, label=f"{name} (median)")
-        ax.fill_between(xs, q[:, 1], q[:, 2], color=color, alpha=0.25 if other is None else 0.12, lw=0)
+        ax.fill_between(xs, q[:, 1], q[:, 2], color=color,
+                        alpha=0.25 if other is None else 0.12, lw=0)
         if other is None:
-            ax.fill_between(xs, q[:, 0], q[:, 3], color=color, alpha=0.12, lw=0, label="25-75 %, 10-90 %")
+            ax.fill_between(xs, q[:, 0], q[:, 3], color=color, alpha=0.12, lw=0,
+                            label="25-75 %, 10-90 %")
     vals = good[metric].astype(float).to_numpy()
     vals = vals[np.isfinite(vals)]
     if len(vals) and np.all(vals > 0) and vals.max() / max(vals.min(), 1e-300) > 50:
@@ -211,7 +261,8 @@ def _plot_success_grid(df, a: str, b: str, path: Path) -> Path:
             sel = (df[a] == x) & (df[b] == y)
             if sel.any():
                 grid[i, j] = ok[sel].mean()
-    fig, ax = plt.subplots(figsize=(max(4.5, 0.7 * len(vb) + 2.5), max(3, 0.5 * len(va) + 1.8)))
+    fig, ax = plt.subplots(figsize=(max(4.5, 0.7 * len(vb) + 2.5),
+                                    max(3, 0.5 * len(va) + 1.8)))
     im = ax.imshow(grid, vmin=0, vmax=1, cmap="RdYlGn", aspect="auto")
     for i in range(len(va)):
         for j in range(len(vb)):
@@ -230,20 +281,37 @@ def _plot_success_grid(df, a: str, b: str, path: Path) -> Path:
 
 
 def write_report(out: str | Path, *, metric: str = "shape_error") -> list[Path]:
-    """Write the summary table and plots of sweep folder ``out`` into ``out/report``."""
-    from phalanx.studies.sweep import SweepError, _write_text, atomic_write, load_sweep, read_manifest
+    """Write a sweep's summary table and plots into its ``report/`` folder.
 
+    Parameters
+    ----------
+    out
+        The sweep's output folder.
+    metric
+        The metric summarised and plotted against the axes.
+
+    Returns
+    -------
+    list of Path
+        The files written (``summary.csv``, ``summary.md``, the plots); an unknown metric
+        raises :class:`~phalanx.config.sweep.SweepError` naming the columns there are.
+    """
     out = Path(out)
     man = read_manifest(out)
     df = load_sweep(out)
     if metric not in df.columns and len(df):
         metrics = [c for c in df.columns if c not in ("run_id", "status", "seed")]
-        raise SweepError(f"--metric {metric}: not a column of {out}'s results: use one of {', '.join(metrics)}")
+        raise SweepError(
+            f"--metric {metric}: not a column of {out}'s results: use one of {', '.join(metrics)}"
+        )
     axes = [a["name"] for a in man.get("axes", []) if a["name"] in df.columns]
     rdir = out / "report"
     rdir.mkdir(exist_ok=True)
     files: list[Path] = []
-    table = summary_table(df, axes, metric) if len(df) else summary_table(df.assign(**{metric: []}), [], metric)
+    if len(df):
+        table = summary_table(df, axes, metric)
+    else:
+        table = summary_table(df.assign(**{metric: []}), [], metric)
     atomic_write(rdir / "summary.csv", lambda p: table.to_csv(p, index=False))
     files.append(rdir / "summary.csv")
     n_ok = int(success_mask(df).sum()) if len(df) else 0
@@ -255,7 +323,7 @@ def write_report(out: str | Path, *, metric: str = "shape_error") -> list[Path]:
         f"Axes: {', '.join(axes) or 'none'}; seeds: {len(man.get('seeds', []))}; "
         f"worker time {float(np.sum(walls)):.1f} s in {len(walls)} tasks."
     )
-    _write_text(rdir / "summary.md", _markdown(table, f"Sweep {man.get('name', '')}", info))
+    write_text(rdir / "summary.md", _markdown(table, f"Sweep {man.get('name', '')}", info))
     files.append(rdir / "summary.md")
     if len(df) == 0:
         return files
@@ -264,7 +332,8 @@ def write_report(out: str | Path, *, metric: str = "shape_error") -> list[Path]:
         others = [b for b in axes if b != a and 1 < df[b].nunique() <= 10]
         other = others[0] if others else None
         p = rdir / f"{_safe(metric)}_vs_{_safe(a)}.png"
-        files.append(atomic_write(p, lambda tmp, a=a, o=other: _plot_metric_vs(df, a, o, metric, tmp)))
+        files.append(atomic_write(
+            p, lambda tmp, a=a, o=other: _plot_metric_vs(df, a, o, metric, tmp)))
     for a in axes:
         p = rdir / f"success_by_{_safe(a)}.png"
         files.append(atomic_write(p, lambda tmp, a=a: _plot_success_by(df, a, tmp)))
@@ -274,7 +343,8 @@ def write_report(out: str | Path, *, metric: str = "shape_error") -> list[Path]:
     if not axes:
         p = rdir / f"{_safe(metric)}_hist.png"
         files.append(atomic_write(p, lambda tmp: _hist(df, metric, tmp)))
-    _write_text(rdir / "report.json", json.dumps({"files": [f.name for f in files], "metric": metric}) + "\n")
+    index = {"files": [f.name for f in files], "metric": metric}
+    write_text(rdir / "report.json", json.dumps(index) + "\n")
     return files
 
 

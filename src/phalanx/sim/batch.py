@@ -1,0 +1,206 @@
+"""Batches of runs as transformations of the one loop (:mod:`phalanx.sim.loop`).
+
+A batch has a leading axis B on every leaf of the System (or on those that differ
+between members), on ``plant0`` (B, N, 5) and on the keys (B, ...). Two layouts:
+
+- ``vmap``: :func:`jax.vmap` of :func:`phalanx.sim.loop.simulate`;
+- lanes (CPU, from :data:`LANES_MIN_BATCH` members): the per-member step
+  (:func:`phalanx.sim.field.advance`) transformed by :mod:`phalanx.sim._fast.lanes` so
+  that the members lie on the minor axis of every array (XLA then vectorises across
+  members), run by the same record loop and divergence test as a single run
+  (:func:`phalanx.sim.loop.record_loop`, :func:`phalanx.sim.loop.accept` with a trailing
+  batch axis). Same results as vmap to round-off.
+
+With several CPU devices (``configure_xla_cpu(devices=n)`` before JAX starts) a batch
+that divides evenly is split over them, one part per device.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from phalanx.sim import field, loop
+from phalanx.sim._fast import lanes
+from phalanx.sim.types import Features, SimConfig, System, Trajectory
+
+# below this many members a batch runs with vmap: lanes are slower for tiny batches
+LANES_MIN_BATCH = 8
+
+
+def simulate_vmap(system: System, plant0: Array, keys: Array, cfg: SimConfig) -> Trajectory:
+    """:func:`phalanx.sim.loop.simulate` of every member, with ``jax.vmap``."""
+    return jax.vmap(lambda s, p, k: loop.simulate(s, p, k, cfg))(system, plant0, keys)
+
+
+def lanes_supported(features: Features, cfg: SimConfig) -> bool:
+    """Whether a batch with these features can run on lanes: random inputs that can be
+    drawn ahead (noise with the known Sensing, random disturbances) or none; on CPU."""
+    return (cfg.lanes and (not features.noise or features.noise_draws)
+            and jax.default_backend() == "cpu")
+
+
+def lane_flags(system: System) -> tuple[bool, ...] | None:
+    """Per leaf of a batched System: does it differ between members? None if traced."""
+    flags = []
+    for leaf in jax.tree.leaves(system):
+        if isinstance(leaf, jax.core.Tracer):
+            return None
+        a = np.asarray(leaf)
+        flags.append(bool(a.ndim == 0 or not np.array_equal(a, a[:1].repeat(a.shape[0], 0),
+                                                             equal_nan=True)))
+    return tuple(flags)
+
+
+def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
+                   features: Features, flags: tuple[bool, ...]) -> Trajectory:
+    """A batch run with the members on the minor axis of every array.
+
+    Parameters
+    ----------
+    leaves, tree : the System's flat leaves and structure; a leaf flagged in ``flags``
+        carries a leading batch axis B, the others are one member's (shared by all). The
+        System is rebuilt only with one member's leaves.
+    plant0 : (B, N, 5) initial states.
+    keys : (B, ...) one PRNG key per member.
+    cfg, features : static settings and the loop's features.
+
+    Returns
+    -------
+    The batch's Trajectory (leading axis B), as :func:`simulate_vmap` gives it.
+    """
+    cfg = cfg._replace(features=features)
+    mode = field.mode_of(cfg, features, "lanes")
+    B = plant0.shape[0]
+    dtype = plant0.dtype
+    random = features.noise or features.random_disturbance
+    leaf_axes = [0 if f else None for f in flags]
+    member = [jax.ShapeDtypeStruct(x.shape[1:] if f else x.shape, x.dtype)
+              for x, f in zip(leaves, flags)]
+    lane_leaves = [jnp.moveaxis(x, 0, -1) if f and x.ndim else x for x, f in zip(leaves, flags)]
+
+    def per_member(fn, *rest_axes):
+        """vmap of fn(system, *rest) over the members, the System rebuilt inside."""
+        return jax.vmap(lambda lv, *r: fn(jax.tree.unflatten(tree, lv), *r),
+                        in_axes=(leaf_axes,) + rest_axes)
+
+    def to_lanes(x):
+        return jnp.moveaxis(x, 0, -1)
+
+    def from_lanes(x):
+        return jnp.moveaxis(x, -1, 0)
+
+    c0 = per_member(lambda s, p, k: loop.init(s, p, k, cfg), 0, 0)(leaves, plant0, keys)
+    carry = c0._replace(t=c0.t[0], step=c0.step[0], plant=to_lanes(c0.plant),
+                        cstate=jax.tree.map(to_lanes, c0.cstate))
+
+    def draw(c, m):
+        """The random inputs of m steps from c's step for every member: leaves (m, ..., B)."""
+        d = per_member(lambda sm, k: field.draw_steps(sm, mode, k, c.step, c.t, m, cfg.dt,
+                                                      dtype), 0)(leaves, c.key)
+        return jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), d)
+
+    member_drawn = None
+    if random:
+        shapes = jax.eval_shape(lambda: draw(carry, 1))
+        member_drawn = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:-1], x.dtype),
+                                    shapes)
+    member_cs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), c0.cstate)
+
+    def member_advance(s_leaves, t, plant, cstate, drawn):
+        s = jax.tree.unflatten(tree, s_leaves)
+        noise, d = field.step_inputs(s, mode, None, None, t, dtype, drawn)
+        return field.advance(s, mode, cfg, t, plant, cstate, noise, d)
+
+    advance = lanes.lane_function(
+        member_advance,
+        (member, jax.ShapeDtypeStruct((), dtype), jax.ShapeDtypeStruct(plant0.shape[1:], dtype),
+         member_cs, member_drawn),
+        (list(flags), False, True, jax.tree.map(lambda _: True, member_cs),
+         jax.tree.map(lambda _: True, member_drawn)), B,
+    )
+
+    def step_recorded(c, drawn):
+        plant, cstate, rec = advance((lane_leaves, c.t, c.plant, c.cstate, drawn))
+        return loop.accept(c, plant, cstate, cfg, lane_axis=True), (c.t, c.plant) + rec
+
+    n_rec = cfg.n_records
+    rec_shapes = jax.eval_shape(
+        lambda c: step_recorded(c, None if not random else jax.tree.map(
+            lambda x: x[0], draw(c, 1)))[1], carry)
+    bufs = jax.tree.map(lambda s: jnp.zeros((n_rec + 1,) + s.shape, s.dtype), rec_shapes)
+    carry, bufs = loop.record_loop(cfg, n_rec, carry, bufs, step_recorded,
+                                   lambda c, dr: step_recorded(c, dr)[0],
+                                   draw if random else None, final=not random)
+    if random:  # the final state's record
+        _, rec = step_recorded(carry, jax.tree.map(lambda x: x[0], draw(carry, 1)))
+        bufs = jax.tree.map(lambda b, r: b.at[n_rec].set(r), bufs, rec)
+    t = jnp.broadcast_to(bufs[0], (B,) + bufs[0].shape)
+    bufs = (t,) + jax.tree.map(from_lanes, bufs[1:])  # (B, R, ...)
+    carry = carry._replace(cstate=jax.tree.map(from_lanes, carry.cstate))
+    pot = per_member(lambda s, p: loop.record_potentials(s, p, mode._replace(layout="vmap")),
+                     0)(leaves, bufs[1])
+    return loop.trajectory(bufs, carry, features, pot)
+
+
+_lanes_jit = jax.jit(simulate_lanes, static_argnames=("tree", "cfg", "features", "flags"))
+
+
+def lanes_call(system: System, plant0, keys, cfg: SimConfig, features: Features, flags):
+    """:func:`simulate_lanes` compiled, split over the CPU devices when there are several
+    (each device runs its share of the members on its own lanes). Raises
+    :class:`~phalanx.sim._fast.lanes.NotLaneable` where the step has no lanes rule."""
+    devices = jax.devices()
+    B = int(np.shape(plant0)[0])
+    if len(devices) < 2 or B % len(devices):
+        leaves, tree = jax.tree.flatten(system)
+        return _lanes_jit(leaves, tree, plant0, keys, cfg=cfg, features=features, flags=flags)
+    return _lanes_sharded(cfg, features, flags, len(devices))(system, plant0, keys)
+
+
+@functools.lru_cache(maxsize=64)
+def _lanes_sharded(cfg: SimConfig, features: Features, flags, n_devices: int):
+    """The lanes simulator with the batch split over the first n CPU devices (shard_map)."""
+    from jax.sharding import Mesh, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()[:n_devices]), ("batch",))
+
+    def run(system, plant0, keys):
+        tree = jax.tree.structure(system)
+        spec = jax.tree.unflatten(tree, [PartitionSpec("batch") if f else PartitionSpec()
+                                         for f in flags])
+
+        def part(s, p, k):
+            leaves, tr = jax.tree.flatten(s)
+            return simulate_lanes(leaves, tr, p, k, cfg, features, flags)
+
+        inner = jax.shard_map(
+            part, mesh=mesh, in_specs=(spec, PartitionSpec("batch"), PartitionSpec("batch")),
+            out_specs=PartitionSpec("batch"), check_vma=False,
+        )
+        return inner(system, plant0, keys)
+
+    return jax.jit(run)
+
+
+def split_over_devices(tree):
+    """Place a batch (leading axis B on every leaf) across the CPU devices, B / n each.
+
+    With one device, a batch that does not divide evenly, or traced inputs, the tree is
+    returned as it is.
+    """
+    devices = jax.devices()
+    leaves = jax.tree.leaves(tree)
+    if len(devices) < 2 or not leaves or any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return tree
+    b = np.shape(leaves[0])[0] if np.ndim(leaves[0]) else 0
+    if b == 0 or b % len(devices) or any(np.ndim(x) == 0 or np.shape(x)[0] != b for x in leaves):
+        return tree
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+    return jax.device_put(tree, sharding)

@@ -1,0 +1,91 @@
+"""Compiled runs: :func:`simulate_jit` (one run) and :func:`simulate_batch` (a batch).
+
+Each looks at the concrete System before compiling and leaves out what the run does not
+use (:class:`~phalanx.sim.types.Features`, kept in ``cfg.features``): no PRNG work without
+noise or random disturbances, no actuator model for ideal actuators, no failure masks
+without failures. One compilation per shapes, config and features. Their ``.lower``
+compiles the general loop (valid for any data of the same shapes) unless the config
+carries features.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from phalanx.sim import batch, loop
+from phalanx.sim._fast import lanes
+from phalanx.sim.types import ALL_FEATURES, Features, SimConfig
+
+
+def _with_features(cfg: SimConfig, system, features: Features | None) -> SimConfig:
+    if features is not None:
+        return cfg._replace(features=features)
+    if cfg.features is not None:
+        return cfg
+    return cfg._replace(features=loop.system_features(system))
+
+
+class _Compiled:
+    """A jitted simulator that specialises on the features of its (concrete) System."""
+
+    def __init__(self, fn, doc: str, batched: bool):
+        self._jit = jax.jit(fn, static_argnames=("cfg",))
+        self._batched = batched
+        self._not_laneable: set = set()
+        self.__doc__ = doc
+        self.__name__ = fn.__name__
+
+    def __call__(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
+        cfg = _with_features(cfg, system, features).check()
+        if not self._batched:
+            return self._jit(system, plant0, keys, cfg=cfg)
+        if batch.lanes_supported(cfg.features, cfg) and np.shape(plant0)[0] >= batch.LANES_MIN_BATCH:
+            out = self._lanes(system, plant0, keys, cfg)
+            if out is not None:
+                return out
+        system, plant0, keys = batch.split_over_devices((system, plant0, keys))
+        return self._jit(system, plant0, keys, cfg=cfg)
+
+    def _lanes(self, system, plant0, keys, cfg: SimConfig):
+        """The batch on lanes, or None where that path cannot run it."""
+        flags = batch.lane_flags(system)
+        if flags is None:
+            return None
+        leaves, tree = jax.tree.flatten(system)
+        key = (tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
+               np.shape(plant0), cfg, flags)
+        if key in self._not_laneable:
+            return None
+        shared = jax.tree.unflatten(
+            tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags)])
+        try:
+            return batch.lanes_call(shared, plant0, keys, cfg, cfg.features, flags)
+        except lanes.NotLaneable:
+            self._not_laneable.add(key)
+            return None
+
+    def lower(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
+        """``jax.jit(...).lower`` of the general loop (or of ``features``/``cfg.features``)."""
+        if features is None:
+            features = cfg.features or ALL_FEATURES
+        return self._jit.lower(system, plant0, keys, cfg=cfg._replace(features=features))
+
+
+simulate_jit = _Compiled(
+    loop.simulate,
+    """Compiled :func:`phalanx.sim.simulate`: ``simulate_jit(system, plant0, key, cfg,
+    features=None)``; the features are found from ``system`` when neither ``features`` nor
+    ``cfg.features`` gives them.""",
+    batched=False,
+)
+
+simulate_batch = _Compiled(
+    batch.simulate_vmap,
+    """A batch of runs in one compiled call: every leaf of ``system``, ``plant0`` (B, N, 5)
+    and ``keys`` (B, ...) carries a leading batch axis B; each member has its own status.
+    ``simulate_batch(system, plant0, keys, cfg, features=None)``; the features are those any
+    member needs. Runs on lanes where it can (:mod:`phalanx.sim.batch`), split over the CPU
+    devices when there are several.""",
+    batched=True,
+)

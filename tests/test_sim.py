@@ -1,0 +1,143 @@
+"""The loop's public API: init, step, run; resuming, batching, differentiating.
+
+Checks: a run of 3000 steps ends where three runs of 1000 from the returned carries end
+(with measurement noise: the draws follow the step index); ``step`` is one step of ``run``;
+vmap of ``run`` is the runs one by one; ``jax.grad`` through ``run`` matches central finite
+differences, with respect to the initial state and to a floating leaf of the System.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phalanx
+from phalanx import sim
+from phalanx.config.scenario import build
+
+
+def _built(**changes):
+    d = phalanx.load_scenario("examples/paper/example1.toml").model_dump()
+    for section, values in changes.items():
+        d.setdefault(section, {}).update(values)
+    return build(phalanx.scenario_from_dict(d))
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    return _built(sensing={"snr_db": 20.0}, simulation={"duration": 30.0})
+
+
+_run = jax.jit(sim.run, static_argnames=("cfg", "steps"))
+_init = jax.jit(sim.init, static_argnames=("cfg",))
+
+
+@pytest.mark.parametrize("loop", ["continuous", "sampled"])
+def test_three_runs_of_1000_steps_end_where_one_run_of_3000_ends(noisy, loop):
+    b = noisy
+    cfg = b.cfg._replace(loop=loop, record_every=10)
+    c0 = _init(b.system, b.plant0, b.key, cfg=cfg)
+    whole, traj = _run(b.system, c0, cfg=cfg, steps=3000)
+    c = c0
+    parts = []
+    for _ in range(3):
+        c, t = _run(b.system, c, cfg=cfg, steps=1000)
+        parts.append(t)
+    assert int(whole.step) == int(c.step) == 3000
+    for name in ("t", "plant", "status", "t_fail", "robot_fail"):
+        np.testing.assert_allclose(np.asarray(getattr(c, name)), np.asarray(getattr(whole, name)),
+                                   rtol=0, atol=1e-12, err_msg=name)
+    for a, w in zip(jax.tree.leaves(c.cstate), jax.tree.leaves(whole.cstate)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(w), rtol=0, atol=1e-12)
+    # the records: each part's last record is the next part's first
+    joined = np.concatenate([np.asarray(p.plant)[:-1] for p in parts[:-1]]
+                            + [np.asarray(parts[-1].plant)])
+    assert joined.shape == np.asarray(traj.plant).shape == (301, 6, 5)
+    np.testing.assert_allclose(joined, np.asarray(traj.plant), rtol=0, atol=1e-12)
+    # the noise is really there (the runs differ from a noise-free one)
+    clean = _run(b.system, c0, cfg=cfg._replace(features=sim.system_features(
+        b.system._replace(sensing=b.system.sensing._replace(
+            noise_scale=jnp.zeros_like(b.system.sensing.noise_scale))))), steps=1000)[0]
+    assert np.max(np.abs(np.asarray(clean.plant) - np.asarray(parts[0].plant[-1]))) > 1e-6
+
+
+def test_step_is_one_step_of_run(noisy):
+    b = noisy
+    cfg = b.cfg
+    c = _init(b.system, b.plant0, b.key, cfg=cfg)
+    stepped = jax.jit(sim.step, static_argnames="cfg")
+    for _ in range(3):
+        c = stepped(b.system, c, cfg=cfg)
+    ran, traj = _run(b.system, _init(b.system, b.plant0, b.key, cfg=cfg), cfg=cfg, steps=3)
+    np.testing.assert_allclose(np.asarray(c.plant), np.asarray(ran.plant), rtol=0, atol=1e-13)
+    assert float(c.t) == pytest.approx(3 * cfg.dt) and int(c.step) == 3
+    np.testing.assert_allclose(np.asarray(traj.t), [0.0, cfg.dt, 2 * cfg.dt, 3 * cfg.dt])
+
+
+def test_run_refuses_a_step_count_that_is_not_a_multiple_of_record_every(noisy):
+    cfg = noisy.cfg._replace(record_every=10)
+    c = _init(noisy.system, noisy.plant0, noisy.key, cfg=cfg)
+    with pytest.raises(ValueError, match="steps=15: use a non-negative multiple of record_every"):
+        sim.run(noisy.system, c, cfg, 15)
+
+
+def test_vmap_of_run_is_each_run_alone(noisy):
+    b = noisy
+    cfg = b.cfg._replace(record_every=50)
+    rng = np.random.default_rng(7)
+    plant0s = jnp.asarray(np.asarray(b.plant0)[None] + 0.05 * rng.standard_normal((3, 6, 5)))
+    keys = jax.vmap(lambda i: jax.random.fold_in(b.key, i))(jnp.arange(3))
+
+    def one(p, k):
+        return sim.run(b.system, sim.init(b.system, p, k, cfg), cfg, 500)[0].plant
+
+    batched = jax.jit(jax.vmap(one))(plant0s, keys)
+    for i in range(3):
+        alone = jax.jit(one)(plant0s[i], keys[i])
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(alone), rtol=0, atol=1e-11)
+
+
+# --- gradients -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def clean():
+    return _built(simulation={"duration": 1.0})
+
+
+def _final_potential(system, plant0, key, cfg, steps):
+    carry, traj = sim.run(system, sim.init(system, plant0, key, cfg), cfg, steps)
+    return traj.potential[-1]
+
+
+@pytest.mark.parametrize("features", ["found", "all"])
+def test_gradient_of_final_potential_matches_finite_differences(clean, features):
+    """d F(z(T)) / d plant0 and d F(z(T)) / d m (the robots' masses, a System leaf), against
+    central differences of the same discrete map. With ``features="all"`` the System's
+    event, noise and actuator parts are in the loop (as when the System is traced)."""
+    b = clean
+    feats = sim.system_features(b.system) if features == "found" else sim.ALL_FEATURES
+    cfg = b.cfg._replace(record_every=25, features=feats)
+    steps = 100  # 1 s of Example I: the formation is still far from its shape
+    f = jax.jit(lambda s, p: _final_potential(s, p, b.key, cfg, steps))
+    g_plant, g_sys = jax.jit(jax.grad(lambda s, p: _final_potential(s, p, b.key, cfg, steps),
+                                      argnums=(1, 0)))(b.system, b.plant0)
+    assert np.all(np.isfinite(np.asarray(g_plant)))
+    eps = 1e-6
+    p0 = np.asarray(b.plant0)
+    for i, j in [(0, 0), (2, 1), (4, 2), (1, 3), (5, 4)]:
+        e = np.zeros_like(p0)
+        e[i, j] = eps
+        fd = (float(f(b.system, jnp.asarray(p0 + e))) - float(f(b.system, jnp.asarray(p0 - e)))) / (2 * eps)
+        assert float(g_plant[i, j]) == pytest.approx(fd, rel=1e-5, abs=1e-9), (i, j)
+    m = np.asarray(b.system.robots.m)
+    for i in (0, 3):
+        e = np.zeros_like(m)
+        e[i] = eps
+
+        def with_m(mm):
+            return b.system._replace(robots=b.system.robots._replace(m=jnp.asarray(mm)))
+
+        fd = (float(f(with_m(m + e), b.plant0)) - float(f(with_m(m - e), b.plant0))) / (2 * eps)
+        assert float(g_sys.robots.m[i]) == pytest.approx(fd, rel=1e-5, abs=1e-9), i
+    assert abs(float(g_sys.robots.m[0])) > 1e-8  # the mass matters to F(T) at all
