@@ -33,10 +33,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# phalanx.sim.core sets XLA_FLAGS on import: before anything runs on JAX's backend.
-import phalanx.sim.core as sim
-from phalanx.model.actuators import ideal_actuators
+import phalanx.sim as sim
+
+# phalanx's XLA:CPU options, before anything runs on JAX's backend (as the command line)
+sim.configure_xla_cpu()
 from phalanx.controllers import FeedbackLinearization
+from phalanx.model.actuators import ideal_actuators
 from phalanx.model.events import no_disturbance, no_failures
 from phalanx.model.formations import (
     distance_table,
@@ -141,7 +143,8 @@ def example2_or_skip():
 
         return build_example2()
     except Exception as e:  # noqa: BLE001 - not written yet, or its scenario support missing
-        msg = f"example2 skipped: the adaptive fuzzy controller is not usable yet ({type(e).__name__}: {e})"
+        msg = ("example2 skipped: the adaptive fuzzy controller is not usable yet "
+               f"({type(e).__name__}: {e})")
         log(msg)
         NOTES["example2"] = msg
         return None
@@ -174,7 +177,8 @@ def final_shape_error(plant, L, target):
 
 
 def bench_example1(args):
-    """Example I, 30 s at 0.01 s, continuous loop: phalanx (compiled) and the C loop, alternately."""
+    """Example I, 30 s at 0.01 s, continuous loop: phalanx (compiled) and the C loop,
+    alternately."""
     system, plant0 = build_example1()
     cfg = sim.SimConfig(dt=DT, n_records=STEPS)
     key = jax.random.PRNGKey(0)
@@ -183,8 +187,10 @@ def bench_example1(args):
     except (OSError, RuntimeError, subprocess.CalledProcessError) as e:
         NOTES["example1_c_loop_s"] = f"C loop not built ({e}): no comparison"
         log(NOTES["example1_c_loop_s"])
-        ts = timed(lambda: block(sim.simulate_jit(system, plant0, key, cfg)), 10 if args.quick else 40, 3)
-        put("example1_steady_s", ts, "s", "one 30 s run after compilation (simulate_jit), wall clock")
+        ts = timed(lambda: block(sim.simulate_jit(system, plant0, key, cfg)),
+                   10 if args.quick else 40, 3)
+        put("example1_steady_s", ts, "s",
+            "one 30 s run after compilation (simulate_jit), wall clock")
         return
     rec_plant = np.empty((STEPS + 1, 6, 5))
     rec_u = np.empty((STEPS + 1, 6, 2))
@@ -219,14 +225,15 @@ def bench_example1(args):
         cp.append(c1 - c0)
         cc.append(c2 - c1)
     put("example1_steady_s", tp, "s", "one 30 s run after compilation (simulate_jit), wall clock")
-    put("example1_c_loop_s", tc, "s", "the same maths as a plain C loop (gcc -O2), same process, wall")
+    put("example1_c_loop_s", tc, "s",
+        "the same maths as a plain C loop (gcc -O2), same process, wall")
     put("example1_steady_cpu_s", cp, "s", "CPU time of the process for one run (all threads)")
     put("example1_c_loop_cpu_s", cc, "s", "CPU time of one C run")
     put("example1_vs_c_ratio", float(np.median(cp) / np.median(cc)), "x",
         "CPU time, phalanx / C (target <= 2); wall-clock time is skewed by other processes")
     put("example1_vs_c_ratio_wall", float(np.median(tp) / np.median(tc)), "x",
         "wall clock, phalanx / C")
-    put("example1_vs_c_ratio_per_pair", [a / b for a, b in zip(cp, cc)], "x",
+    put("example1_vs_c_ratio_per_pair", [a / b for a, b in zip(cp, cc, strict=True)], "x",
         "CPU-time ratio of each alternate pair")
     put("example1_robot_steps_per_s", 6 * STEPS / float(np.median(tp)), "robot-steps/s")
     put("example1_us_per_step", 1e6 * float(np.median(cp)) / STEPS, "us", "CPU time per step")
@@ -235,7 +242,8 @@ def bench_example1(args):
 COLD_SCRIPT = r"""
 import time
 t0 = time.perf_counter()
-import phalanx.sim.core as sim
+import phalanx.sim as sim
+sim.configure_xla_cpu()
 import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp, numpy as np
@@ -245,7 +253,8 @@ from phalanx.model.events import no_disturbance, no_failures
 from phalanx.model.formations import distance_table, polynomial_formation, regular_polygon
 from phalanx.model.robots import RobotParams
 from phalanx.model.sensing import sensing_from_snr
-P = np.array([[0.6, -0.8, 0.3], [0.9, 0.4, 2.0], [-1.0, 1.0, -0.8], [-0.5, -0.2, 1.2], [0.1, 0.9, -2.5], [-0.7, -0.9, 0.5]])
+P = np.array([[0.6, -0.8, 0.3], [0.9, 0.4, 2.0], [-1.0, 1.0, -0.8],
+              [-0.5, -0.2, 1.2], [0.1, 0.9, -2.5], [-0.7, -0.9, 0.5]])
 o = jnp.ones(6)
 rob = RobotParams(0.2 * o, 1.0 * o, 0.1 * o)
 system = sim.System(rob, polynomial_formation(distance_table(regular_polygon(6))),
@@ -282,8 +291,8 @@ def bench_cold(args):
     put("example1_cold_s", wall, "s", "new process: Python start, import, compile, one run")
     put("example1_cold_in_process_s", inner, "s", "the same from the first import on")
     with tempfile.TemporaryDirectory() as cache:
-        subprocess.run([sys.executable, "-c", COLD_SCRIPT], capture_output=True, env=_cold_env(cache),
-                       cwd=ROOT, check=True)
+        subprocess.run([sys.executable, "-c", COLD_SCRIPT], capture_output=True,
+                       env=_cold_env(cache), cwd=ROOT, check=True)
         cached = []
         for _ in range(reps):
             t0 = time.perf_counter()
@@ -370,12 +379,15 @@ def _batch_throughput(system, plant_b, cfg, sizes, reps, label):
         out = block(sim.simulate_batch(sb, p0, keys, cfg))
         first = time.perf_counter() - t0
         r = reps if b < 1024 else max(1, reps // 2)
-        ts = timed(lambda sb=sb, p0=p0, keys=keys: block(sim.simulate_batch(sb, p0, keys, cfg)), r, 0)
+        ts = timed(lambda sb=sb, p0=p0, keys=keys: block(sim.simulate_batch(sb, p0, keys, cfg)),
+                   r, 0)
         rate = b * 6 * cfg.n_steps / float(np.median(ts))
         ok = int(np.sum(np.asarray(out.status) == 0))
-        table[str(b)] = {"s": float(np.median(ts)), "robot_steps_per_s": rate, "first_call_s": first, "ok": ok}
+        table[str(b)] = {"s": float(np.median(ts)), "robot_steps_per_s": rate,
+                         "first_call_s": first, "ok": ok}
         SPREAD[f"{label}_batch{b}_s"] = summary(ts)
-        log(f"  {label} batch {b:5d}: {np.median(ts):8.3f} s  {rate / 1e6:7.2f} M robot-steps/s  ({ok}/{b} ok)")
+        log(f"  {label} batch {b:5d}: {np.median(ts):8.3f} s  "
+            f"{rate / 1e6:7.2f} M robot-steps/s  ({ok}/{b} ok)")
         if rate > best[0]:
             best = (rate, b)
     return table, best
@@ -384,7 +396,7 @@ def _batch_throughput(system, plant_b, cfg, sizes, reps, label):
 BATCH2_SCRIPT = r"""
 import json, sys
 sys.path.insert(0, {here!r})
-import phalanx.sim.core as sim
+import phalanx.sim as sim
 sim.configure_xla_cpu(devices=2)
 import run as bench
 import jax
@@ -398,21 +410,8 @@ def batch_two_devices(sizes, reps):
     system, _ = build_example1()
     plant_b = _batch_poses(max(sizes))
     table, best = _batch_throughput(system, plant_b, BATCH_CFG, sizes, reps, "example1_2dev")
-    return {"table": table, "best": best, "spread": {k: v for k, v in SPREAD.items() if "2dev" in k}}
-
-
-class _vmap_path:
-    """simulate_batch with the lanes path switched off (PHALANX_LANES=0): plain vmap."""
-
-    def __enter__(self):
-        self.old = os.environ.get("PHALANX_LANES")
-        os.environ["PHALANX_LANES"] = "0"
-
-    def __exit__(self, *exc):
-        if self.old is None:
-            os.environ.pop("PHALANX_LANES", None)
-        else:
-            os.environ["PHALANX_LANES"] = self.old
+    return {"table": table, "best": best,
+            "spread": {k: v for k, v in SPREAD.items() if "2dev" in k}}
 
 
 def _sizes(text, default):
@@ -431,13 +430,13 @@ def bench_batch(args):
     put("batch_best_size", b)
     FIGURES["example1_batch_table"] = table
     # the same with vmap (batch on the leading axis), the path before lanes, in this run
-    with _vmap_path():
-        vsizes = [x for x in sizes if x <= 1024]
-        vtable, (vrate, vb) = _batch_throughput(system, plant_b, BATCH_CFG, vsizes, reps,
-                                                "example1_vmap")
+    vsizes = [x for x in sizes if x <= 1024]
+    vtable, (vrate, vb) = _batch_throughput(system, plant_b, BATCH_CFG._replace(lanes=False),
+                                            vsizes, reps, "example1_vmap")
     put("batch_vmap_robot_steps_per_s", vrate, "robot-steps/s",
-        f"Example I, best batch ({vb}), one device, vmap (PHALANX_LANES=0)")
-    put("lanes_speedup_vs_vmap", rate / vrate, "x", "best lanes batch / best vmap batch, one device")
+        f"Example I, best batch ({vb}), one device, vmap (SimConfig.lanes = False)")
+    put("lanes_speedup_vs_vmap", rate / vrate, "x",
+        "best lanes batch / best vmap batch, one device")
     FIGURES["example1_batch_vmap_table"] = vtable
     # the same split over two CPU devices (one per core), in a process that has two
     if jax.default_backend() != "cpu":
@@ -468,9 +467,12 @@ def bench_batch(args):
     system2, plant0, _, cfg2 = ex
     cfg2 = cfg2._replace(n_records=30, record_every=100)
     sizes2 = [s for s in sizes if s <= args.example2_max_batch]
-    p2 = np.asarray(plant0)[None] + (_batch_poses(max(sizes2)) - np.concatenate([PAPER_POSES, np.zeros((6, 2))], 1)[None])
+    p2 = np.asarray(plant0)[None] + (
+        _batch_poses(max(sizes2)) - np.concatenate([PAPER_POSES, np.zeros((6, 2))], 1)[None]
+    )
     table2, (rate2, b2) = _batch_throughput(system2, p2, cfg2, sizes2, reps, "example2")
-    put("example2_batch_robot_steps_per_s", rate2, "robot-steps/s", f"Example II, best batch ({b2})")
+    put("example2_batch_robot_steps_per_s", rate2, "robot-steps/s",
+        f"Example II, best batch ({b2})")
     FIGURES["example2_batch_table"] = table2
 
 
@@ -505,8 +507,10 @@ def _start(points, seed, spread):
 
 def bench_scaling(args):
     """Time per step against N: all pairs (N^2) and a sparse k-neighbour graph (N k)."""
-    dense_ns = _sizes(args.dense_sizes, [6, 16, 64, 256, 1024] if args.quick else [6, 16, 64, 256, 1024, 4096])
-    sparse_ns = _sizes(args.sparse_sizes, [100, 1000, 10000] if args.quick else [100, 1000, 10000, 100000])
+    dense_ns = _sizes(args.dense_sizes,
+                      [6, 16, 64, 256, 1024] if args.quick else [6, 16, 64, 256, 1024, 4096])
+    sparse_ns = _sizes(args.sparse_sizes,
+                       [100, 1000, 10000] if args.quick else [100, 1000, 10000, 100000])
     k = 6
     reps = 3
     dense = {}
@@ -526,7 +530,8 @@ def bench_scaling(args):
         t = _per_step(_system_for(form, n), _start(pts, 0, 0.1), steps, reps)
         sparse[str(n)] = float(np.median(t))
         SPREAD[f"scaling_sparse_{n}_s_per_step"] = summary(t)
-        log(f"  sparse N = {n:6d}: {np.median(t) * 1e6:10.1f} us per step (k = {k}, padded degree {form.degree})")
+        log(f"  sparse N = {n:6d}: {np.median(t) * 1e6:10.1f} us per step "
+            f"(k = {k}, padded degree {form.degree})")
     FIGURES["scaling_dense_s_per_step"] = dense
     FIGURES["scaling_sparse_s_per_step"] = sparse
     big_d = [n for n in dense_ns if n >= 256]
@@ -552,8 +557,8 @@ def bench_scaling(args):
     put("sparse_convergence_potential_ratio", float(pot[-1] / pot[0]), "",
         f"F(30 s) / F(0), lattice of {n} robots, knn k = {k}, start within +-0.15 m of the shape")
     put("sparse_convergence_edge_error_m", edge_err, "m", "largest |edge length - target| at 30 s")
-    put("sparse_convergence_shape_error_m", final_shape_error(tr.plant[-1], system.robots.L, pts), "m",
-        "largest |d_ij - target| over all pairs at 30 s")
+    put("sparse_convergence_shape_error_m", final_shape_error(tr.plant[-1], system.robots.L, pts),
+        "m", "largest |d_ij - target| over all pairs at 30 s")
     put("sparse_convergence_status", int(tr.status))
 
 
@@ -567,7 +572,8 @@ def bench_numpy(args):
     if "example1_steady_s" not in FIGURES:
         system, plant0 = build_example1()
         cfg = sim.SimConfig(dt=DT, n_records=STEPS)
-        ts = timed(lambda: block(sim.simulate_jit(system, plant0, jax.random.PRNGKey(0), cfg)), 10, 3)
+        ts = timed(lambda: block(sim.simulate_jit(system, plant0, jax.random.PRNGKey(0), cfg)),
+                   10, 3)
         put("example1_steady_s", ts, "s", "one 30 s run after compilation (simulate_jit)")
     put("speedup_vs_numpy", float(np.median(tn)) / FIGURES["example1_steady_s"], "x")
     _, _, f_np = numpy_loop.run(STEPS, DT)
@@ -661,7 +667,9 @@ def print_table(fig):
             print(f"\n{k}:")
             for kk, vv in v.items():
                 if isinstance(vv, dict):
-                    print(f"  {kk:>8}: " + ", ".join(f"{a} {b:.4g}" if isinstance(b, float) else f"{a} {b}" for a, b in vv.items()))
+                    print(f"  {kk:>8}: " + ", ".join(
+                        f"{a} {b:.4g}" if isinstance(b, float) else f"{a} {b}"
+                        for a, b in vv.items()))
                 else:
                     print(f"  {kk:>8}: {vv:.4g}")
     for k, v in NOTES.items():

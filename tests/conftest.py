@@ -10,6 +10,11 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from phalanx.sim import configure_xla_cpu  # noqa: E402
+
+# the tests configure their process as the command line does: XLA:CPU options before the
+# backend starts (importing phalanx sets none), float64
+configure_xla_cpu()
 jax.config.update("jax_enable_x64", True)
 
 PAPER_POSES = np.array(

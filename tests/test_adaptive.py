@@ -1,17 +1,14 @@
-"""Adaptive fuzzy H-infinity controller (31), (42)-(44): laws by hand, projection, Examples II/III."""
+"""Adaptive fuzzy H-infinity controller (31), (42)-(44): laws by hand, projection, Examples
+II/III."""
 
 import dataclasses
 import os
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phalanx.model.actuators import ideal_actuators
 from phalanx.controllers.adaptive_fuzzy import (
     AdaptiveFuzzy,
     AdaptiveState,
@@ -27,13 +24,16 @@ from phalanx.controllers.adaptive_fuzzy import (
 )
 from phalanx.controllers.base import Signals
 from phalanx.controllers.feedback_linearization import ErrorState
+from phalanx.model.actuators import ideal_actuators
 from phalanx.model.events import Failures, no_disturbance, no_failures
 from phalanx.model.formations import distance_table, polynomial_formation, regular_polygon
 from phalanx.model.fuzzy import basis_matrix, paper_g_basis
 from phalanx.model.lookahead import input_matrix
 from phalanx.model.robots import RobotParams
 from phalanx.model.sensing import Measurement, sensing_from_snr, true_measurement
-from phalanx.sim.core import SimConfig, System, simulate_jit
+from phalanx.sim import SimConfig, System, simulate_jit
+
+jax.config.update("jax_enable_x64", True)
 
 PI = np.pi
 POSES = np.array([[0.6, -0.8, 0.3], [0.9, 0.4, 2.0], [-1.0, 1.0, -0.8],
@@ -95,7 +95,8 @@ def one_robot_case():
     L = 0.1
     omega = (-zd[0] * np.sin(th) + zd[1] * np.cos(th)) / L
     meas = Measurement(z=jnp.asarray(z[None]), zdot=jnp.asarray(zd[None]), theta=jnp.array([th]),
-                       v=jnp.array([zd[0] * np.cos(th) + zd[1] * np.sin(th)]), omega=jnp.array([omega]))
+                       v=jnp.array([zd[0] * np.cos(th) + zd[1] * np.sin(th)]),
+                       omega=jnp.array([omega]))
     sig = Signals(f=jnp.array([[0.1, -0.2]]), fdot=jnp.array([[0.3, 0.1]]))
     integral = np.array([0.01, 0.02])
     return meas, sig, integral, (z, zd, th)

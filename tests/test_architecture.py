@@ -126,7 +126,8 @@ def test_the_checker_sees_a_cycle_and_an_upward_import():
     assert _layer("phalanx.model.robots") < _layer("phalanx.sim.loop") < _layer("phalanx.cli.app")
 
 
-@pytest.mark.parametrize("module", ["phalanx", "phalanx.sim", "phalanx.model.formations"])
+@pytest.mark.parametrize("module", ["phalanx", "phalanx.sim", "phalanx.sim.compiled",
+                                    "phalanx.runner", "phalanx.cli.app", "phalanx.studies.sweep"])
 def test_import_changes_nothing_global(module):
     import os
     import subprocess

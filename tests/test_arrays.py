@@ -7,7 +7,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import phalanx.sim.core  # noqa: F401 - sets its XLA options before the backend starts
 from phalanx.arrays import const, full, prng_key
 from phalanx.config.scenario import build, load_scenario
 
@@ -58,13 +57,13 @@ def test_the_listener_sees_compilations():
 
 
 def test_const_and_full_match_jnp_and_compile_nothing():
-    cases = [(0.37, jnp.float64), ([1.0, 2.5], jnp.float32), (np.arange(6.0).reshape(2, 3), jnp.float64),
-             (3, jnp.int32), (np.inf, jnp.float64)]
+    cases = [(0.37, jnp.float64), ([1.0, 2.5], jnp.float32),
+             (np.arange(6.0).reshape(2, 3), jnp.float64), (3, jnp.int32), (np.inf, jnp.float64)]
     with compilations() as seen:
         got = [const(x, d) for x, d in cases] + [full((7,), -1.25, jnp.float32)]
     assert seen == []
     want = [jnp.asarray(x, d) for x, d in cases] + [jnp.full((7,), -1.25, jnp.float32)]
-    for g, w in zip(got, want):
+    for g, w in zip(got, want, strict=True):
         assert g.dtype == w.dtype and g.shape == w.shape and g.weak_type == w.weak_type
         np.testing.assert_array_equal(g, w)
 

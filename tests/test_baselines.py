@@ -1,13 +1,14 @@
 """Baseline controllers, robot presets and the wheel mapping: physics checks."""
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from phalanx.config.controllers import parse_controller
+from phalanx.config.scenario import build, scenario_from_dict
+from phalanx.controllers.fuzzy_smc import FuzzySMC, rule_strengths, swarm_inputs
+from phalanx.controllers.kinematic import limit_velocity
 from phalanx.model.actuators import (
     Actuators,
     apply_actuators,
@@ -16,13 +17,11 @@ from phalanx.model.actuators import (
     wheel_speeds,
     wheel_torques,
 )
-from phalanx.controllers.fuzzy_smc import FuzzySMC, rule_strengths, swarm_inputs
-from phalanx.controllers.kinematic import limit_velocity
-from phalanx.config.controllers import parse_controller
 from phalanx.model.robots import PRESETS, unicycle_dynamics
-from phalanx.config.scenario import build, scenario_from_dict
 from phalanx.model.sensing import true_measurement
-from phalanx.sim.core import simulate_jit
+from phalanx.sim import simulate_jit
+
+jax.config.update("jax_enable_x64", True)
 
 # Shared by test_compare.py (same settings, so compiled loops are reused in one session).
 DURATION, DT, RECORD = 6.0, 0.01, 10
@@ -63,12 +62,14 @@ def test_baseline_converges_to_the_hexagon(kind):
 
 def test_pd_gradient_is_passive_with_a_wrong_model():
     """V = 1/2 (m/m_hat) v^2 + 1/2 (J L^2/J_hat) w^2 + k_p F never increases (any m_hat, J_hat)."""
-    ctrl = {"kind": "pd_gradient", "kp": 15.0, "kd": 15.0, "model": {"m_error": 1.0, "J_error": -0.5}}
+    ctrl = {"kind": "pd_gradient", "kp": 15.0, "kd": 15.0,
+            "model": {"m_error": 1.0, "J_error": -0.5}}
     _, tr = run(hexagon_scenario(ctrl))
     m, J, L = 0.2, 1.0, 0.1
     m_hat, J_hat = 0.4, 0.5
     plant = np.asarray(tr.plant)
-    V = (0.5 * (m / m_hat) * plant[..., 3] ** 2 + 0.5 * (J * L**2 / J_hat) * plant[..., 4] ** 2).sum(1)
+    V = (0.5 * (m / m_hat) * plant[..., 3] ** 2
+         + 0.5 * (J * L**2 / J_hat) * plant[..., 4] ** 2).sum(1)
     V = V + 15.0 * np.asarray(tr.potential)
     assert np.all(np.diff(V) <= 1e-9 * V[0]), np.max(np.diff(V))
     assert V[-1] < 1e-4 * V[0]
@@ -103,7 +104,10 @@ def test_kinematic_limits_keep_curvature_and_bounds():
     w = jnp.array([2.0, 10.0, -0.1, 0.0])
     p = PRESETS["turtlebot3_burger"]
     n = 4
-    full = lambda x: jnp.full((n,), x)
+
+    def full(x):
+        return jnp.full((n,), x)
+
     lv, lw = limit_velocity(v, w, full(p.max_speed), full(p.max_turn_rate), full(p.wheel_radius),
                             full(p.track), full(p.max_wheel_speed))
     assert np.all(np.abs(lv) <= p.max_speed + 1e-12)
@@ -127,7 +131,10 @@ def test_kinematic_config_takes_preset_limits():
 
 def _wheeled(n, preset="turtlebot3_burger", envelope=True):
     p = PRESETS[preset]
-    f = lambda x: jnp.full((n,), x, jnp.float64)
+
+    def f(x):
+        return jnp.full((n,), x, jnp.float64)
+
     inf = f(jnp.inf)
     return p, Actuators(inf, inf, f(0.0), f(0.0), f(p.wheel_radius), f(p.track),
                         f(p.max_wheel_torque), f(p.max_wheel_speed) if envelope else None)

@@ -4,15 +4,14 @@ to their single runs."""
 import copy
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
 import numpy as np
 import pytest
 
 import phalanx
-from phalanx.studies import batch
 from phalanx.config.scenario import build, scenario_from_dict
+from phalanx.studies import batch
+
+jax.config.update("jax_enable_x64", True)
 
 SMALL = {
     "name": "small",
@@ -70,7 +69,7 @@ def test_lane_batch_matches_single_runs(batch_and_singles, lane_batch):
     assert metrics[2]["diverged"] and metrics[2]["status"] != "ok"
     assert singles[2]["divergence"]["time_s"] == metrics[2]["divergence"]["time_s"]
     keys = ("final_potential", "shape_error", "min_distance", "peak_force", "control_effort")
-    for i, (m, s) in enumerate(zip(metrics, singles)):
+    for i, (m, s) in enumerate(zip(metrics, singles, strict=True)):
         assert m["diverged"] == s["diverged"]
         if i == 2:
             continue
@@ -96,7 +95,7 @@ def test_diverging_member_is_marked_alone(batch_and_singles):
 def test_members_match_their_single_runs(batch_and_singles):
     _, metrics, _, singles, _ = batch_and_singles
     keys = ("final_potential", "shape_error", "min_distance", "peak_force", "control_effort")
-    for m, s in zip(metrics, singles):
+    for m, s in zip(metrics, singles, strict=True):
         assert m["diverged"] == s["diverged"]
         for k in keys:
             assert m[k] == pytest.approx(s[k], rel=1e-9, abs=1e-12), k

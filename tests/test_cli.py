@@ -9,7 +9,8 @@ EX1 = Path("examples/paper/example1.toml").read_text()
 
 
 def phalanx(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "phalanx.cli.app", *args], capture_output=True, text=True, cwd=cwd)
+    return subprocess.run([sys.executable, "-m", "phalanx.cli.app", *args], capture_output=True,
+                          text=True, cwd=cwd)
 
 
 def test_run_writes_result_metrics_and_figures(tmp_path):
@@ -32,7 +33,8 @@ def test_run_writes_result_metrics_and_figures(tmp_path):
 def test_reproduce_writes_summary(tmp_path):
     ex = tmp_path / "examples"
     ex.mkdir()
-    (ex / "short.toml").write_text(EX1.replace("duration = 30.0", "duration = 2.0").replace('name = "example1"', 'name = "short"'))
+    (ex / "short.toml").write_text(EX1.replace("duration = 30.0", "duration = 2.0")
+                                   .replace('name = "example1"', 'name = "short"'))
     out = tmp_path / "rep"
     r = phalanx("reproduce", "--examples", str(ex), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
@@ -45,8 +47,9 @@ def test_reproduce_writes_summary(tmp_path):
 
 def test_divergence_writes_files_and_exits_3(tmp_path):
     text = EX1.replace("dt = 0.01", "dt = 0.05").replace("duration = 30.0", "duration = 5.0")
-    for a, b in (("[0.6, -0.8", "[2.0, -2.0"), ("[0.9, 0.4", "[1.8, 1.9"), ("[-1.0, 1.0", "[-2.0, 2.0"),
-                 ("[0.1, 0.9", "[0.1, 1.9"), ("[-0.7, -0.9", "[-1.9, -1.9")):
+    for a, b in (("[0.6, -0.8", "[2.0, -2.0"), ("[0.9, 0.4", "[1.8, 1.9"),
+                 ("[-1.0, 1.0", "[-2.0, 2.0"), ("[0.1, 0.9", "[0.1, 1.9"),
+                 ("[-0.7, -0.9", "[-1.9, -1.9")):
         text = text.replace(a, b)
     p = tmp_path / "div.toml"
     p.write_text(text)

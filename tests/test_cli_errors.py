@@ -11,14 +11,13 @@ from importlib.resources import files
 from pathlib import Path
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
 import pytest
 
 import phalanx
 from phalanx.cli.app import main
 from phalanx.config.scenario import load_scenario_dict
+
+jax.config.update("jax_enable_x64", True)
 
 EXAMPLE1 = files("phalanx") / "paper_examples" / "example1.toml"
 
@@ -81,7 +80,8 @@ def test_output_folder_errors(tmp_path, blocker, result_file, capsys):
     assert_user_error(capsys, "run", EXAMPLE1, "--out", blocker, says="--out")
     assert_user_error(capsys, "reproduce", "--out", blocker / "sub", says="--out")
     assert_user_error(capsys, "plot", result_file, "--out", blocker / "figs", says="--out")
-    assert_user_error(capsys, "animate", result_file, "--out", blocker / "x" / "a.gif", says="--out")
+    assert_user_error(capsys, "animate", result_file, "--out", blocker / "x" / "a.gif",
+                      says="--out")
 
 
 def test_result_file_errors(tmp_path, result_file, capsys):
@@ -111,11 +111,16 @@ def test_bad_options(tmp_path, result_file, capsys):
     assert_user_error(capsys, "nosuchcommand", says="no such command")
     assert_user_error(capsys, "plot", result_file, "--format", "gif", says="--format")
     assert_user_error(capsys, "plot", result_file, "--figure", "nosuch", says="--figure nosuch")
-    assert_user_error(capsys, "animate", result_file, "--out", tmp_path / "a.avi", says=".gif or .mp4")
-    assert_user_error(capsys, "animate", result_file, "--out", tmp_path / "a.gif", "--fps", "0", says="fps")
-    assert_user_error(capsys, "animate", result_file, "--out", tmp_path / "a.gif", "--fps", "fast", says="--fps")
-    assert_user_error(capsys, "animate", result_file, "--out", tmp_path / "a.gif", "--size", "8", says="size")
-    assert_user_error(capsys, "animate", result_file, "--out", tmp_path / "a.gif", "--until", "-3", says="until")
+    assert_user_error(capsys, "animate", result_file, "--out", tmp_path / "a.avi",
+                      says=".gif or .mp4")
+    assert_user_error(capsys, "animate", result_file, "--out", tmp_path / "a.gif", "--fps", "0",
+                      says="fps")
+    assert_user_error(capsys, "animate", result_file, "--out", tmp_path / "a.gif", "--fps", "fast",
+                      says="--fps")
+    assert_user_error(capsys, "animate", result_file, "--out", tmp_path / "a.gif", "--size", "8",
+                      says="size")
+    assert_user_error(capsys, "animate", result_file, "--out", tmp_path / "a.gif", "--until", "-3",
+                      says="until")
     assert_user_error(capsys, "reproduce", "--examples", tmp_path / "none", says="--examples")
     (tmp_path / "empty").mkdir()
     assert_user_error(capsys, "reproduce", "--examples", tmp_path / "empty", says="no .toml")
@@ -139,7 +144,8 @@ def _script():
 
 
 def test_installed_script_one_line_and_debug(tmp_path):
-    r = subprocess.run([*_script(), "animate", str(tmp_path / "missing.nc")], capture_output=True, text=True, check=False)
+    r = subprocess.run([*_script(), "animate", str(tmp_path / "missing.nc")], capture_output=True,
+                       text=True, check=False)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.strip().count("\n") == 0 and r.stderr.startswith("error: ")
     r = subprocess.run([*_script(), "--debug", "animate", str(tmp_path / "missing.nc")],

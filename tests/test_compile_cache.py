@@ -13,7 +13,8 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper" / "examp
 
 def _run(out: Path, env: dict) -> tuple[dict, str]:
     r = subprocess.run(
-        [sys.executable, "-m", "phalanx.cli.app", "run", str(EXAMPLE), "-q", "--json", "-o", str(out)],
+        [sys.executable, "-m", "phalanx.cli.app", "run", str(EXAMPLE), "-q", "--json",
+         "-o", str(out)],
         capture_output=True, text=True, env=env, check=False,
     )
     assert r.returncode == 0, r.stderr
@@ -27,9 +28,9 @@ def test_second_run_uses_the_cache_and_gives_the_same_result(tmp_path):
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     first, log1 = _run(tmp_path / "a", env)
     assert any(cache.iterdir()), "the first run wrote no cache entry"
-    assert "cache hit for 'jit__single'" not in log1
+    assert "cache hit for 'jit_simulate'" not in log1
     second, log2 = _run(tmp_path / "b", env)
-    assert "cache hit for 'jit__single'" in log2  # the simulation loop was not compiled again
+    assert "cache hit for 'jit_simulate'" in log2  # the simulation loop was not compiled again
     for key in ("final_potential", "shape_error", "settling_time_s", "min_distance"):
         assert first[key] == second[key], key
 
@@ -40,8 +41,11 @@ def test_switched_off_and_users_own_cache_respected(tmp_path):
 
     assert Settings.from_env({"PHALANX_COMPILE_CACHE": "0"}).compile_cache is None
     assert compile_cache.enable(None) is None
-    users = Settings.from_env({"PHALANX_COMPILE_CACHE": "1", "JAX_COMPILATION_CACHE_DIR": str(tmp_path)})
+    users = Settings.from_env({"PHALANX_COMPILE_CACHE": "1",
+                               "JAX_COMPILATION_CACHE_DIR": str(tmp_path)})
     assert users.compile_cache is None  # the user's setting wins
     assert users.jax_variables == {"JAX_COMPILATION_CACHE_DIR"}
-    assert Settings.from_env({"PHALANX_CACHE_DIR": str(tmp_path / "c")}).compile_cache == tmp_path / "c"
-    assert compile_cache.cache_dir({"XDG_CACHE_HOME": str(tmp_path / "x")}) == tmp_path / "x" / "phalanx" / "jax"
+    own = Settings.from_env({"PHALANX_CACHE_DIR": str(tmp_path / "c")})
+    assert own.compile_cache == tmp_path / "c"
+    xdg = compile_cache.cache_dir({"XDG_CACHE_HOME": str(tmp_path / "x")})
+    assert xdg == tmp_path / "x" / "phalanx" / "jax"

@@ -56,9 +56,11 @@ def test_potential_zero_at_target_and_invariant():
     a = 0.83
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     moved = z @ rot.T + np.array([3.0, -1.0])
-    np.testing.assert_allclose(form.potential(jnp.asarray(moved)), form.potential(jnp.asarray(z)), rtol=1e-12)
+    np.testing.assert_allclose(form.potential(jnp.asarray(moved)), form.potential(jnp.asarray(z)),
+                               rtol=1e-12)
     # sum of gradients vanishes: translation invariance
-    np.testing.assert_allclose(np.sum(np.asarray(form.gradient(jnp.asarray(z))), axis=0), 0.0, atol=1e-10)
+    np.testing.assert_allclose(np.sum(np.asarray(form.gradient(jnp.asarray(z))), axis=0), 0.0,
+                               atol=1e-10)
 
 
 def test_literal_table1_minimum_is_a_smaller_hexagon():
@@ -89,7 +91,7 @@ def test_user_potential_through_autodiff():
     user = PotentialFormation(fn=fn, params=poly.d, target_distance=poly.target_distance)
     z = jnp.asarray(RNG.normal(size=(5, 2)))
     zd = jnp.asarray(RNG.normal(size=(5, 2)))
-    for a, b in zip(user.gradient_rate(z, zd), poly.gradient_rate(z, zd)):
+    for a, b in zip(user.gradient_rate(z, zd), poly.gradient_rate(z, zd), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11)
 
 

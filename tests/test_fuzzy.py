@@ -1,9 +1,6 @@
 """Fuzzy basis functions: Table 2 memberships, Table 3 rule bases, normalisation, validation."""
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -22,6 +19,8 @@ from phalanx.model.fuzzy import (
     uniform_angle_basis,
     validate_basis,
 )
+
+jax.config.update("jax_enable_x64", True)
 
 PI = np.pi
 

@@ -6,11 +6,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phalanx.controllers.adaptive_fuzzy import approximation_error, optimal_parameters
 from phalanx.analysis.hinf import hinf_criterion
-from phalanx.runner import metrics_of, simulate_built
 from phalanx.config.scenario import build, load_scenario, scenario_from_dict
+from phalanx.controllers.adaptive_fuzzy import approximation_error, optimal_parameters
 from phalanx.model.sensing import true_measurement
+from phalanx.runner import metrics_of, simulate_built
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,8 @@ def test_w_prime_matches_equations_34_41(short_example2):
         meas = true_measurement(jnp.asarray(traj.plant[k]), rob.L)
         w = approximation_error(ps, gs, meas, traj.u_cmd[k], traj.d[k], rob.m, rob.J, rob.L,
                                 h_basis=ctrl.h_basis, g_basis=ctrl.g_basis)
-        np.testing.assert_allclose(h["w_prime"][k], np.asarray(w), rtol=1e-7, atol=1e-7 * (1 + np.abs(w).max()))
+        np.testing.assert_allclose(h["w_prime"][k], np.asarray(w), rtol=1e-7,
+                                   atol=1e-7 * (1 + np.abs(w).max()))
 
 
 def test_criterion_sides_are_consistent(short_example2):

@@ -1,4 +1,5 @@
-"""Batches on lanes (phalanx.sim._fast.lanes) against vmap, and the float64 sin/cos of phalanx.sim._fast.fastmath."""
+"""Batches on lanes (phalanx.sim._fast.lanes) against vmap, and the float64 sin/cos of
+phalanx.sim._fast.fastmath."""
 
 from __future__ import annotations
 
@@ -9,10 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import phalanx.sim.core as sim
-from phalanx.sim._fast import fastmath
-from phalanx.sim._fast import lanes
+import phalanx.sim as sim
 from phalanx.config.scenario import build, load_scenario
+from phalanx.sim import batch as sim_batch
+from phalanx.sim._fast import fastmath, lanes
 
 EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples", "paper")
 
@@ -66,7 +67,8 @@ def _member_fn(a, m, k):
     r = jnp.transpose(g)[1:3].reshape(-1)
     s = jnp.where(r > 0, r, -2.0 * r) + jnp.max(g, axis=0).sum()
     t = jax.lax.dynamic_slice_in_dim(z, 1, 3, axis=0)
-    return s, jnp.sum(t * t, axis=1), jnp.argmax(g, axis=1), jnp.take(z, jnp.array([2, 0, 1]), axis=0)
+    return (s, jnp.sum(t * t, axis=1), jnp.argmax(g, axis=1),
+            jnp.take(z, jnp.array([2, 0, 1]), axis=0))
 
 
 def test_lane_eval_matches_vmap():
@@ -80,7 +82,7 @@ def test_lane_eval_matches_vmap():
               jax.ShapeDtypeStruct((N,), k.dtype))
     g = lanes.lane_function(_member_fn, member, (True, False, True), B)
     got = g((jnp.moveaxis(a, 0, -1), m, jnp.moveaxis(k, 0, -1)))
-    for w, o in zip(want, got):
+    for w, o in zip(want, got, strict=True):
         np.testing.assert_allclose(np.moveaxis(np.asarray(o), -1, 0), np.asarray(w), rtol=1e-13,
                                    atol=1e-13)
 
@@ -118,12 +120,13 @@ def _example1_batch(B, seed=0, vary_params=True):
 def _both(sb, pb, cfg):
     keys = jax.random.split(jax.random.PRNGKey(0), pb.shape[0])
     feats = sim.system_features(sb)
-    assert sim._lanes_supported(feats)
-    flags = sim._lane_flags(sb)
+    assert sim_batch.lanes_supported(feats, cfg)
+    flags = sim_batch.lane_flags(sb)
     leaves, tree = jax.tree.flatten(sb)
-    shared = jax.tree.unflatten(tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags)])
-    got = sim._lanes_call(shared, pb, keys, cfg, feats, flags)
-    want = sim.simulate_batch._jit(sb, pb, keys, cfg=cfg, features=feats)  # the vmap path
+    shared = jax.tree.unflatten(
+        tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags, strict=True)])
+    got = sim_batch.lanes_call(shared, pb, keys, cfg, feats, flags)
+    want = sim.simulate_batch._jit(sb, pb, keys, cfg=cfg._replace(features=feats))  # vmap
     return got, want
 
 
@@ -137,9 +140,9 @@ def test_lanes_batch_matches_vmap(loop):
         g, w = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
         assert g.shape == w.shape, name
         np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-11, err_msg=name)
-    for g, w in zip(jax.tree.leaves(got.aux), jax.tree.leaves(want.aux)):
+    for g, w in zip(jax.tree.leaves(got.aux), jax.tree.leaves(want.aux), strict=True):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-9, atol=1e-10)
-    for g, w in zip(jax.tree.leaves(got.cstate), jax.tree.leaves(want.cstate)):
+    for g, w in zip(jax.tree.leaves(got.cstate), jax.tree.leaves(want.cstate), strict=True):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-9, atol=1e-11)
     # and the runs did something: the formation error fell by orders of magnitude
     pot = np.asarray(got.potential)
@@ -168,7 +171,7 @@ def test_lanes_noise_and_random_disturbance_match_vmap():
 
 
 def _lane_flags_true(sb):
-    return [f for f in sim._lane_flags(sb) if f]
+    return [f for f in sim_batch.lane_flags(sb) if f]
 
 
 def test_lanes_divergence_matches_vmap():
@@ -232,7 +235,6 @@ def test_simulate_batch_falls_back_where_lanes_cannot_run(monkeypatch):
     sim.simulate_batch._not_laneable.clear()
     out = sim.simulate_batch(sb, pb, keys, cfg)
     assert len(sim.simulate_batch._not_laneable) == 1  # lanes tried, refused, vmap ran it
-    monkeypatch.setenv("PHALANX_LANES", "0")
-    ref = sim.simulate_batch(sb, pb, keys, cfg)
+    ref = sim.simulate_batch(sb, pb, keys, cfg._replace(lanes=False))
     np.testing.assert_array_equal(np.asarray(out.plant), np.asarray(ref.plant))
     assert np.all(np.asarray(out.status) == sim.STATUS_OK)

@@ -43,7 +43,7 @@ def test_split_balances_costs_and_keeps_order():
         assert sorted(map(repr, (p for g in groups for p in g))) == sorted(map(repr, pieces))
         for g in groups:
             assert g == [p for p in pieces if p in g]  # in the given order
-        total = [l0 + sum(rw.cost(p) for p in g) for l0, g in zip(loads, groups)]
+        total = [l0 + sum(rw.cost(p) for p in g) for l0, g in zip(loads, groups, strict=True)]
         # longest-first greedy: every side ends within the largest piece of the least loaded
         assert max(total) - min(total) <= max(rw.cost(p) for p in pieces) + 1e-12
     _, remote = rw.split(pieces, [rw.cost(NetCDF()), 0.0])
@@ -149,7 +149,8 @@ def test_a_failed_piece_is_redone_and_its_error_raised(tmp_path):
     with pytest.raises(ValueError, match="no_such_figure"):
         outputs.write_outputs(result, outputs.OutputPlan((bad,)), tmp_path)
     errors = {}
-    outputs.write_outputs(result, outputs.OutputPlan((bad, Figure("inputs"))), tmp_path, errors=errors)
+    plan = outputs.OutputPlan((bad, Figure("inputs")))
+    outputs.write_outputs(result, plan, tmp_path, errors=errors)
     assert set(errors) == {bad} and (tmp_path / "inputs.png").exists()
 
 
@@ -179,7 +180,8 @@ def test_pieces_follow_the_outputs_asked_for():
     from phalanx.config.scenario import Outputs
 
     assert plan_outputs(Outputs(plots=False, report=False)).pieces == (Metrics(), NetCDF())
-    assert plan_outputs(Outputs(plots=False, report=True, animation=True), source="a.toml").pieces == (
+    no_plots = plan_outputs(Outputs(plots=False, report=True, animation=True), source="a.toml")
+    assert no_plots.pieces == (
         Metrics(), NetCDF(), Animation(), ReportAnimation(), Report(None, "a.toml"))
     plan = plan_outputs(Outputs(report=False), fmt="svg")
     assert plan.files == ("metrics.json", "result.nc", *(f"{n}.svg" for n in FIGURE_NAMES))

@@ -20,14 +20,13 @@ import warnings
 from importlib.resources import files
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
 import pytest
 
 import phalanx
 from phalanx.cli.app import main, run_to_folder
 from phalanx.config.scenario import load_scenario_dict
+
+jax.config.update("jax_enable_x64", True)
 
 EXAMPLE1 = files("phalanx") / "paper_examples" / "example1.toml"
 FLAGS = [
@@ -73,7 +72,8 @@ class Chromium:
             "--remote-debugging-pipe", "about:blank", f"3<&{r_in} 4>&{w_out} {r_in}<&- {w_out}>&-",
         ])
         with warnings.catch_warnings():  # JAX warns on any fork; this is fork + exec
-            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called",
+                                    category=RuntimeWarning)
             self.proc = self._spawn(cmd, r_in, w_out)
         os.close(r_in)
         os.close(w_out)
@@ -134,7 +134,8 @@ class Chromium:
 
     def _wait_event(self, method, session):
         deadline = time.monotonic() + self.timeout
-        while not any(e.get("method") == method and e.get("sessionId") == session for e in self.events):
+        while not any(e.get("method") == method and e.get("sessionId") == session
+                      for e in self.events):
             self.events.append(self._recv(deadline))
 
     def open(self, url, expression):
@@ -155,8 +156,10 @@ class Chromium:
             p = e.get("params", {})
             if e.get("sessionId") != s:
                 continue
-            if e.get("method") == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
-                errors.append("console: " + " ".join(str(a.get("value", a.get("description"))) for a in p["args"]))
+            if (e.get("method") == "Runtime.consoleAPICalled"
+                    and p.get("type") in ("error", "assert")):
+                errors.append("console: " + " ".join(str(a.get("value", a.get("description")))
+                                                     for a in p["args"]))
             elif e.get("method") == "Runtime.exceptionThrown":
                 errors.append("exception: " + json.dumps(p.get("exceptionDetails", {}))[:300])
             elif e.get("method") == "Log.entryAdded" and p["entry"].get("level") == "error":
@@ -224,7 +227,8 @@ def test_report_renders_in_chromium(run_folder, chromium):
     assert "console.error('injected')" in value["text"]
     assert "folder with <b>tags</b>/scenario.toml" in value["text"]
     for words in ("Metrics", "final potential F", "Scenario as run", "Versions", "Fig. 3",
-                  "the potential is stabilised in less than 20 s", "reproduced", phalanx.__version__):
+                  "the potential is stabilised in less than 20 s", "reproduced",
+                  phalanx.__version__):
         assert words in value["text"], words
 
 
@@ -246,7 +250,8 @@ def test_scenario_as_run_loads_back(run_folder):
 def test_reproduce_writes_one_report_with_the_paper_claims(tmp_path, chromium, capsys):
     ex = tmp_path / "examples"
     ex.mkdir()
-    (ex / "example1.toml").write_text(EXAMPLE1.read_text().replace("duration = 30.0", "duration = 2.0"))
+    (ex / "example1.toml").write_text(
+        EXAMPLE1.read_text().replace("duration = 30.0", "duration = 2.0"))
     out = tmp_path / "rep"
     try:
         main(["reproduce", "--examples", str(ex), "--out", str(out), "--json"])
@@ -271,8 +276,10 @@ def test_reproduce_writes_one_report_with_the_paper_claims(tmp_path, chromium, c
 def test_browser_check_catches_errors(chromium, tmp_path):
     """The check itself: a page with a broken image and a console error fails it."""
     bad = tmp_path / "bad.html"
-    bad.write_text("<html><body><img src='missing.png'><script>console.error('boom')</script></body></html>")
-    value, errors = chromium.open(bad.as_uri(), PAGE_STATE.replace("document.querySelector('h1').textContent", "''"))
+    bad.write_text("<html><body><img src='missing.png'>"
+                   "<script>console.error('boom')</script></body></html>")
+    value, errors = chromium.open(
+        bad.as_uri(), PAGE_STATE.replace("document.querySelector('h1').textContent", "''"))
     assert any("boom" in e for e in errors) and any("missing.png" in e for e in errors)
     assert value["images"][0]["w"] == 0
 
@@ -290,11 +297,13 @@ def test_paper_claims_of_the_three_examples():
     assert paper_claim_for({"name": "mine"}) is None
     t = np.linspace(0, 40, 401)
     f = 50 * np.exp(-t / 3)
-    assert potential_settling_time(t, f) == pytest.approx(13.9, abs=0.11)  # 1 % of the range: 3 ln 100 = 13.8
+    # 1 % of the range: 3 ln 100 = 13.8
+    assert potential_settling_time(t, f) == pytest.approx(13.9, abs=0.11)
     n = 6
     ds = xr.Dataset(
         {"potential": (("time",), f), "shape_error": (("time",), f / 1e3),
-         "x": (("time", "robot"), np.zeros((len(t), n))), "y": (("time", "robot"), np.zeros((len(t), n))),
+         "x": (("time", "robot"), np.zeros((len(t), n))),
+         "y": (("time", "robot"), np.zeros((len(t), n))),
          "fail_time": (("robot",), np.array([np.inf, np.inf, 0.0, np.inf, np.inf, np.inf]))},
         coords={"time": t, "robot": np.arange(1, n + 1)},
         attrs={"scenario": json.dumps({"name": "example3", "sensing": {"snr_db": 20.0}}),

@@ -1,14 +1,13 @@
 """The Riccati-like equation (45): CARE and Lyapunov cases, checks and error messages."""
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
 import numpy as np
 import pytest
 from scipy import linalg
 
 from phalanx.model.riccati import btp, error_matrices, riccati_residual, solve_riccati
+
+jax.config.update("jax_enable_x64", True)
 
 
 def test_error_matrices_are_the_kronecker_products():
@@ -85,7 +84,8 @@ def test_errors_name_the_value_and_the_fix():
     Qa[0, 1] = 0.3
     _one_line(lambda: solve_riccati(Q=Qa), "not symmetric", "(Q + Q^T)/2")
     _one_line(lambda: solve_riccati(Q=np.eye(3)), "shape (3, 3)", "(4, 4)")
-    _one_line(lambda: solve_riccati(Q=np.zeros((4, 4))), "not positive definite", "Q positive definite")
+    _one_line(lambda: solve_riccati(Q=np.zeros((4, 4))), "not positive definite",
+              "Q positive definite")
     _one_line(lambda: solve_riccati(k1=-1.0), "k1=-1", "positive")
     _one_line(lambda: solve_riccati(r=float("nan")), "r=nan", "finite")
 

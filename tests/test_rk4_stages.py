@@ -9,9 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import phalanx.sim.core as sim
-from phalanx.runner import once, simulate_built
+import phalanx.sim as sim
 from phalanx.config.scenario import build, load_scenario
+from phalanx.runner import once, simulate_built
+from phalanx.sim import rk4
 
 
 def test_looped_step_is_rk4_on_a_linear_system():
@@ -34,7 +35,7 @@ def test_looped_step_is_rk4_on_a_linear_system():
         return total
 
     k1, _ = field(0.0, y)
-    for step in (sim._rk4_from_k1, sim._rk4_from_k1_looped):
+    for step in (rk4.rk4_from_k1, rk4.rk4_from_k1_looped):
         got = jax.jit(lambda y, k1, f=step: f(field, 0.0, y, h, k1))(y, k1)
         np.testing.assert_allclose(got[0], taylor(A, y[0]), rtol=1e-14, atol=1e-14)
         np.testing.assert_allclose(got[1], taylor(B, y[1]), rtol=1e-14, atol=1e-14)
@@ -50,7 +51,7 @@ def test_looped_stages_see_the_stage_times():
     y = jnp.zeros(1)
     k1, _ = field(t, y)
     want = ((t + h) ** 4 - t**4) / 4
-    for step in (sim._rk4_from_k1, sim._rk4_from_k1_looped):
+    for step in (rk4.rk4_from_k1, rk4.rk4_from_k1_looped):
         got = step(field, jnp.asarray(t), y, jnp.asarray(h), k1)
         np.testing.assert_allclose(got, [want], rtol=1e-14)
 
@@ -66,7 +67,7 @@ def test_looped_runs_match_unrolled_runs(name, seconds):
     np.testing.assert_allclose(b.plant, a.plant, rtol=0, atol=1e-12)
     np.testing.assert_allclose(b.u_cmd, a.u_cmd, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(b.potential, a.potential, rtol=1e-9, atol=1e-18)
-    for x, y in zip(jax.tree.leaves(b.cstate), jax.tree.leaves(a.cstate)):
+    for x, y in zip(jax.tree.leaves(b.cstate), jax.tree.leaves(a.cstate), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12)
     assert int(a.status) == int(b.status) == 0
 

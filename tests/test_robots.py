@@ -15,10 +15,11 @@ from phalanx.model.lookahead import (
     lookahead_velocity,
 )
 from phalanx.model.robots import unicycle_dynamics, wrap_angle
-from phalanx.sim.core import rk4_step
+from phalanx.sim import rk4_step
 
 RNG = np.random.default_rng(1234)
-STATES = [jnp.asarray(np.r_[RNG.normal(size=2), RNG.uniform(-np.pi, np.pi), RNG.normal(size=2)]) for _ in range(8)]
+STATES = [jnp.asarray(np.r_[RNG.normal(size=2), RNG.uniform(-np.pi, np.pi), RNG.normal(size=2)])
+          for _ in range(8)]
 m, J, L = 0.2, 1.0, 0.1
 
 
@@ -42,13 +43,15 @@ def test_determinant_is_constant_and_nonzero():
     dets = jax.vmap(lambda t: jnp.linalg.det(input_matrix(t, m, J, L)))(th)
     np.testing.assert_allclose(dets, L / (m * J), rtol=1e-12)
     for t in th[::10]:
-        np.testing.assert_allclose(input_matrix_inverse(t, m, J, L) @ input_matrix(t, m, J, L), np.eye(2), atol=1e-12)
+        np.testing.assert_allclose(input_matrix_inverse(t, m, J, L) @ input_matrix(t, m, J, L),
+                                   np.eye(2), atol=1e-12)
 
 
 def test_printed_gamma_is_singular_at_quarter_pi():
     """The paper's printed sign (13) gives det = -L cos(2 theta)/(m J): zero at pi/4."""
     th = np.pi / 4
-    printed = np.array([[np.cos(th) / m, -L * np.sin(th) / J], [np.sin(th) / m, -L * np.cos(th) / J]])
+    printed = np.array([[np.cos(th) / m, -L * np.sin(th) / J],
+                        [np.sin(th) / m, -L * np.cos(th) / J]])
     assert abs(np.linalg.det(printed)) < 1e-12
     assert abs(np.linalg.det(np.asarray(input_matrix(th, m, J, L)))) > 0.1
 

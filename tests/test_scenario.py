@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from phalanx.errors import ScenarioError
 from phalanx.config.scenario import load_scenario
+from phalanx.errors import ScenarioError
 
 EX1 = Path("examples/paper/example1.toml").read_text()
 
@@ -19,7 +19,8 @@ def write(tmp_path, text, name="s.toml"):
 
 
 CASES = {
-    "unknown key": (EX1.replace("[robots]\n", "[robots]\ncolour = 'red'\n"), "unknown key 'robots.colour'"),
+    "unknown key": (EX1.replace("[robots]\n", "[robots]\ncolour = 'red'\n"),
+                    "unknown key 'robots.colour'"),
     "negative mass": (EX1.replace("m = 0.2", "m = -0.2"), "robots.m"),
     "L zero": (EX1.replace("L = 0.1", "L = 0.0"), "robots.L"),
     "zero step": (EX1.replace("dt = 0.01", "dt = 0.0"), "simulation.dt"),
@@ -37,8 +38,9 @@ CASES = {
                     '[1,1,1,0,1,1],[1,1,1,1,0,1],[2,1,1,1,1,0]]'),
         "not symmetric",
     ),
-    "wrong pose count": (EX1.replace("count = 6", "count = 7"), "poses for count = 7"),
-    "unknown controller": (EX1.replace('kind = "feedback_linearization"', 'kind = "magic"'), "controller.kind"),
+    "wrong pose count": (EX1.replace("count = 6", "count = 7"), "poses for robots.count = 7"),
+    "unknown controller": (EX1.replace('kind = "feedback_linearization"', 'kind = "magic"'),
+                           "controller.kind"),
     "negative gain": (EX1.replace("k1 = 15.0", "k1 = -15.0"), "controller.k1"),
     "failure of missing robot": (EX1 + "\n[[failures]]\nrobot = 9\n", "robot = 9"),
 }
@@ -68,13 +70,14 @@ def test_example_file_is_valid():
 @pytest.mark.parametrize("case", ["negative mass", "bad toml", "empty file"])
 def test_cli_validate_exit_code_and_no_traceback(tmp_path, case):
     p = write(tmp_path, CASES[case][0])
-    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "validate", str(p)], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "validate", str(p)],
+                       capture_output=True, text=True)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_cli_missing_file_exit_code(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "run", str(tmp_path / "x.toml"), "--out", str(tmp_path)],
-                       capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "phalanx.cli.app", "run", str(tmp_path / "x.toml"),
+                        "--out", str(tmp_path)], capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "no such file" in r.stderr

@@ -14,13 +14,15 @@ def test_measured_snr_matches_the_setting(snr_db):
     n, k = 6, 400
     L = jnp.full(n, 0.1)
     plants = jnp.asarray(np.concatenate(
-        [rng.uniform(-1, 1, (k, n, 2)), rng.uniform(-np.pi, np.pi, (k, n, 1)), rng.normal(0, 0.3, (k, n, 2))], axis=2))
+        [rng.uniform(-1, 1, (k, n, 2)), rng.uniform(-np.pi, np.pi, (k, n, 1)),
+         rng.normal(0, 0.3, (k, n, 2))], axis=2))
     keys = jax.random.split(jax.random.PRNGKey(0), k)
     sensing = sensing_from_snr(snr_db)
     true = jax.vmap(lambda p: true_measurement(p, L))(plants)
     noisy = jax.jit(jax.vmap(lambda p, key: measure(p, L, sensing, key)))(plants, keys)
     for a, b in ((true.z, noisy.z), (true.zdot, noisy.zdot)):
-        snr = 10 * np.log10(np.mean(np.asarray(a) ** 2) / np.mean((np.asarray(b) - np.asarray(a)) ** 2))
+        snr = 10 * np.log10(np.mean(np.asarray(a) ** 2)
+                            / np.mean((np.asarray(b) - np.asarray(a)) ** 2))
         assert abs(snr - snr_db) < 0.5, snr
     # the heading's noise is added to its unit vector and its angle is what is measured, so the
     # unit vector of the measured angle keeps the tangential half of the noise power
@@ -35,7 +37,7 @@ def test_no_noise_is_exact():
     L = jnp.full(3, 0.1)
     a = measure(plant, L, sensing_from_snr(None), jax.random.PRNGKey(0))
     b = true_measurement(plant, L)
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         np.testing.assert_allclose(x, y, atol=1e-12)
 
 

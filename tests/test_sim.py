@@ -6,6 +6,8 @@ vmap of ``run`` is the runs one by one; ``jax.grad`` through ``run`` matches cen
 differences, with respect to the initial state and to a floating leaf of the System.
 """
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,7 +49,7 @@ def test_three_runs_of_1000_steps_end_where_one_run_of_3000_ends(noisy, loop):
     for name in ("t", "plant", "status", "t_fail", "robot_fail"):
         np.testing.assert_allclose(np.asarray(getattr(c, name)), np.asarray(getattr(whole, name)),
                                    rtol=0, atol=1e-12, err_msg=name)
-    for a, w in zip(jax.tree.leaves(c.cstate), jax.tree.leaves(whole.cstate)):
+    for a, w in zip(jax.tree.leaves(c.cstate), jax.tree.leaves(whole.cstate), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(w), rtol=0, atol=1e-12)
     # the records: each part's last record is the next part's first
     joined = np.concatenate([np.asarray(p.plant)[:-1] for p in parts[:-1]]
@@ -110,14 +112,19 @@ def _final_potential(system, plant0, key, cfg, steps):
     return traj.potential[-1]
 
 
-@pytest.mark.parametrize("features", ["found", "all"])
+@pytest.mark.parametrize("features", [
+    "found",
+    pytest.param("all", marks=pytest.mark.skipif(
+        not os.environ.get("PHALANX_SLOW_TESTS"),
+        reason="the general loop's gradient compiles in about a minute: PHALANX_SLOW_TESTS=1")),
+])
 def test_gradient_of_final_potential_matches_finite_differences(clean, features):
     """d F(z(T)) / d plant0 and d F(z(T)) / d m (the robots' masses, a System leaf), against
     central differences of the same discrete map. With ``features="all"`` the System's
     event, noise and actuator parts are in the loop (as when the System is traced)."""
     b = clean
     feats = sim.system_features(b.system) if features == "found" else sim.ALL_FEATURES
-    cfg = b.cfg._replace(record_every=25, features=feats)
+    cfg = b.cfg._replace(record_every=100, features=feats)
     steps = 100  # 1 s of Example I: the formation is still far from its shape
     f = jax.jit(lambda s, p: _final_potential(s, p, b.key, cfg, steps))
     g_plant, g_sys = jax.jit(jax.grad(lambda s, p: _final_potential(s, p, b.key, cfg, steps),
@@ -128,7 +135,8 @@ def test_gradient_of_final_potential_matches_finite_differences(clean, features)
     for i, j in [(0, 0), (2, 1), (4, 2), (1, 3), (5, 4)]:
         e = np.zeros_like(p0)
         e[i, j] = eps
-        fd = (float(f(b.system, jnp.asarray(p0 + e))) - float(f(b.system, jnp.asarray(p0 - e)))) / (2 * eps)
+        fd = (float(f(b.system, jnp.asarray(p0 + e)))
+              - float(f(b.system, jnp.asarray(p0 - e)))) / (2 * eps)
         assert float(g_plant[i, j]) == pytest.approx(fd, rel=1e-5, abs=1e-9), (i, j)
     m = np.asarray(b.system.robots.m)
     for i in (0, 3):

@@ -65,7 +65,8 @@ def test_error_obeys_linear_dynamics_27():
         for i in range(6):
             for a in range(2):
                 pred = Phi @ np.array([e[0, i, a], ed[0, i, a]])
-                np.testing.assert_allclose([e[k, i, a], ed[k, i, a]], pred, atol=1e-6 * (1 + abs(pred).max()))
+                np.testing.assert_allclose([e[k, i, a], ed[k, i, a]], pred,
+                                           atol=1e-6 * (1 + abs(pred).max()))
 
 
 def test_paper_error_start_drives_centroid_to_origin(example1):
@@ -100,7 +101,8 @@ def test_other_formations_converge_from_random_starts(n, formation, dt):
 
 def test_sampled_loop_with_fast_control_matches_continuous():
     cont = phalanx.run(scen(simulation__duration=3.0))
-    samp = phalanx.run(scen(simulation__duration=3.0, simulation__loop="sampled", simulation__dt=0.001, simulation__substeps=2))
+    samp = phalanx.run(scen(simulation__duration=3.0, simulation__loop="sampled",
+                            simulation__dt=0.001, simulation__substeps=2))
     zc = cont.dataset["z"].values[-1]
     zs = samp.dataset["z"].values[-1]
     np.testing.assert_allclose(zs, zc, atol=5e-3)
@@ -117,7 +119,8 @@ def test_failed_robot_stays_put_and_others_form_around_it():
 
 def test_divergence_is_caught_and_reported():
     s = scen(simulation__dt=0.05, simulation__duration=10.0,
-             robots__poses=[[2.0, -2.0, 0.3], [1.8, 1.9, 2.0], [-2.0, 2.0, -0.8], [-1.5, -0.2, 1.2], [0.1, 1.9, -2.5], [-1.9, -1.9, 0.5]])
+             robots__poses=[[2.0, -2.0, 0.3], [1.8, 1.9, 2.0], [-2.0, 2.0, -0.8],
+                            [-1.5, -0.2, 1.2], [0.1, 1.9, -2.5], [-1.9, -1.9, 0.5]])
     r = phalanx.run(s)
     m = r.metrics
     assert m["diverged"]
@@ -131,6 +134,7 @@ def test_divergence_is_caught_and_reported():
 
 
 def test_actuator_saturation_limits_inputs():
-    r = phalanx.run(scen(actuators={"force_limit": 5.0, "torque_limit": 50.0}, simulation__duration=5.0))
+    r = phalanx.run(scen(actuators={"force_limit": 5.0, "torque_limit": 50.0},
+                         simulation__duration=5.0))
     assert r.metrics["peak_force"] <= 5.0 + 1e-12
     assert r.metrics["peak_torque"] <= 50.0 + 1e-12

@@ -14,13 +14,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import phalanx.sim.core as sim
-from phalanx.model.actuators import Actuators, ideal_actuators
+import phalanx.sim as sim
 from phalanx.controllers import FeedbackLinearization
+from phalanx.model.actuators import Actuators, ideal_actuators
 from phalanx.model.events import no_disturbance, no_failures
 from phalanx.model.formations import distance_table, polynomial_formation, regular_polygon
 from phalanx.model.robots import RobotParams
 from phalanx.model.sensing import sensing_from_snr
+from phalanx.sim import field
+from phalanx.sim._fast import xla
 
 
 def _example1(poses, actuators=None):
@@ -109,7 +111,7 @@ def test_record_potentials_equal_the_formation_potential(runs):
     want = 0.5 * np.sum(w * s**2, axis=(1, 2)) + np.sum(kappa * g**2, axis=1)
     np.testing.assert_allclose(np.asarray(fast.potential), want, rtol=1e-12, atol=1e-16)
     # the chunked loops (lanes and vmap) give the same values as one vmap over all records
-    one = jax.jit(jax.vmap(lambda p: sim._true_potential(system, p)))(fast.plant)
+    one = jax.jit(jax.vmap(lambda p: field.true_potential(system, p)))(fast.plant)
     np.testing.assert_allclose(np.asarray(fast.potential), np.asarray(one), rtol=1e-13,
                                atol=1e-16)
 
@@ -132,15 +134,16 @@ def test_features_follow_the_system_values(paper_poses):
 def test_xla_options_are_added_and_the_users_kept(monkeypatch):
     """configure_xla_cpu adds phalanx's XLA:CPU options and never changes one the user
     set (checked on the environment only: XLA reads it once, at backend start)."""
-    monkeypatch.setattr(sim, "_backend_started", lambda: False)
-    monkeypatch.delenv("PHALANX_XLA_FLAGS", raising=False)
+    monkeypatch.setattr(xla, "backend_started", lambda: False)
     monkeypatch.setenv("XLA_FLAGS", "")
     flags = sim.configure_xla_cpu().split()
     assert "--xla_cpu_multi_thread_eigen=false" in flags
-    assert f"{sim.YNN_FLAG}=" in flags
+    assert f"{xla.YNN_FLAG}=" in flags
     extra = [f for f in flags if f.startswith("--xla_backend_extra_options=")]
-    assert len(extra) == 1 and sim.FLATTEN_FLAG in extra[0] and sim.SMALL_WHILE_LOOP_FLAG in extra[0]
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true --xla_backend_extra_options=a=1")
+    assert (len(extra) == 1 and xla.FLATTEN_FLAG in extra[0]
+            and xla.SMALL_WHILE_LOOP_FLAG in extra[0])
+    monkeypatch.setenv("XLA_FLAGS",
+                       "--xla_cpu_multi_thread_eigen=true --xla_backend_extra_options=a=1")
     flags = sim.configure_xla_cpu().split()
     assert "--xla_cpu_multi_thread_eigen=true" in flags
     assert "--xla_cpu_multi_thread_eigen=false" not in flags

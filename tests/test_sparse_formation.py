@@ -1,16 +1,13 @@
 """Sparse formations (neighbour lists, O(N k)) and the simulator's specialised fast path."""
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phalanx.sim import core as sim
-from phalanx.model.actuators import ideal_actuators
+import phalanx.sim as sim
 from phalanx.controllers import FeedbackLinearization
+from phalanx.model.actuators import ideal_actuators
 from phalanx.model.events import Disturbance, Failures, no_disturbance, no_failures
 from phalanx.model.formations import (
     SparseFormation,
@@ -22,7 +19,10 @@ from phalanx.model.formations import (
     sparse_formation,
 )
 from phalanx.model.robots import RobotParams
-from phalanx.model.sensing import measure, sensing_from_snr
+from phalanx.model.sensing import draw_noise, measure, sensing_from_snr
+from phalanx.sim import field
+
+jax.config.update("jax_enable_x64", True)
 
 
 def _random_state(n, seed):
@@ -52,7 +52,7 @@ def test_complete_graph_equals_the_dense_potential():
     assert sparse.degree == 6 and float(jnp.sum(sparse.mask)) == 7 * 6
     z, zd = _random_state(7, 2)
     np.testing.assert_allclose(sparse.potential(z), dense.potential(z), rtol=1e-13)
-    for a, b in zip(sparse.gradient_rate(z, zd), dense.gradient_rate(z, zd)):
+    for a, b in zip(sparse.gradient_rate(z, zd), dense.gradient_rate(z, zd), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     i, j, t = sparse.shape_pairs()
     i2, j2, t2 = dense.shape_pairs()
@@ -65,12 +65,12 @@ def test_sparse_graph_equals_its_dense_weights_and_is_symmetric():
     pts = lattice_points(20)
     sparse = sparse_formation(pts, graph="knn", k=4)
     nbr, mask = np.asarray(sparse.nbr), np.asarray(sparse.mask) > 0
-    edges = {(i, int(j)) for i in range(20) for j, m in zip(nbr[i], mask[i]) if m}
+    edges = {(i, int(j)) for i in range(20) for j, m in zip(nbr[i], mask[i], strict=True) if m}
     assert all((j, i) in edges for i, j in edges)
     dense = sparse.to_polynomial()
     z, zd = _random_state(20, 3)
     np.testing.assert_allclose(sparse.potential(z), dense.potential(z), rtol=1e-12)
-    for a, b in zip(sparse.gradient_rate(z, zd), dense.gradient_rate(z, zd)):
+    for a, b in zip(sparse.gradient_rate(z, zd), dense.gradient_rate(z, zd), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11)
 
 
@@ -99,7 +99,8 @@ def test_sparse_ring_formation_of_a_polygon_converges_to_its_shape():
     target = regular_polygon(n, 1.0)
     form = sparse_formation(target, graph="ring", k=3)
     rng = np.random.default_rng(7)
-    poses = np.concatenate([target + rng.uniform(-0.25, 0.25, (n, 2)), rng.uniform(-np.pi, np.pi, (n, 1))], 1)
+    poses = np.concatenate([target + rng.uniform(-0.25, 0.25, (n, 2)),
+                            rng.uniform(-np.pi, np.pi, (n, 1))], 1)
     plant0 = jnp.asarray(np.concatenate([poses, np.zeros((n, 2))], 1))
     cfg = sim.SimConfig(dt=0.01, n_records=200, record_every=10)
     tr = sim.simulate_jit(_system(form, n), plant0, jax.random.PRNGKey(0), cfg)
@@ -139,7 +140,7 @@ def test_specialised_loop_matches_the_general_loop(loop, case):
     fast = sim.simulate_jit(system, plant0, key, cfg)
     general = sim.simulate_jit(system, plant0, key, cfg, features=sim.ALL_FEATURES)
     assert sim.system_features(system) != sim.ALL_FEATURES
-    for a, b in zip(jax.tree.leaves(fast), jax.tree.leaves(general)):
+    for a, b in zip(jax.tree.leaves(fast), jax.tree.leaves(general), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
 
 
@@ -147,8 +148,8 @@ def test_noise_drawn_once_per_step_equals_measure():
     """The loop draws a step's noise once and measures every RK4 stage with those draws."""
     system, plant0 = _example1(sensing=sensing_from_snr(20.0))
     key = jax.random.PRNGKey(5)
-    draws = sim._draw_noise(key, 6, plant0.dtype)
-    a = sim._measure(system, plant0, draws)
+    draws = draw_noise(key, 6, plant0.dtype)
+    a = field._measure(system, plant0, draws)
     b = measure(plant0, system.robots.L, system.sensing, key)
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x, y)

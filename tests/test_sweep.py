@@ -300,7 +300,8 @@ def test_rerun_needs_resume_and_resume_of_a_finished_sweep_does_nothing(swept):
     assert again.n_new == 0 and again.n_before == plan.size
     changed = copy.deepcopy(d)
     changed["base"]["simulation"]["duration"] = 2.0
-    with pytest.raises(SweepError, match="another base scenario"):
+    with pytest.raises(SweepError, match="8 of its 8 runs .8 of them done. have other settings "
+                       "in inline .first: .*simulation.duration = 1.0 there, 2.0 now"):
         run_sweep(plan_sweep(changed, source="inline"), out, resume=True, quiet=True)
     assert len(load_sweep(out)) == plan.size
 

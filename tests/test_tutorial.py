@@ -14,7 +14,8 @@ TUTORIAL = Path(__file__).resolve().parents[1] / "docs" / "tutorial.md"
 
 def tutorial_blocks() -> list[str]:
     text = TUTORIAL.read_text()
-    return [m.group(2) for m in re.finditer(r"```python( notest)?\n(.*?)```", text, re.DOTALL) if not m.group(1)]
+    return [m.group(2) for m in re.finditer(r"```python( notest)?\n(.*?)```", text, re.DOTALL)
+            if not m.group(1)]
 
 
 def test_tutorial_runs(tmp_path, capsys):
@@ -30,8 +31,8 @@ def test_tutorial_runs(tmp_path, capsys):
         os.chdir(cwd)
     out = capsys.readouterr().out
     assert "example1 6 robots" in out and "20 frames" in out
-    for name in ("trajectory.svg", "trajectory.png", "controller.png", "pentagon.gif", "example1.mp4",
-                 "result.nc", "report.html"):
+    for name in ("trajectory.svg", "trajectory.png", "controller.png", "pentagon.gif",
+                 "example1.mp4", "result.nc", "report.html"):
         assert (tmp_path / name).stat().st_size > 0, name
     assert namespace["info"].n_frames == 20
     assert namespace["compare_with_paper"](namespace["result"])["figure"] == "Fig. 3"

@@ -6,21 +6,19 @@ anything; the progress bar's chunked simulation must give the one-call trajector
 """
 
 import io
+import itertools
 import json
 from importlib.resources import files
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
-import itertools
-
 import numpy as np
 import pytest
 
 import phalanx
 from phalanx.cli.app import main
 from phalanx.config.scenario import load_scenario_dict
+
+jax.config.update("jax_enable_x64", True)
 
 EXAMPLE1 = files("phalanx") / "paper_examples" / "example1.toml"
 
@@ -42,7 +40,8 @@ def result():
 @pytest.fixture(scope="module")
 def failed_result():
     """Robot 3 stationary from t = 0 (as in Example III), robot 5 failing at t = 1 s."""
-    return phalanx.run(short_example1(failures=[{"robot": 3, "time": 0.0}, {"robot": 5, "time": 1.0}]))
+    return phalanx.run(short_example1(failures=[{"robot": 3, "time": 0.0},
+                                                {"robot": 5, "time": 1.0}]))
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +67,8 @@ def test_frame_plan_bounds_long_runs():
 
     idx, fps, length = frame_plan(3001, 30.0, fps=20, max_frames=100)
     assert len(idx) == 100 and idx[0] == 0 and idx[-1] == 3000
-    assert length == pytest.approx(15.0) and fps == pytest.approx(100 / 15)  # length kept, rate lowered
+    # length kept, rate lowered
+    assert length == pytest.approx(15.0) and fps == pytest.approx(100 / 15)
     idx, fps, length = frame_plan(3001, 30.0, fps=10, duration=4)
     assert len(idx) == 40 and fps == 10 and length == pytest.approx(4)
     idx, fps, length = frame_plan(11, 0.1, fps=20, duration=2)  # fewer records than frames
@@ -133,17 +133,20 @@ def test_frames_show_robots_target_and_failures(failed_result):
             failed = float(ds["fail_time"][i]) <= t
             want = np.array(matplotlib_rgb(FAILED_COLOR if failed else robot_color(i)))
             patch = img[row - 1:row + 2, col - 1:col + 2].reshape(-1, 3)
-            assert np.min(np.abs(patch - want).sum(1)) < 0.15, f"robot {i + 1} not drawn at its pose"
+            assert np.min(np.abs(patch - want).sum(1)) < 0.15, (
+                f"robot {i + 1} not drawn at its pose")
         # the dashed target outline: dark pixels along the fitted polygon
         ring = fitted_target_ring(ds, ds["z"].values[k])
-        pts = np.concatenate([np.linspace(a, b, 40, endpoint=False) for a, b in itertools.pairwise(ring)])
+        pts = np.concatenate([np.linspace(a, b, 40, endpoint=False)
+                              for a, b in itertools.pairwise(ring)])
         dark = 0
         for p in pts:
             row, col = _pixel(r, *p)
             dark += img[row - 1:row + 2, col - 1:col + 2].sum(-1).min() < 0.6
         assert dark / len(pts) > 0.4
         # failed robots: red crosses at robots 3 and 5
-        assert sorted(np.round(r.cross.get_xdata(), 6)) == sorted(np.round(ds["x"].values[k, [2, 4]], 6))
+        assert (sorted(np.round(r.cross.get_xdata(), 6))
+                == sorted(np.round(ds["x"].values[k, [2, 4]], 6)))
         assert "failed: 3, 5" in r.text.get_text() and "t = 2.00 s" in r.text.get_text()
         r.render(50)  # t = 0.5 s: robot 5 not failed yet
         assert list(np.round(r.cross.get_xdata(), 6)) == [round(float(ds["x"][50, 2]), 6)]
@@ -171,7 +174,8 @@ def test_bad_animation_options_are_one_line_errors(result, tmp_path):
 # --- figures --------------------------------------------------------------------
 
 
-def test_plot_redraws_every_figure_from_the_file_without_rerunning(result_file, tmp_path, capsys, monkeypatch):
+def test_plot_redraws_every_figure_from_the_file_without_rerunning(result_file, tmp_path, capsys,
+                                                                    monkeypatch):
     import phalanx.runner
     import phalanx.sim.loop
 
@@ -180,7 +184,8 @@ def test_plot_redraws_every_figure_from_the_file_without_rerunning(result_file, 
 
     monkeypatch.setattr(phalanx.runner, "run", no_run)
     monkeypatch.setattr(phalanx.sim.loop, "run", no_run)
-    names = ["trajectory", "potential", "shape_error", "distances", "inputs", "speeds", "controller"]
+    names = ["trajectory", "potential", "shape_error", "distances", "inputs", "speeds",
+             "controller"]
     code, _, err = cli(capsys, "plot", result_file, "--out", tmp_path / "png")
     assert code == 0, err
     for n in names:
@@ -191,10 +196,11 @@ def test_plot_redraws_every_figure_from_the_file_without_rerunning(result_file, 
         assert code == 0, err
         for n in ("trajectory", "inputs"):
             assert (tmp_path / fmt / f"{n}.{fmt}").read_bytes().startswith(magic), (fmt, n)
-    code, _, err = cli(capsys, "plot", result_file, "--out", tmp_path / "two", "--figure", "potential",
-                       "--figure", "trajectory", "--report")
+    code, _, err = cli(capsys, "plot", result_file, "--out", tmp_path / "two",
+                       "--figure", "potential", "--figure", "trajectory", "--report")
     assert code == 0, err
-    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["potential.png", "report.html", "trajectory.png"]
+    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == [
+        "potential.png", "report.html", "trajectory.png"]
 
 
 def test_svg_figures_are_reproducible(result, tmp_path):
@@ -284,7 +290,8 @@ def test_progress_bar_shows_simulated_time_and_rate():
         bar.finish_run()
     text = buf.getvalue()
     assert "t = 2/2 s" in text and "2 runs" in text
-    assert res.metrics["final_potential"] == pytest.approx(phalanx.run(s).metrics["final_potential"], rel=1e-9)
+    assert res.metrics["final_potential"] == pytest.approx(
+        phalanx.run(s).metrics["final_potential"], rel=1e-9)
 
 
 def test_no_progress_bar_off_a_terminal(capsys):
@@ -295,7 +302,8 @@ def test_no_progress_bar_off_a_terminal(capsys):
 
 
 def test_run_json_prints_only_json(tmp_path, capsys):
-    code, out, err = cli(capsys, "run", short_example1_file(tmp_path), "--out", tmp_path / "o", "--json")
+    code, out, err = cli(capsys, "run", short_example1_file(tmp_path), "--out", tmp_path / "o",
+                         "--json")
     assert code == 0, err
     m = json.loads(out)
     assert m["duration_s"] == pytest.approx(2.0) and err == ""

@@ -15,16 +15,15 @@ import argparse
 import time
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
 import numpy as np
 import pandas as pd
 
-from phalanx.studies.batch import member_metrics
 from phalanx.config.scenario import build, scenario_from_dict
-from phalanx.sim.core import simulate_jit
+from phalanx.sim import simulate_jit
+from phalanx.studies.batch import member_metrics
 from phalanx.studies.sweep import load_sweep, load_sweep_file
+
+jax.config.update("jax_enable_x64", True)
 
 
 def main() -> None:

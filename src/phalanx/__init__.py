@@ -12,10 +12,9 @@ Float64 is used when a scenario asks for it (the default): :func:`run` enables
 """
 
 from phalanx._version import __version__
-
+from phalanx.config.scenario import Scenario, build, load_scenario, scenario_from_dict  # noqa: E402
 from phalanx.errors import PhalanxError, ResultFileError, ScenarioError  # noqa: E402
 from phalanx.runner import run  # noqa: E402
-from phalanx.config.scenario import Scenario, build, load_scenario, scenario_from_dict  # noqa: E402
 
 # Heavier parts of the API, imported on first use (keeps ``import phalanx`` and the CLI fast).
 _LAZY = {
@@ -32,6 +31,9 @@ _LAZY = {
     "compare_scenario": "phalanx.studies.compare",
     "write_comparison": "phalanx.studies.compare",
     "adaptation_study": "phalanx.studies.adaptation",
+    "register_controller": "phalanx.config.controllers",
+    "ControllerConfig": "phalanx.config.controllers",
+    "potential_formation": "phalanx.config.plugins",
 }
 
 
@@ -44,6 +46,7 @@ def __getattr__(name):
 
 
 __all__ = [
+    "ControllerConfig",
     "PhalanxError",
     "Result",
     "ResultFileError",
@@ -53,6 +56,8 @@ __all__ = [
     "build",
     "load_result",
     "load_scenario",
+    "potential_formation",
+    "register_controller",
     "run",
     "scenario_from_dict",
 ]

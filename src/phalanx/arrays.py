@@ -30,17 +30,21 @@ def full(shape, value, dtype) -> jax.Array:
 
 
 def prng_key(seed: int) -> jax.Array:
-    """``jax.random.PRNGKey(seed)``, the same key, made without a compilation (83 ms the
-    first time) where JAX's default generator is threefry2x32: its key of an integer seed
-    is the seed's two 32-bit halves, high then low (only the low half without 64-bit
-    integers). Other generators and seeds get ``jax.random.PRNGKey``."""
+    """The PRNG key of a seed 0 <= seed < 2**64, made without a compilation (83 ms the
+    first time).
+
+    With JAX's default generator (threefry2x32) the key is the seed's two 32-bit halves,
+    high then low: ``jax.random.PRNGKey(seed)`` for every seed that JAX takes (below 2**63
+    with 64-bit integers, below 2**31 without), and the same rule above, where
+    ``PRNGKey`` overflows; so a seed gives one key with or without 64-bit integers. Other
+    generators get ``jax.random.PRNGKey`` of the seed's low 31 bits folded with the rest.
+    Raises ValueError for a seed outside 0 ... 2**64 - 1.
+    """
     seed = int(seed)
-    if jax.config.jax_default_prng_impl != "threefry2x32" or seed < 0:
-        return jax.random.PRNGKey(seed)
-    if not jax.config.jax_enable_x64:
-        if seed >= 2**31:
-            return jax.random.PRNGKey(seed)  # out of int32: JAX's own error or wrap
-        return jax.device_put(np.array([0, seed], np.uint32))
-    if seed >= 2**63:
-        return jax.random.PRNGKey(seed)
+    if not 0 <= seed < 2**64:
+        raise ValueError(f"seed = {seed}: use a whole number from 0 to 2**64 - 1")
+    if jax.config.jax_default_prng_impl != "threefry2x32":
+        if seed < 2**31:
+            return jax.random.PRNGKey(seed)
+        return jax.random.fold_in(jax.random.PRNGKey(seed & 0x7FFFFFFF), seed >> 31)
     return jax.device_put(np.array([seed >> 32, seed & 0xFFFFFFFF], np.uint32))

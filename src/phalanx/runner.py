@@ -55,6 +55,8 @@ def metrics_of(built: BuiltRun, traj, *, extra: bool = True) -> dict:
         loop=cfg.loop,
         dt=cfg.dt,
         substeps=cfg.substeps,
+        system=built.system,
+        target_points=built.target_points,
     )
     if extra:
         m.update(extra_metrics(built.scenario.controller_config().kind, built, traj))
@@ -102,13 +104,16 @@ def simulate_built(built: BuiltRun):
     return traj, time.perf_counter() - t0
 
 
-def run(scenario: Scenario | str) -> Result:
+def run(scenario: Scenario | str, *, formation=None) -> Result:
     """Simulate a scenario and return its result.
 
     Parameters
     ----------
     scenario : Scenario or str
         A scenario, or the path of its TOML file.
+    formation : formation object, optional
+        Used instead of the scenario's ``[formation]`` table
+        (:func:`phalanx.config.plugins.potential_formation`).
 
     Returns
     -------
@@ -117,7 +122,7 @@ def run(scenario: Scenario | str) -> Result:
         (``result.metrics``, including ``wall_time_s``).
     """
     s = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
-    built = build(s)
+    built = build(s, formation=formation)
     traj, wall = simulate_built(built)
     return result_of(built, traj, wall)
 

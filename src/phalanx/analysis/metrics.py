@@ -58,19 +58,276 @@ def min_robot_distance(plant: np.ndarray) -> float:
     return float(np.min(np.linalg.norm(r[:, i] - r[:, j], axis=-1)))
 
 
-def divergence_advice(cause: str, loop: str, dt: float, substeps: int) -> str:
-    """What to try after a divergence."""
-    if loop == "sampled":
+#: RK4's stability limit on the negative real axis: |h lambda| <= 2.785 for a step h
+RK4_REAL_LIMIT = 2.785
+#: the limit of the sampled loop's control period: |dt lambda| <= 2 (a zero-order hold
+#: behaves like a forward-Euler step on the fastest mode)
+HOLD_LIMIT = 2.0
+#: the advised step keeps this fraction of the limit (the rate is sampled at a few states
+#: of the run, not bounded over all of them)
+ADVICE_MARGIN = 0.5
+#: an advised step below this is not advised: the scenario is called too stiff [s]
+MIN_ADVISED_STEP = 1e-4
+#: largest substeps a scenario may ask for (``simulation.substeps``)
+MAX_SUBSTEPS = 1000
+#: most robots for which the potential's Hessian is decomposed exactly (above: a bound)
+_EXACT_MAX_N = 600
+_NICE = (1, 2, 4, 5, 10, 20, 25, 40, 50, 100, 200, 250, 400, 500, 1000, 2000, 2500, 5000)
+
+
+def _polynomial_blocks(w, d, z):
+    """A_ij = 4 w_ij ((|z_ij|^2 - d_ij) I + 2 z_ij z_ij^T) for a block of rows, (n, N, 2, 2)."""
+    zij = z[:, None, :] - z[None, :, :] if z.ndim == 2 else z
+    s = w * (np.sum(zij**2, axis=-1) - d)
+    eye = np.eye(2)
+    return 4.0 * (s[..., None, None] * eye + 2.0 * w[..., None, None] * zij[..., :, None]
+                  * zij[..., None, :])
+
+
+def _spectral_radius(h: np.ndarray, iterations: int = 200, rtol: float = 1e-3) -> float:
+    """The largest |eigenvalue| of a symmetric matrix, by power iteration (a few matrix-vector
+    products: cheaper here than a full decomposition); the estimate is from below, to
+    ``rtol``."""
+    h = 0.5 * (h + h.T)
+    v = np.random.default_rng(0).standard_normal(h.shape[0])
+    v /= np.linalg.norm(v)
+    est = 0.0
+    for _ in range(iterations):
+        hv = h @ v
+        norm = float(np.linalg.norm(hv))
+        if norm == 0.0:
+            return 0.0
+        if abs(norm - est) <= rtol * norm:
+            return norm
+        est, v = norm, hv / norm
+    return est
+
+
+def potential_stiffness(formation, z: np.ndarray) -> float | None:
+    """The spectral radius of the potential's Hessian d^2F/dz^2 at z (N, 2) [1/s per unit gain].
+
+    Power iteration on the Hessian for the polynomial potentials (4)/(51) of up to
+    :data:`_EXACT_MAX_N` robots, Gershgorin's bound above; a user potential
+    (:class:`~phalanx.model.formations.PotentialFormation`) of up to 300 robots by automatic
+    differentiation. None for a potential of any other kind.
+
+    The Hessian of F = 1/2 sum_ij w_ij s_ij^2 + sum_i kappa_i g_i^2, s_ij = |z_i - z_j|^2 -
+    d_ij, g_i = |z_i|^2 - c_i, has the 2 x 2 blocks H_ij = -A_ij (i != j) and
+    H_ii = sum_j A_ij + 4 kappa_i (g_i I + 2 z_i z_i^T), A_ij = 4 w_ij (s_ij I + 2 z_ij z_ij^T).
+    """
+    z = np.asarray(z, dtype=float)
+    n = z.shape[0]
+    poly = formation
+    if not hasattr(formation, "w") and hasattr(formation, "to_polynomial") and n <= 4000:
+        poly = formation.to_polynomial()
+    if all(hasattr(poly, a) for a in ("w", "d", "kappa", "c")):
+        w, d = np.asarray(poly.w, dtype=float), np.asarray(poly.d, dtype=float)
+        kappa, c = np.asarray(poly.kappa, dtype=float), np.asarray(poly.c, dtype=float)
+        g = kappa * (np.sum(z**2, axis=-1) - c)
+        own = 4.0 * (g[:, None, None] * np.eye(2) + 2.0 * kappa[:, None, None]
+                     * z[:, :, None] * z[:, None, :])
+        if n <= _EXACT_MAX_N:
+            a = _polynomial_blocks(w, d, z)
+            h = -a
+            idx = np.arange(n)
+            h[idx, idx] = a.sum(axis=1) + own
+            return _spectral_radius(h.transpose(0, 2, 1, 3).reshape(2 * n, 2 * n))
+        bound = 0.0
+        for k in range(0, n, 256):  # Gershgorin, a block of rows at a time
+            zij = z[k:k + 256, None, :] - z[None, :, :]
+            a = _polynomial_blocks(w[k:k + 256], d[k:k + 256], zij)
+            norms = np.linalg.norm(a, ord=2, axis=(-2, -1)).sum(axis=1)
+            own_k = np.linalg.norm(own[k:k + 256], ord=2, axis=(-2, -1))
+            bound = max(bound, float(np.max(2.0 * norms + own_k)))
+        return bound
+    if hasattr(formation, "fn") and n <= 300:
+        import jax
+        import jax.numpy as jnp
+
+        h = jax.hessian(lambda x: formation.potential(x.reshape(n, 2)))(jnp.asarray(z).ravel())
+        return _spectral_radius(np.asarray(h, dtype=float))
+    return None
+
+
+def _gain(controller, name: str) -> float | None:
+    v = getattr(controller, name, None)
+    if v is None:
+        return None
+    try:
+        return float(np.max(np.abs(np.asarray(v, dtype=float))))
+    except (TypeError, ValueError):
+        return None
+
+
+def _second_order(a: float, b: float) -> float:
+    """The larger |root| of s^2 + a s + b."""
+    return float(np.max(np.abs(np.roots([1.0, a, b]))))
+
+
+def closed_loop_rate(controller, mu: float) -> float:
+    """The fastest rate [1/s] of the closed loop whose potential's Hessian has spectral
+    radius ``mu``, from the controller's gains.
+
+    - feedback linearization (28) and the adaptive controller (gains ``k1``, ``k2``): the
+      error obeys e'' + k1 e' + k2 e = 0 and z' = e' - f(z), so the rates are the roots of
+      s^2 + k1 s + k2 and the gradient flow's mu;
+    - the PD controller on the gradient (``k_p``, ``k_d``): z'' = -k_p f - k_d z', the roots
+      of s^2 + k_d s + k_p mu;
+    - the kinematic controller (``k_f``, ``k_v``, ``k_w``, ``k_i``): z' = -k_f f, k_f mu, and
+      its inner loops' k_v, k_w and sqrt(k_i);
+    - the sliding-mode controller (``lam``, ``k_s``): mu, lam and k_s.
+    Any other controller: mu.
+    """
+    g = {k: _gain(controller, k) for k in ("k1", "k2", "k_p", "k_d", "k_f", "k_v", "k_w",
+                                             "k_i", "lam", "k_s")}
+    if g["k_p"] is not None and g["k_d"] is not None:
+        return _second_order(g["k_d"], g["k_p"] * mu)
+    if g["k_f"] is not None:
+        inner = [x for x in (g["k_v"], g["k_w"]) if x is not None]
+        inner += [np.sqrt(g["k_i"])] if g["k_i"] else []
+        return float(max([g["k_f"] * mu, *inner]))
+    rates = [mu]
+    if g["k1"] is not None and g["k2"] is not None:
+        rates.append(_second_order(g["k1"], g["k2"]))
+    rates += [x for x in (g["lam"], g["k_s"]) if x is not None]
+    return float(max(rates))
+
+
+def run_stiffness(system, plant: np.ndarray, potential: np.ndarray, L: np.ndarray,
+                  target_points=None, samples: int = 8) -> float | None:
+    """The closed loop's fastest rate [1/s] over the run: :func:`closed_loop_rate` of the
+    potential's Hessian (:func:`potential_stiffness`) at the start, at up to ``samples``
+    records along the run before its potential first exceeded its starting value (later
+    records are the numerical blow-up, not the system), and at the target formation.
+
+    Returns
+    -------
+    float or None
+        None when the potential's Hessian cannot be computed (a potential of another kind).
+    """
+    formation, controller = system.formation, system.controller
+    z = lookahead_points(plant, L)
+    pot = np.asarray(potential, dtype=float)
+    ok = np.isfinite(pot) & np.all(np.isfinite(z), axis=(1, 2))
+    bad = np.nonzero(~ok | (pot > pot[0] * (1 + 1e-9) + 1e-12))[0]
+    last = bad[0] if len(bad) else len(pot)
+    picks = sorted({0, *np.linspace(0, max(last - 1, 0), samples).astype(int).tolist()})
+    states = [z[k] for k in picks if ok[k]]
+    if target_points is not None:
+        states.append(np.asarray(target_points, dtype=float) - np.mean(target_points, axis=0)
+                      + z[0].mean(axis=0))
+    mus = []
+    for zk in states:
+        mu = potential_stiffness(formation, zk)
+        if mu is None:
+            return None
+        mus.append(mu)
+    return closed_loop_rate(controller, max(mus)) if mus else None
+
+
+def _nice_divisions(needed: float) -> int:
+    """The smallest 'nice' count (1, 2, 4, 5, 10, 20, 25, ...) of at least ``needed``."""
+    for k in _NICE:
+        if k >= needed:
+            return k
+    return int(np.ceil(needed))
+
+
+def _too_stiff(rate: float, needed: float) -> str:
+    return (
+        f"the scenario is too stiff to simulate: its closed loop's fastest rate is "
+        f"{rate:.3g} 1/s (the potential's curvature times the gains), which needs a step of "
+        f"{needed:.2g} s, below the {MIN_ADVISED_STEP:g} s this advice goes to: make it less "
+        "stiff with lower controller gains, a lower formation.global_weight or a smaller "
+        'formation.radius, a sparser potential (formation.graph = "knn"), or a smaller '
+        "initial spread (robots.random x, y or the poses closer together)"
+    )
+
+
+def divergence_advice(cause: str, loop: str, dt: float, substeps: int,
+                      rate: float | None = None) -> str:
+    """What to try after a divergence.
+
+    With the closed loop's fastest rate ``rate`` (:func:`run_stiffness`), the advice is
+    computed: RK4 (the continuous loop) is stable for |h lambda| <= 2.785 on the real
+    axis, so a step h = ``ADVICE_MARGIN`` * 2.785 / rate is advised (as substeps, and as
+    dt); the sampled loop's period likewise against |dt lambda| <= 2. A step below
+    :data:`MIN_ADVISED_STEP` is not advised: the scenario is called too stiff and the
+    settings that make it so are named. When the step is within the limit already, the
+    divergence is not a step-size one and the advice says so. Without ``rate``: a fixed
+    rule (a step five times shorter).
+
+    Parameters
+    ----------
+    cause : str
+        The divergence's cause (``non-finite state``, ``state out of bound``).
+    loop : str
+        ``continuous`` or ``sampled``.
+    dt : float
+        The step (control period) [s].
+    substeps : int
+        RK4 sub-steps per step.
+    rate : float or None
+        The closed loop's fastest rate [1/s].
+
+    Returns
+    -------
+    str
+    """
+    if rate is None or not np.isfinite(rate) or rate <= 0:
+        if loop == "sampled":
+            return (
+                f"the sampled loop at a control period of {dt:g} s ({1 / dt:g} Hz) is too slow "
+                f"for these robot parameters and gains: try dt = {dt / 5:g} s ({5 / dt:g} Hz), "
+                "actuator limits, lower gains, or the continuous loop (with the paper's robots "
+                "100 Hz fails for most starts in [-1, 1]^2 and 200 Hz works)"
+            )
         return (
-            f"the sampled loop at a control period of {dt:g} s ({1 / dt:g} Hz) is too slow for "
-            f"these robot parameters and gains: try dt = {dt / 5:g} s ({5 / dt:g} Hz), actuator "
-            "limits, lower gains, or the continuous loop (with the paper's robots 100 Hz fails for "
-            "most starts in [-1, 1]^2 and 200 Hz works)"
+            f"RK4 at a step of {dt / substeps:g} s is unstable for this start: try dt = "
+            f"{dt / 5:g} s or substeps = {substeps * 5}, starts closer together (the potential "
+            "is quartic), or actuator limits"
+        )
+    if loop == "sampled":
+        limit = ADVICE_MARGIN * HOLD_LIMIT / rate
+        if dt <= limit:
+            return (
+                f"the control period dt = {dt:g} s is within the hold's limit for the closed "
+                f"loop's fastest rate {rate:.3g} 1/s (dt lambda = {dt * rate:.2g} <= "
+                f"{HOLD_LIMIT:g}): the divergence is not the period's; try lower gains, "
+                "actuator limits, starts closer together, or the continuous loop"
+            )
+        if limit < MIN_ADVISED_STEP:
+            return _too_stiff(rate, limit)
+        k = _nice_divisions(dt / limit)
+        return (
+            f"the sampled loop at a control period of {dt:g} s is too slow for the closed "
+            f"loop's fastest rate {rate:.3g} 1/s (dt lambda = {dt * rate:.2g}, stable below "
+            f"{HOLD_LIMIT:g}): try dt = {dt / k:.6g} s ({k / dt:.6g} Hz), or the continuous loop"
+        )
+    h = dt / substeps
+    limit = ADVICE_MARGIN * RK4_REAL_LIMIT / rate
+    if h <= limit:
+        return (
+            f"RK4 at a step of {h:g} s is within its stability limit for the closed loop's "
+            f"fastest rate {rate:.3g} 1/s (h lambda = {h * rate:.2g} <= {RK4_REAL_LIMIT}): "
+            "the divergence is not the step's; try lower gains, actuator limits, or starts "
+            "closer together (the potential is quartic)"
+        )
+    if limit < MIN_ADVISED_STEP:
+        return _too_stiff(rate, limit)
+    k = _nice_divisions(h / limit)
+    subs = substeps * k
+    alt = f" or dt = {dt / k:.6g} s" if subs > MAX_SUBSTEPS or substeps == 1 else ""
+    if subs > MAX_SUBSTEPS:
+        return (
+            f"RK4 at a step of {h:g} s is unstable: the closed loop's fastest rate is "
+            f"{rate:.3g} 1/s (h lambda = {h * rate:.2g}, stable below {RK4_REAL_LIMIT}): try"
+            f"{alt}"
         )
     return (
-        f"RK4 at a step of {dt / substeps:g} s is unstable for this start: try dt = {dt / 5:g} s "
-        f"or substeps = {substeps * 5}, starts closer together (the potential is quartic), or "
-        "actuator limits"
+        f"RK4 at a step of {h:g} s is unstable: the closed loop's fastest rate is {rate:.3g} "
+        f"1/s (h lambda = {h * rate:.2g}, stable below {RK4_REAL_LIMIT}): try substeps = "
+        f"{subs} (a step of {h / k:.6g} s){alt}"
     )
 
 
@@ -88,6 +345,8 @@ def compute_metrics(
     loop: str,
     dt: float,
     substeps: int,
+    system=None,
+    target_points=None,
 ) -> dict:
     """The metrics dictionary of one run (valid records only; keys in the module docstring).
 
@@ -113,6 +372,11 @@ def compute_metrics(
         Robot that diverged (0-based).
     loop, dt, substeps
         The simulation settings, for the advice after a divergence.
+    system : phalanx.sim.System or None
+        The run's system: with it the advice after a divergence is computed from the closed
+        loop's stiffness (:func:`run_stiffness`); None: a fixed rule.
+    target_points : ndarray or None
+        The formation's target points (N, 2) [m], where the stiffness is also evaluated.
 
     Returns
     -------
@@ -141,11 +405,17 @@ def compute_metrics(
     }
     if status != STATUS_OK:
         cause = STATUS_NAMES[int(status)]
+        rate = None
+        if system is not None:
+            try:
+                rate = run_stiffness(system, plant, potential, L, target_points)
+            except Exception:  # noqa: BLE001 - the fixed rule instead
+                rate = None
         m["divergence"] = {
             "time_s": float(t_fail),
             "robot": int(robot_fail) + 1,
             "cause": cause,
-            "advice": divergence_advice(cause, loop, dt, substeps),
+            "advice": divergence_advice(cause, loop, dt, substeps, rate=rate),
         }
         for k in ("final_potential", "shape_error"):
             m[k] = float("nan") if not np.isfinite(m[k]) else m[k]

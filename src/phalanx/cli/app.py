@@ -36,7 +36,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 STATE = {"debug": False}
-EXIT_USER, EXIT_DIVERGED = 2, 3
+EXIT_USER, EXIT_DIVERGED, EXIT_INTERRUPTED = 2, 3, 130
 
 
 class UsageError(PhalanxError):
@@ -61,12 +61,22 @@ class Settings:
         ``PHALANX_CACHE_DIR``, ``XDG_CACHE_HOME``, ``JAX_COMPILATION_CACHE_DIR``).
     jax_variables : frozenset of str
         The JAX cache variables the user set (left as they are).
+    xla_flags : bool
+        Add phalanx's XLA:CPU options to ``XLA_FLAGS`` at the start
+        (:func:`phalanx.sim.configure_xla_cpu`); off with ``PHALANX_XLA_FLAGS=0``.
+    pause_before_move : Path or None
+        A test hook (``PHALANX_TEST_PAUSE_BEFORE_MOVE=FILE``): ``run`` and ``reproduce``
+        create FILE when their outputs are written aside, then wait (at most 60 s, until
+        FILE is removed) before moving them into place, so that a test can interrupt them
+        there.
     """
 
     render_worker: bool = True
     fast_exit: bool = True
     compile_cache: Path | None = None
     jax_variables: frozenset[str] = frozenset()
+    xla_flags: bool = True
+    pause_before_move: Path | None = None
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None) -> Settings:
@@ -89,6 +99,12 @@ class Settings:
             fast_exit=env.get("PHALANX_FAST_EXIT", "1") != "0",
             compile_cache=compile_cache.cache_setting(env),
             jax_variables=frozenset(v for v in compile_cache.JAX_VARIABLES if v in env),
+            xla_flags=env.get("PHALANX_XLA_FLAGS", "1") != "0",
+            pause_before_move=(
+                Path(env["PHALANX_TEST_PAUSE_BEFORE_MOVE"])
+                if env.get("PHALANX_TEST_PAUSE_BEFORE_MOVE")
+                else None
+            ),
         )
 
 
@@ -129,6 +145,31 @@ def _out_dir(out: Path) -> Path:
     if not os.access(out, os.W_OK):
         raise UsageError(f"--out {out}: the folder is not writable: choose a writable path")
     return out
+
+
+_OVERWRITE_HELP = (
+    "Replace an earlier run in OUT (its files are removed; files that no run wrote are "
+    "never touched: such a folder is refused)."
+)
+
+
+def _open_out(out: Path, overwrite: bool, command: str):
+    """The output folder, checked, and the folder beside it that the outputs are written
+    into (:class:`phalanx.io.outputs.StagedFolder`)."""
+    from phalanx.io.outputs import StagedFolder
+
+    return StagedFolder.open(out, overwrite=overwrite, option="--out", command=command)
+
+
+def _pause_before_move(ctx: typer.Context) -> None:
+    """The test hook of :attr:`Settings.pause_before_move`."""
+    flag = _settings(ctx).pause_before_move
+    if flag is None:
+        return
+    flag.write_text("written aside\n")
+    t0 = time.monotonic()
+    while flag.exists() and time.monotonic() - t0 < 60:
+        time.sleep(0.02)
 
 
 def _say(msg: str, quiet: bool):
@@ -250,12 +291,15 @@ def run(
     as_json: Annotated[
         bool, typer.Option("--json", help="Print the metrics as JSON on stdout (and nothing else).")
     ] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help=_OVERWRITE_HELP)] = False,
 ):
     """Run a scenario; write result.nc, metrics.json, figures and report.html into OUT.
 
     The figures are trajectory.png, potential.png, shape_error.png, distances.png,
     inputs.png, speeds.png and controller.png; animation.gif too when the scenario's
     [outputs] asks for it. Exit code 3 if the run diverges (what was computed is written).
+    OUT must be empty or new, or hold an earlier run and --overwrite be given; the outputs
+    are written beside it and moved into place when complete.
     """
     from phalanx.cli.render_worker import RenderPool
     from phalanx.config.scenario import load_scenario
@@ -263,9 +307,10 @@ def run(
     STATE["fast_exit"] = True  # see console()
     # first: the helpers import matplotlib while this process imports JAX
     pool = RenderPool.start(enabled=_settings(ctx).render_worker)
+    staged = None
     try:
         s = load_scenario(scenario)
-        out = _out_dir(out)
+        staged = _open_out(out, overwrite, "run")
         _enable_x64()
         quiet = quiet or as_json
         _say(
@@ -280,7 +325,7 @@ def run(
                 cb = bar.start_run(s.name, s.simulation.duration, s.simulation.n_steps)
                 metrics = run_to_folder(
                     s,
-                    out,
+                    staged.path,
                     quiet=quiet,
                     on_progress=cb,
                     source=str(scenario),
@@ -289,10 +334,19 @@ def run(
                 )
                 bar.finish_run()
         else:
-            metrics = run_to_folder(s, out, quiet=quiet, source=str(scenario), pool=pool)
-    finally:
-        if pool is not None:
+            metrics = run_to_folder(s, staged.path, quiet=quiet, source=str(scenario), pool=pool)
+        if pool is not None:  # the helpers have delivered: nothing writes aside any more
             pool.close()
+            pool = None
+        _pause_before_move(ctx)
+        staged.commit({"scenario": s.name})
+    finally:
+        try:
+            if pool is not None:
+                pool.close()
+        finally:
+            if staged is not None:
+                staged.discard()
     if as_json:
         typer.echo(json.dumps(_json_safe(metrics)))
     elif not quiet:
@@ -375,14 +429,18 @@ def reproduce(
             "given the same wrong model (OUT/adaptation)."
         ),
     ] = True,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help=_OVERWRITE_HELP)] = False,
 ):
     """Run every example of the paper; write summary.md, summary.json and report.html.
 
-    Each example goes into OUT/NAME as with 'phalanx run'; report.html compares every
-    example with the paper's claims; OUT/adaptation shows what adaptation buys.
+    Each example goes into OUT/NAME as with 'phalanx run' (NAME: the scenario's name made
+    a safe folder name); report.html compares every example with the paper's claims;
+    OUT/adaptation shows what adaptation buys. OUT must be empty or new, or hold an earlier
+    run and --overwrite be given; it is written beside and moved into place when complete.
     """
     from phalanx.cli.render_worker import RenderPool
     from phalanx.config.scenario import load_scenario
+    from phalanx.io.outputs import MANIFEST, safe_name
     from phalanx.io.report import compare_with_paper, write_reproduce_report
 
     STATE["fast_exit"] = True  # see console()
@@ -395,73 +453,89 @@ def reproduce(
     if not files:
         raise UsageError(f"--examples {folder}: no .toml scenario files there")
     scenarios = [load_scenario(f) for f in files]  # validate all before running any
-    out = _out_dir(out)
-    _enable_x64()
-    quiet = quiet or as_json
-    rows, runs = {}, []
-    t0 = time.perf_counter()
-    bar = None
-    if show_progress(quiet, as_json):
-        from phalanx.cli.progress import ProgressBar
-
-        bar = ProgressBar(total_runs=len(scenarios)).__enter__()
-    pool = RenderPool.start(enabled=_settings(ctx).render_worker)
+    staged = _open_out(out, overwrite, "reproduce")
     try:
-        for f, s in zip(files, scenarios, strict=True):
-            if bar is None:
-                _say(f"running {s.name} ...", quiet)
-            sub = _out_dir(out / s.name)
-            art: dict = {}
-            cb = bar.start_run(s.name, s.simulation.duration, s.simulation.n_steps) if bar else None
-            m = run_to_folder(
-                s,
-                sub,
-                quiet=quiet,
-                on_progress=cb,
-                source=str(f),
-                artifacts=art,
-                on_stage=bar.stage if bar else None,
-                pool=pool,
-            )
-            if bar:
-                bar.finish_run()
-            cmp = compare_with_paper(art["result"]) or {}
-            rows[s.name] = {k: m.get(k) for k in SUMMARY_KEYS} | {
-                "paper_figure": s.paper_figure,
-                "paper_claim": cmp.get("claim"),
-                "paper_claim_reproduced": cmp.get("reproduced"),
-            }
-            if s.outputs.report:
-                runs.append(art)
-            if m.get("diverged"):
-                _report_divergence(m, s.name)
-    finally:
-        if pool is not None:
-            pool.close()
-        if bar is not None:
-            bar.__exit__(None, None, None)
-    write_summary(rows, out)
-    ex2 = [
-        s
-        for s in scenarios
-        if s.name == "example2" and s.controller_config().kind == "adaptive_fuzzy_hinf"
-    ]
-    if adaptation and ex2:
-        from phalanx.studies.adaptation import adaptation_study
+        _enable_x64()
+        quiet = quiet or as_json
+        rows, runs, folders = {}, [], {}
+        # the folders of the examples: safe names, none twice, none of reproduce's own
+        taken = {"adaptation", "summary.md", "summary.json", "report.html", MANIFEST}
+        t0 = time.perf_counter()
+        bar = None
+        if show_progress(quiet, as_json):
+            from phalanx.cli.progress import ProgressBar
 
+            bar = ProgressBar(total_runs=len(scenarios)).__enter__()
+        pool = RenderPool.start(enabled=_settings(ctx).render_worker)
+        try:
+            for f, s in zip(files, scenarios, strict=True):
+                if bar is None:
+                    _say(f"running {s.name} ...", quiet)
+                sub = staged.path / safe_name(s.name, taken)
+                taken.add(sub.name)
+                sub.mkdir()
+                art: dict = {}
+                cb = (
+                    bar.start_run(s.name, s.simulation.duration, s.simulation.n_steps)
+                    if bar
+                    else None
+                )
+                m = run_to_folder(
+                    s,
+                    sub,
+                    quiet=quiet,
+                    on_progress=cb,
+                    source=str(f),
+                    artifacts=art,
+                    on_stage=bar.stage if bar else None,
+                    pool=pool,
+                )
+                if bar:
+                    bar.finish_run()
+                cmp = compare_with_paper(art["result"]) or {}
+                key = s.name if s.name not in rows else sub.name
+                folders[key] = sub.name
+                rows[key] = {k: m.get(k) for k in SUMMARY_KEYS} | {
+                    "paper_figure": s.paper_figure,
+                    "paper_claim": cmp.get("claim"),
+                    "paper_claim_reproduced": cmp.get("reproduced"),
+                }
+                if s.outputs.report:
+                    runs.append(art)
+                if m.get("diverged"):
+                    _report_divergence(m, s.name)
+        finally:
+            if pool is not None:
+                pool.close()
+            if bar is not None:
+                bar.__exit__(None, None, None)
+        write_summary(rows, staged.path)
+        ex2 = [
+            s
+            for s in scenarios
+            if s.name == "example2" and s.controller_config().kind == "adaptive_fuzzy_hinf"
+        ]
+        if adaptation and ex2:
+            from phalanx.studies.adaptation import adaptation_study
+
+            _say(
+                "running the adaptation study (example2 against feedback linearization, "
+                "same guess) ...",
+                quiet,
+            )
+            adaptation_study(ex2[0], staged.path / "adaptation")
+        wall = time.perf_counter() - t0
+        if runs:
+            write_reproduce_report(runs, staged.path, wall_s=wall)
+        _pause_before_move(ctx)
+        staged.commit({"folders": folders})
         _say(
-            "running the adaptation study (example2 against feedback linearization, "
-            "same guess) ...",
+            f"wrote {out}/summary.md, summary.json{' and report.html' if runs else ''} "
+            f"({wall:.1f} s)",
             quiet,
         )
-        adaptation_study(ex2[0], out / "adaptation")
-    wall = time.perf_counter() - t0
-    if runs:
-        write_reproduce_report(runs, out, wall_s=wall)
-    _say(
-        f"wrote {out}/summary.md, summary.json{' and report.html' if runs else ''} ({wall:.1f} s)",
-        quiet,
-    )
+    finally:
+        staged.discard()
     if as_json:
         typer.echo(json.dumps(_json_safe(rows)))
     elif not quiet:
@@ -539,6 +613,8 @@ def main(argv: list[str] | None = None, settings: Settings | None = None) -> Non
     click_errors = _click_exception_types()
     try:
         rc = app(args=args, prog_name="phalanx", standalone_mode=False, obj=settings)
+        if rc == EXIT_INTERRUPTED:  # typer's answer to a KeyboardInterrupt (SIGINT)
+            typer.echo("interrupted", err=True)
         if isinstance(rc, int) and rc:
             sys.exit(rc)
     except PhalanxError as e:
@@ -555,7 +631,7 @@ def main(argv: list[str] | None = None, settings: Settings | None = None) -> Non
         if debug:
             raise
         typer.echo("interrupted", err=True)
-        sys.exit(130)
+        sys.exit(EXIT_INTERRUPTED)
     except Exception as e:
         if click_errors and isinstance(e, click_errors):
             if type(e).__name__ == "NoArgsIsHelpError":  # bare 'phalanx': typer printed the help
@@ -581,6 +657,11 @@ def console() -> None:
     ``PHALANX_FAST_EXIT=0`` (:attr:`Settings.fast_exit`), or running under coverage,
     exits the usual way."""
     settings = Settings.from_env()
+    if settings.xla_flags:
+        # before anything starts JAX's backend (importing phalanx.sim starts nothing)
+        from phalanx.sim._fast.xla import configure_xla_cpu
+
+        configure_xla_cpu()
     try:
         main(settings=settings)
         rc = 0

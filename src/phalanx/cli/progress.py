@@ -36,7 +36,9 @@ def chunk_length(n_records: int) -> int | None:
     :data:`TARGET_CHUNKS` within [MIN_CHUNKS, MAX_CHUNKS]; None when there is none."""
     best = None
     for k in range(MIN_CHUNKS, min(MAX_CHUNKS, n_records) + 1):
-        if n_records % k == 0 and (best is None or abs(k - TARGET_CHUNKS) < abs(best - TARGET_CHUNKS)):
+        if n_records % k == 0 and (
+            best is None or abs(k - TARGET_CHUNKS) < abs(best - TARGET_CHUNKS)
+        ):
             best = k
     return None if best is None else n_records // best
 
@@ -109,8 +111,8 @@ def simulate_chunked(built, on_progress: ProgressCallback | None = None, length:
 def run(scenario, on_progress: ProgressCallback | None = None):
     """:func:`phalanx.runner.run` with progress: simulate a scenario (object or TOML path),
     calling ``on_progress(t_sim [s], steps, wall [s])`` as it goes; returns the Result."""
-    from phalanx.runner import result_of
     from phalanx.config.scenario import Scenario, build, load_scenario
+    from phalanx.runner import result_of
 
     s = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     built = build(s)

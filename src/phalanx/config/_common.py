@@ -14,13 +14,25 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-Gain = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+# Numbers and flags are strict: a number written as a string ("15"), or true/false where a
+# number is expected, is refused rather than converted; an integer is a valid float.
+
+Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+"""A finite number (an integer is accepted; strings and booleans are not)."""
+
+Whole = Annotated[int, Field(strict=True)]
+"""An integer (not a float such as 3.0, a string or a boolean)."""
+
+Flag = Annotated[bool, Field(strict=True)]
+"""``true`` or ``false`` (not a string or a number)."""
+
+Gain = Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
 """A finite gain > 0."""
 
-NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False, strict=True)]
 """A finite value >= 0."""
 
-PositiveOrInf = Annotated[float, Field(gt=0)]
+PositiveOrInf = Annotated[float, Field(gt=0, strict=True)]
 """A value > 0, ``inf`` allowed (a limit that is off)."""
 
 
@@ -32,8 +44,8 @@ class ModelGuess(BaseModel):
     model_config = ConfigDict(extra="forbid")
     m: Gain | None = None
     J: Gain | None = None
-    m_error: Annotated[float, Field(gt=-1, allow_inf_nan=False)] = 0.0
-    J_error: Annotated[float, Field(gt=-1, allow_inf_nan=False)] = 0.0
+    m_error: Annotated[float, Field(gt=-1, allow_inf_nan=False, strict=True)] = 0.0
+    J_error: Annotated[float, Field(gt=-1, allow_inf_nan=False, strict=True)] = 0.0
 
     def values(self, m_true: np.ndarray, J_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The guessed (m, J) of every robot.

@@ -32,12 +32,12 @@ the G basis the input theta.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, field_validator, model_validator
 
-from phalanx.config._common import ControllerConfig, Gain, ModelGuess, NonNeg
+from phalanx.config._common import ControllerConfig, Flag, Gain, ModelGuess, NonNeg, Number
 
 __all__ = ["AdaptiveFuzzyConfig", "FuzzyBasisSpec", "FuzzySetSpec", "RuleGridSpec"]
 
@@ -51,7 +51,7 @@ class FuzzySetSpec(BaseModel):
     name: str
     variable: str
     kind: Literal["sigmoid", "gaussian", "gaussian_k", "bell", "triangle", "trapezoid"]
-    params: list[Annotated[float, Field(allow_inf_nan=False)]]
+    params: list[Number]
 
 
 class RuleGridSpec(BaseModel):
@@ -68,7 +68,39 @@ class FuzzyBasisSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
     sets: list[FuzzySetSpec]
     groups: list[RuleGridSpec]
-    normalize: bool = True
+    normalize: Flag = True
+
+    def check(self, variables: tuple[str, ...], key: str) -> None:
+        """Check the names, kinds and parameter counts as :meth:`build` does, without making
+        device arrays (validation starts no JAX backend). Raises ValueError (one line,
+        naming ``key``, e.g. ``controller.fuzzy_g``)."""
+        from phalanx.model.fuzzy import KINDS, FuzzyBasis, FuzzySet, RuleGrid
+
+        sets = []
+        for i, s in enumerate(self.sets):
+            n_p = KINDS[s.kind]
+            if n_p is not None and len(s.params) != n_p:
+                raise ValueError(
+                    f"{key}.sets[{i}].params has {len(s.params)} entries: kind {s.kind!r} "
+                    f"takes {n_p}"
+                )
+            sets.append(FuzzySet(s.name, s.variable, s.kind, np.asarray(s.params, float)))
+        try:
+            FuzzyBasis(
+                variables=variables, sets=tuple(sets),
+                groups=tuple(
+                    RuleGrid(tuple(g.variables), tuple(tuple(x) for x in g.sets))
+                    for g in self.groups
+                ),
+                angles=("theta",) if "theta" in variables else (), normalize=self.normalize,
+            )
+        except ValueError as e:
+            raise ValueError(f"{key}: {e}") from None
+
+    @property
+    def n_rules(self) -> int:
+        """The number of rules (of every rule grid)."""
+        return sum(int(np.prod([len(s) for s in g.sets])) for g in self.groups)
 
     def build(self, variables: tuple[str, ...]):
         """The :class:`phalanx.model.fuzzy.FuzzyBasis` of this spec.
@@ -115,7 +147,7 @@ class AdaptiveFuzzyConfig(ControllerConfig):
     gamma2: NonNeg = 15.0
     r: Gain = 0.05
     rho: Gain = 0.2
-    Q: list[float] | list[list[float]] | None = None
+    Q: list[Number] | list[list[Number]] | None = None
     D_H: Gain = 20.0
     D_G: Gain | None = None
     eps: NonNeg | None = None
@@ -125,9 +157,9 @@ class AdaptiveFuzzyConfig(ControllerConfig):
     g_start: Literal["nominal", "zero"] | None = None
     leak_H: NonNeg | None = None
     leak_G: NonNeg | None = None
-    normalize_g_update: bool | None = None
-    projection: bool | None = None
-    g_scaling: bool | None = None
+    normalize_g_update: Flag | None = None
+    projection: Flag | None = None
+    g_scaling: Flag | None = None
     error_start: Literal["paper", "zero"] = "paper"
     model: ModelGuess = ModelGuess(m_error=0.5, J_error=-0.5)
     fuzzy_h: FuzzyBasisSpec | None = None
@@ -140,21 +172,34 @@ class AdaptiveFuzzyConfig(ControllerConfig):
         q = np.asarray(self.Q, dtype=float)
         return np.diag(q) if q.ndim == 1 else q
 
+    @field_validator("Q")
+    @classmethod
+    def _q_shape(cls, q):
+        if q is None:
+            return q
+        rows = [len(row) for row in q if isinstance(row, list)]
+        if not rows and len(q) != 4:
+            raise ValueError(f"has {len(q)} entries: give the 4 diagonal entries or a 4 x 4 table")
+        if rows and (len(q) != 4 or any(n != 4 for n in rows)):
+            bad = next((i for i, n in enumerate(rows) if n != 4), None)
+            where = f"row Q[{bad}] has {rows[bad]} entries" if bad is not None else (
+                f"{len(q)} rows")
+            raise ValueError(f"{where}: give a 4 x 4 table (4 rows of 4) or the 4 diagonal entries")
+        return q
+
     @model_validator(mode="after")
     def _check(self):
         from phalanx.model.fuzzy import G_VARIABLES, H_VARIABLES
         from phalanx.model.riccati import solve_riccati
 
-        q = np.asarray(self.Q if self.Q is not None else np.ones(4), dtype=float)
-        if q.ndim == 1 and q.shape != (4,):
-            raise ValueError(
-                f"Q has {q.size} entries: give the 4 diagonal entries or a 4 x 4 table"
-            )
-        solve_riccati(self.k1, self.k2, self.Q_matrix(), self.r, self.rho)  # one-line ValueError
+        try:
+            solve_riccati(self.k1, self.k2, self.Q_matrix(), self.r, self.rho)
+        except ValueError as e:  # one line naming the setting
+            raise ValueError(f"controller: {e}") from None
         if self.fuzzy_h is not None:
-            self.fuzzy_h.build(H_VARIABLES)
+            self.fuzzy_h.check(H_VARIABLES, "controller.fuzzy_h")
         if self.fuzzy_g is not None:
-            self.fuzzy_g.build(G_VARIABLES)
+            self.fuzzy_g.check(G_VARIABLES, "controller.fuzzy_g")
         return self
 
     def build(self, *, m_true, J_true, L, n, dtype):

@@ -96,8 +96,8 @@ class KinematicConfig(ControllerConfig):
     k_f: Gain = 1.0
     k_v: Gain = 10.0
     k_w: Gain = 10.0
-    k_i: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 25.0
-    b: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.5
+    k_i: NonNeg = 25.0
+    b: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False, strict=True)] = 0.5
     integral_limit: PositiveOrInf = 1.0
     limits: str = "none"
     max_speed: PositiveOrInf | None = None
@@ -175,10 +175,10 @@ class FuzzySMCConfig(ControllerConfig):
     kind: Literal["fuzzy_smc"]
     lam: Gain = 1.0
     k_s: Gain = 15.0
-    eta: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.5
+    eta: NonNeg = 0.5
     phi: Gain = 0.05
-    gamma: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 15.0
-    sigma: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.01
+    gamma: NonNeg = 15.0
+    sigma: NonNeg = 0.01
     position_slope: Gain = 3.0
     velocity_slope: Gain = 10.0
     model: ModelGuess = ModelGuess()

@@ -12,25 +12,54 @@ Robots are numbered from 1 in files and messages, as in the paper.
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
+from phalanx.config._common import Flag
 from phalanx.errors import ScenarioError, pydantic_one_line
 
-PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+# Numbers are strict: "0.01" (a string) or true (a boolean) where a number is expected is
+# refused, not converted; an integer is a valid float.
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False, strict=True)]
+Count = Annotated[int, Field(ge=1, strict=True)]
+
+SEED_LIMIT = 2**64
+"""Seeds are whole numbers 0 <= seed < 2**64; the run's PRNG key is the seed's two 32-bit
+halves (:func:`phalanx.arrays.prng_key`)."""
+
+
+def _seed(v: int) -> int:
+    if not 0 <= v < SEED_LIMIT:
+        raise ValueError(
+            "a seed is a whole number from 0 to 2**64 - 1 = 18446744073709551615 (64 bits): "
+            "use a smaller seed"
+        )
+    return v
+
+
+Seed = Annotated[int, Field(strict=True), AfterValidator(_seed)]
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_default=True)
 
 
-def _per_robot(value, n: int, name: str) -> np.ndarray:
+def _per_robot(value, n: int, name: str) -> np.ndarray:  # checked by validation
     a = np.asarray(value, dtype=float)
     if a.ndim == 0:
         return np.full(n, float(a))
@@ -45,21 +74,24 @@ class RandomStart(_Strict):
     x: tuple[FiniteFloat, FiniteFloat] = (-1.0, 1.0)
     y: tuple[FiniteFloat, FiniteFloat] = (-1.0, 1.0)
     heading: tuple[FiniteFloat, FiniteFloat] = (-math.pi, math.pi)
-    seed: int = 0
+    seed: Seed = 0
 
     @model_validator(mode="after")
     def _ordered(self):
         for name in ("x", "y", "heading"):
             lo, hi = getattr(self, name)
             if not lo < hi:
-                raise ValueError(f"random.{name} = [{lo}, {hi}]: the lower bound must be below the upper")
+                raise ValueError(
+                    f"robots.random.{name} = [{lo}, {hi}]: the lower bound must be below the "
+                    "upper"
+                )
         return self
 
 
 class Robots(_Strict):
     """The swarm. m [kg], J [kg m^2], L [m]: one value for all or one per robot."""
 
-    count: Annotated[int, Field(ge=1, le=1_000_000)]
+    count: Annotated[int, Field(ge=1, le=1_000_000, strict=True)]
     preset: str | None = None
     m: PositiveFloat | list[PositiveFloat] | None = None
     J: PositiveFloat | list[PositiveFloat] | None = None
@@ -79,15 +111,23 @@ class Robots(_Strict):
     @model_validator(mode="after")
     def _start(self):
         if self.poses is None and self.random is None:
-            raise ValueError("give robots.poses = [[x, y, theta], ...] or a [robots.random] table")
+            raise ValueError(
+                "robots: give robots.poses = [[x, y, theta], ...] or a [robots.random] table"
+            )
         if self.poses is not None and self.random is not None:
-            raise ValueError("give robots.poses or [robots.random], not both")
+            raise ValueError("robots: give robots.poses or [robots.random], not both")
         if self.poses is not None and len(self.poses) != self.count:
-            raise ValueError(f"{len(self.poses)} poses for count = {self.count}: give one pose per robot")
+            raise ValueError(
+                f"robots.poses has {len(self.poses)} poses for robots.count = {self.count}: "
+                "give one pose per robot"
+            )
         for name in ("m", "J", "L"):
             v = getattr(self, name)
             if isinstance(v, list) and len(v) != self.count:
-                raise ValueError(f"{name} has {len(v)} entries for count = {self.count}: give one value or {self.count}")
+                raise ValueError(
+                    f"robots.{name} has {len(v)} entries for robots.count = {self.count}: "
+                    f"give one value or {self.count}"
+                )
         return self
 
     def parameters(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -133,74 +173,143 @@ class Formation(_Strict):
     distances: list[list[NonNegFloat]] | None = None
     distance_mode: Literal["squared", "literal"] = "squared"
     graph: Literal["complete", "knn"] = "complete"
-    neighbors: Annotated[int, Field(ge=1)] = 4
+    neighbors: Count = 4
     global_weight: NonNegFloat = 0.0
     global_targets: NonNegFloat | list[NonNegFloat] = 0.0
 
     @model_validator(mode="after")
     def _consistent(self):
         if self.shape == "points" and self.points is None:
-            raise ValueError("shape = 'points' needs formation.points = [[x, y], ...]")
+            raise ValueError("formation.shape = 'points' needs formation.points = [[x, y], ...]")
+        if self.shape == "points":
+            p = np.asarray(self.points, dtype=float).reshape(-1, 2)
+            _, first, inverse = np.unique(p, axis=0, return_index=True, return_inverse=True)
+            dup = np.nonzero(first[inverse.ravel()] != np.arange(len(p)))[0]
+            if dup.size:
+                j = int(dup[0])
+                i = int(first[inverse.ravel()[j]])
+                raise ValueError(
+                    f"formation.points[{i}] and formation.points[{j}] are the same point "
+                    f"({p[j, 0]:g}, {p[j, 1]:g}): two robots cannot share a target; give "
+                    "distinct points"
+                )
         if self.shape == "distances":
             if self.distances is None:
-                raise ValueError("shape = 'distances' needs a formation.distances table")
-            d = np.asarray(self.distances, dtype=float)
-            if d.ndim != 2 or d.shape[0] != d.shape[1]:
-                raise ValueError("formation.distances must be a square N x N table")
+                raise ValueError("formation.shape = 'distances' needs a formation.distances table")
+            rows = len(self.distances)
+            for i, row in enumerate(self.distances):
+                if len(row) != rows:
+                    raise ValueError(
+                        f"formation.distances[{i}] has {len(row)} entries in a table of {rows} "
+                        f"rows: give a square N x N table"
+                    )
+            d = np.asarray(self.distances, dtype=float).reshape(rows, rows)
             if not np.allclose(d, d.T):
                 i, j = np.argwhere(~np.isclose(d, d.T))[0]
                 raise ValueError(
-                    f"formation.distances is not symmetric: d[{i + 1}][{j + 1}] = {d[i, j]} but "
-                    f"d[{j + 1}][{i + 1}] = {d[j, i]}; make the table symmetric"
+                    f"formation.distances is not symmetric: formation.distances[{i}][{j}] = "
+                    f"{d[i, j]:g} but formation.distances[{j}][{i}] = {d[j, i]:g}; make the "
+                    "table symmetric"
                 )
             if np.any(np.diag(d) != 0):
-                raise ValueError("formation.distances must have zeros on its diagonal")
+                i = int(np.nonzero(np.diag(d))[0][0])
+                raise ValueError(
+                    f"formation.distances[{i}][{i}] = {d[i, i]:g}: the diagonal must be 0"
+                )
+            off = d + np.eye(rows)
+            if np.any(off == 0):
+                i, j = np.argwhere(off == 0)[0]
+                raise ValueError(
+                    f"formation.distances[{i}][{j}] = 0: two robots cannot share a target; "
+                    "give distances > 0 off the diagonal"
+                )
         if self.distance_mode == "literal" and self.shape != "hexagon":
-            raise ValueError("distance_mode = 'literal' reproduces Table 1 and needs shape = 'hexagon'")
+            raise ValueError(
+                "formation.distance_mode = 'literal' reproduces Table 1 and needs "
+                "formation.shape = 'hexagon'"
+            )
+        if self.graph == "knn" and self.shape == "distances":
+            raise ValueError(
+                "formation.graph = 'knn' needs target points, not a distances table: use "
+                "graph = 'complete' or give formation.points"
+            )
         return self
+
+    def check(self, n: int) -> None:
+        """The checks against the number of robots ``n`` (what :meth:`build` needs): raises
+        ValueError (one line naming the keys and the fix)."""
+        if self.shape == "hexagon" and n != 6:
+            raise ValueError(
+                f"formation.shape = 'hexagon' needs robots.count = 6, got {n}: "
+                f"use shape = 'polygon' for {n} robots"
+            )
+        if self.shape == "polygon" and n < 3:
+            raise ValueError(
+                f"formation.shape = 'polygon' needs at least 3 robots, got robots.count = {n}: "
+                "use shape = 'line' or more robots"
+            )
+        if self.shape == "points" and len(self.points) != n:
+            raise ValueError(
+                f"formation.points has {len(self.points)} points for robots.count = {n}: "
+                "give one per robot"
+            )
+        if self.shape == "distances" and len(self.distances) != n:
+            k = len(self.distances)
+            raise ValueError(
+                f"formation.distances is {k} x {k} for robots.count = {n}: give a {n} x {n} "
+                "table"
+            )
+        if self.graph == "knn" and "neighbors" in self.model_fields_set and self.neighbors > n - 1:
+            raise ValueError(
+                f"formation.neighbors = {self.neighbors} but a robot has only {n - 1} others "
+                f"(robots.count = {n}): use neighbors <= {max(n - 1, 1)} or graph = 'complete'"
+            )
+        if isinstance(self.global_targets, list) and len(self.global_targets) != n:
+            raise ValueError(
+                f"formation.global_targets has {len(self.global_targets)} entries for "
+                f"robots.count = {n}: give one value or {n}"
+            )
 
     def target_points(self, n: int) -> np.ndarray | None:
         from phalanx.model.formations import regular_polygon
 
+        try:
+            self.check(n)
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
         if self.shape == "hexagon":
-            if n != 6:
-                raise ScenarioError(
-                    f"formation.shape = 'hexagon' needs robots.count = 6, got {n}: use shape = 'polygon' for {n} robots"
-                )
             return regular_polygon(6, self.radius)
         if self.shape == "polygon":
-            if n < 3:
-                raise ScenarioError(f"formation.shape = 'polygon' needs at least 3 robots, got {n}")
             return regular_polygon(n, self.radius)
         if self.shape == "line":
             x = self.spacing * (np.arange(n) - (n - 1) / 2)
             return np.stack([x, np.zeros(n)], axis=1)
         if self.shape == "points":
-            p = np.asarray(self.points, dtype=float)
-            if p.shape[0] != n:
-                raise ScenarioError(f"formation.points has {p.shape[0]} points for {n} robots: give one per robot")
-            return p
+            return np.asarray(self.points, dtype=float)
         return None
 
     def build(self, n: int, dtype):
-        from phalanx.model.formations import distance_table, knn_graph, polynomial_formation, table1_hexagon
+        from phalanx.model.formations import (
+            distance_table,
+            knn_graph,
+            polynomial_formation,
+            table1_hexagon,
+        )
 
         pts = self.target_points(n)
         if pts is not None:
             dist = distance_table(pts)
         else:
             dist = np.asarray(self.distances, dtype=float)
-            if dist.shape[0] != n:
-                raise ScenarioError(f"formation.distances is {dist.shape[0]} x {dist.shape[0]} for {n} robots")
         weights = None
         if self.graph == "knn":
-            if pts is None:
-                raise ScenarioError("formation.graph = 'knn' needs target points (not a distances table)")
             weights = knn_graph(pts, self.neighbors)
         c = _per_robot(self.global_targets, n, "formation.global_targets")
         return polynomial_formation(
             dist, distance_mode=self.distance_mode, weights=weights, kappa=self.global_weight, c=c,
-            literal_table=table1_hexagon() * self.radius if self.distance_mode == "literal" else None,
+            literal_table=(
+                table1_hexagon() * self.radius if self.distance_mode == "literal" else None
+            ),
             dtype=dtype,
         ), pts
 
@@ -212,9 +321,9 @@ class Simulation(_Strict):
     loop: Literal["continuous", "sampled"] = "continuous"
     dt: PositiveFloat = 0.01
     duration: PositiveFloat = 30.0
-    substeps: Annotated[int, Field(ge=1, le=1000)] = 1
-    record_every: Annotated[int, Field(ge=1)] = 1
-    seed: Annotated[int, Field(ge=0)] = 0
+    substeps: Annotated[int, Field(ge=1, le=1000, strict=True)] = 1
+    record_every: Count = 1
+    seed: Seed = 0
     dtype: Literal["float64", "float32"] = "float64"
     divergence_bound: PositiveFloat = 1e6
 
@@ -246,13 +355,13 @@ class Sensing(_Strict):
     """snr_db: white Gaussian measurement noise on all measured data at this SNR [dB]
     (omit for noise-free measurements)."""
 
-    snr_db: Annotated[float, Field(gt=-20, le=200, allow_inf_nan=False)] | None = None
+    snr_db: Annotated[float, Field(gt=-20, le=200, allow_inf_nan=False, strict=True)] | None = None
 
 
 class FailureEvent(_Strict):
     """Robot ``robot`` (1-based) is held stationary with zero velocity from ``time`` [s]."""
 
-    robot: Annotated[int, Field(ge=1)]
+    robot: Count
     time: NonNegFloat = 0.0
 
 
@@ -269,12 +378,15 @@ class DisturbanceEvent(_Strict):
     torque: FiniteFloat = 0.0
     frequency: NonNegFloat = 0.0
     phase: FiniteFloat = 0.0
-    robots: list[Annotated[int, Field(ge=1)]] | None = None
+    robots: list[Count] | None = None
 
     @model_validator(mode="after")
     def _std(self):
         if self.kind == "random" and (self.force < 0 or self.torque < 0):
-            raise ValueError("a random disturbance's force and torque are standard deviations: use values >= 0")
+            raise ValueError(
+                "a random disturbance's force and torque are standard deviations: "
+                "use values >= 0"
+            )
         return self
 
 
@@ -287,15 +399,15 @@ class Actuators(_Strict):
     torque_limit: PositiveFloat | None = None
     force_deadzone: NonNegFloat = 0.0
     torque_deadzone: NonNegFloat = 0.0
-    wheels: bool = False
+    wheels: Flag = False
 
 
 class Outputs(_Strict):
     """What ``phalanx run`` writes besides result.nc and metrics.json."""
 
-    plots: bool = True
-    report: bool = True
-    animation: bool = False
+    plots: Flag = True
+    report: Flag = True
+    animation: Flag = False
 
 
 class Scenario(_Strict):
@@ -317,20 +429,27 @@ class Scenario(_Strict):
     @model_validator(mode="after")
     def _cross(self):
         n = self.robots.count
-        for f in self.failures:
+        self.formation.check(n)
+        for i, f in enumerate(self.failures):
             if f.robot > n:
-                raise ValueError(f"failures: robot = {f.robot} but there are {n} robots: use 1 ... {n}")
-        for d in self.disturbances:
-            for r in d.robots or []:
+                raise ValueError(
+                    f"failures[{i}].robot = {f.robot} but there are {n} robots: use 1 ... {n}"
+                )
+        for i, d in enumerate(self.disturbances):
+            for k, r in enumerate(d.robots or []):
                 if r > n:
-                    raise ValueError(f"disturbances: robot {r} but there are {n} robots: use 1 ... {n}")
+                    raise ValueError(
+                        f"disturbances[{i}].robots[{k}] = {r} but there are {n} robots: "
+                        f"use 1 ... {n}"
+                    )
         if self.actuators.wheels:
             from phalanx.model.robots import PRESETS
 
             p = PRESETS[self.robots.preset or "paper"]
             if p.wheel_radius is None:
                 raise ValueError(
-                    f"actuators.wheels = true needs a robot preset with wheel geometry, not '{p.name}'"
+                    "actuators.wheels = true needs a robot preset with wheel geometry, "
+                    f"not '{p.name}'"
                 )
         return self
 
@@ -340,25 +459,190 @@ class Scenario(_Strict):
         return parse_controller(self.controller)
 
 
+# --- What a run needs -----------------------------------------------------------------
+
+TIME_LIMIT_S = 24 * 3600.0
+"""A scenario whose run is estimated to take longer than this (at a fast machine's speed) is
+refused."""
+
+_FLOPS = 2e9  # floating-point operations per second of one core, on the fast side
+_STEP_S = 1e-6  # the least time of one step, whatever the swarm [s]
+_RECORD_FLOATS = 16  # per robot and record: plant (5), u_cmd, u, d (2 each), aux
+
+
+def memory_limit() -> int:
+    """This machine's physical memory [bytes] (16 GiB where the system does not say)."""
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        return 16 * 2**30
+
+
+def _controller_size(controller) -> tuple[int, int]:
+    """(state floats per robot, state floats per robot and other robot) of a controller."""
+    kind = getattr(controller, "kind", "")
+    if kind == "adaptive_fuzzy_hinf":
+        n_h = controller.fuzzy_h.n_rules if controller.fuzzy_h is not None else 21
+        n_g = controller.fuzzy_g.n_rules if controller.fuzzy_g is not None else 3
+        return 2 * n_h + 4 * n_g + 4, 0
+    if kind == "fuzzy_smc":
+        return 4, 16  # Theta (N, 8N, 2)
+    return 4, 0
+
+
+def estimate(s: Scenario, controller=None, record_every: int | None = None,
+             count: int | None = None) -> dict:
+    """What a run of ``s`` needs, by arithmetic on its sizes (nothing is built).
+
+    Parameters
+    ----------
+    s : Scenario
+        The scenario.
+    controller : ControllerConfig or None
+        Its controller settings (default: parsed from ``s``).
+    record_every, count : int or None
+        Other values of ``simulation.record_every`` and ``robots.count`` (to find a fix).
+
+    Returns
+    -------
+    dict
+        ``memory_bytes`` (the simulation: the N x N formation arrays and RK4 copies of the
+        state; the records on the device and their host copies; the pairwise distances of
+        every record that the metrics compute, N (N - 1) / 2 per record), ``seconds`` (a low
+        estimate of the run's time), ``records`` and the parts ``simulation_bytes`` and
+        ``records_bytes`` (records and metrics).
+    """
+    if controller is None:
+        controller = s.controller_config()
+    n = s.robots.count if count is None else count
+    sim = s.simulation
+    steps = sim.n_steps
+    every = sim.record_every if record_every is None else record_every
+    records = steps // every + 1
+    item = 8 if sim.dtype == "float64" else 4
+    per_robot, per_pair = _controller_size(controller)
+    copies = 8  # RK4: state, four stages, temporaries
+    simulation = item * (copies * (n * (5 + per_robot) + per_pair * n * n) + 9 * n * n)
+    pairs = n * (n - 1) // 2
+    recorded = records * n * _RECORD_FLOATS * (item + 3 * 8) + 48 * records * pairs
+    stages = 4 * (sim.substeps if sim.loop == "sampled" else 1)
+    flops = steps * stages * (30 * n * n + 40 * per_pair * n * n + 20 * n * (per_robot + 10))
+    seconds = flops / _FLOPS + steps * _STEP_S + 10 * records * pairs / _FLOPS
+    return {
+        "memory_bytes": simulation + recorded, "seconds": seconds, "records": records,
+        "simulation_bytes": simulation, "records_bytes": recorded,
+    }
+
+
+def _size(b: float) -> str:
+    for unit, k in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if b >= k:
+            return f"{b / k:.3g} {unit}"
+    return f"{b / 1e3:.3g} kB"
+
+
+def _duration(sec: float) -> str:
+    return f"{sec / 86400:.3g} days" if sec >= 86400 else f"{sec / 3600:.3g} h"
+
+
+def check_resources(s: Scenario, controller=None, *, limit_bytes: int | None = None,
+                    limit_s: float = TIME_LIMIT_S) -> dict:
+    """Refuse a scenario whose run would not fit in memory or would take days.
+
+    Parameters
+    ----------
+    s : Scenario
+    controller : ControllerConfig or None
+    limit_bytes : int or None
+        The memory a run may take (default: this machine's, :func:`memory_limit`).
+    limit_s : float
+        The time a run may take [s] (:data:`TIME_LIMIT_S`).
+
+    Returns
+    -------
+    dict
+        :func:`estimate`. Raises ScenarioError (one line naming the key to change and a value
+        that fits) when the estimate is over a limit.
+    """
+    if controller is None:
+        controller = s.controller_config()
+    limit = memory_limit() if limit_bytes is None else limit_bytes
+    need = estimate(s, controller)
+    n, sim = s.robots.count, s.simulation
+    if need["memory_bytes"] <= limit and need["seconds"] <= limit_s:
+        return need
+
+    def fits(e):
+        return e["memory_bytes"] <= limit and e["seconds"] <= limit_s
+
+    what = (
+        f"about {_size(need['memory_bytes'])} of memory (this machine has {_size(limit)})"
+        if need["memory_bytes"] > limit
+        else f"at least {_duration(need['seconds'])}"
+    )
+    head = (
+        f"robots.count = {n} for {sim.n_steps} steps recorded every {sim.record_every} "
+        f"({need['records']} records) needs {what}"
+    )
+    steps = sim.n_steps
+    divisors = sorted(
+        {d for k in range(1, math.isqrt(steps) + 1) if steps % k == 0 for d in (k, steps // k)}
+    )
+    every = next(
+        (d for d in divisors if d > sim.record_every and fits(estimate(s, controller, d))), None
+    )
+    if every is not None:
+        raise ScenarioError(
+            f"{head}: set simulation.record_every = {every} (or more), or shorten "
+            "simulation.duration"
+        )
+    lo, hi = 1, n  # the largest count that fits, recording only the start and the end
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if fits(estimate(s, controller, steps, mid)):
+            lo = mid
+        else:
+            hi = mid - 1
+    raise ScenarioError(
+        f"{head}: lower robots.count (at most about {lo} fit, with simulation.record_every = "
+        f"{steps}), shorten simulation.duration or raise simulation.dt; a scenario file's "
+        "formation is dense (N x N pairs): for larger swarms build a sparse one in Python "
+        "(phalanx.model.formations.sparse_formation)"
+    )
+
+
 # --- Loading ----------------------------------------------------------------
 
 
 def load_scenario_dict(path: str | Path) -> dict:
     p = Path(path)
     if not p.exists():
+        if p.is_symlink():
+            try:
+                p.resolve(strict=True)
+            except (RuntimeError, OSError) as e:
+                if isinstance(e, RuntimeError) or getattr(e, "errno", None) == 40:  # ELOOP
+                    raise ScenarioError(
+                        f"{p}: a loop of symbolic links: point the link at a scenario file"
+                    ) from None
+            raise ScenarioError(
+                f"{p}: a symbolic link to {os.readlink(p)}, which does not exist: fix the link"
+            )
         raise ScenarioError(f"{p}: no such file: check the path")
     if p.is_dir():
         raise ScenarioError(f"{p}: is a folder, not a scenario file: give a .toml file")
     try:
         text = p.read_text()
     except (OSError, UnicodeDecodeError) as e:
-        raise ScenarioError(f"{p}: cannot read it ({e.__class__.__name__}): give a readable TOML text file")
+        raise ScenarioError(
+            f"{p}: cannot read it ({e.__class__.__name__}): give a readable TOML text file"
+        ) from None
     if not text.strip():
         raise ScenarioError(f"{p}: the file is empty: a scenario needs at least a [robots] table")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{p}: not valid TOML ({e}): fix the syntax")
+        raise ScenarioError(f"{p}: not valid TOML ({e}): fix the syntax") from None
 
 
 def scenario_from_dict(data: dict, source: str = "scenario") -> Scenario:
@@ -366,11 +650,10 @@ def scenario_from_dict(data: dict, source: str = "scenario") -> Scenario:
         s = Scenario.model_validate(data)
     except ValidationError as e:
         raise ScenarioError(pydantic_one_line(e, source)) from None
-    # checks that need building
+    # the controller's table (its kind picks the schema) and what the run would need
     try:
-        s.formation.target_points(s.robots.count)
-        s.robots.parameters()
-        s.controller_config()
+        controller = s.controller_config()
+        check_resources(s, controller)
     except ScenarioError as e:
         raise ScenarioError(f"{source}: {e}") from None
     return s
@@ -385,7 +668,8 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 class BuiltRun:
-    """What a scenario builds: the system pytree, the initial plant state, the PRNG key, the config."""
+    """What a scenario builds: the system pytree, the initial plant state, the PRNG key, the
+    config."""
 
     def __init__(self, scenario: Scenario, system, plant0, key, cfg, target_points):
         self.scenario = scenario
@@ -396,13 +680,18 @@ class BuiltRun:
         self.target_points = target_points
 
 
-def build(s: Scenario) -> BuiltRun:
-    """Scenario -> (System, initial state, key, SimConfig). Needs x64 enabled for float64."""
+def build(s: Scenario, *, formation=None) -> BuiltRun:
+    """Scenario -> (System, initial state, key, SimConfig). Needs x64 enabled for float64.
+
+    formation: a formation object used instead of the scenario's ``[formation]`` table,
+    e.g. ``phalanx.config.plugins.potential_formation(F, target_points)`` for a user
+    potential F(z).
+    """
     import jax
     import jax.numpy as jnp
 
-    from phalanx.model.actuators import Actuators as ActuatorModel
     from phalanx.arrays import const, full, prng_key
+    from phalanx.model.actuators import Actuators as ActuatorModel
     from phalanx.model.events import Disturbance, Failures
     from phalanx.model.robots import PRESETS, RobotParams
     from phalanx.model.sensing import sensing_from_snr
@@ -414,8 +703,18 @@ def build(s: Scenario) -> BuiltRun:
     n = s.robots.count
     m, J, L = s.robots.parameters()
     robots = RobotParams(const(m, dtype), const(J, dtype), const(L, dtype))
-    formation, pts = s.formation.build(n, dtype)
-    controller = s.controller_config().build(m_true=m, J_true=J, L=L, n=n, dtype=dtype)
+    if formation is None:
+        formation, pts = s.formation.build(n, dtype)
+    else:
+        from phalanx.config.plugins import check_formation
+
+        formation, pts = check_formation(formation, n, dtype), None
+    try:
+        controller = s.controller_config().build(m_true=m, J_true=J, L=L, n=n, dtype=dtype)
+    except ScenarioError:
+        raise
+    except ValueError as e:  # a setting the schema cannot check without building
+        raise ScenarioError(f"{s.name}: controller: {' '.join(str(e).split())}") from None
 
     fail = np.full(n, np.inf)
     for f in s.failures:

@@ -44,8 +44,14 @@ SPECIAL_AXES = ("failed_robot",)
 """Axis fields that are no scenario field: ``failed_robot`` sets the ``failures`` table."""
 NONE = "none"
 """The axis value that removes a field (its default applies)."""
-RESERVED_NAMES = ("seed", "run_id", "status")
+RESERVED_NAMES = ("seed", "run_id", "status", "scenario_hash", "scenario_settings",
+                  "group")
 """Columns of the results table that no axis may be named."""
+MAX_RUNS = 100_000
+"""The most runs one sweep may have (checked before the sweep is expanded: planning
+validates every run, about 0.4 ms and a few kB each)."""
+MAX_EXPONENT = 308
+"""The largest ``logspace`` exponent (10^308 is about the largest float)."""
 
 
 class SweepError(ScenarioError):
@@ -60,6 +66,15 @@ def _tidy(x: float) -> float:
     return float(f"{x:.12g}")
 
 
+_Finite = Annotated[float, Field(allow_inf_nan=False)]
+_Count = Annotated[int, Field(ge=1, le=1_000_000)]
+
+
+def _num(x: float) -> str:
+    """A number as written in a sweep file (``300`` rather than ``300.0``)."""
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e16 else repr(float(x))
+
+
 class Axis(_Strict):
     """One axis: a dotted scenario field (or a list of them) and its values.
 
@@ -72,9 +87,9 @@ class Axis(_Strict):
 
     field: str | list[str]
     values: list[Any] | None = None
-    linspace: tuple[float, float, Annotated[int, Field(ge=1, le=1_000_000)]] | None = None
-    logspace: tuple[float, float, Annotated[int, Field(ge=1, le=1_000_000)]] | None = None
-    range: tuple[float, float, float] | None = None
+    linspace: tuple[_Finite, _Finite, _Count] | None = None
+    logspace: tuple[_Finite, _Finite, _Count] | None = None
+    range: tuple[_Finite, _Finite, _Finite] | None = None
     name: str | None = None
     failure_time: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
 
@@ -94,9 +109,24 @@ class Axis(_Strict):
                     f"axis '{self.label}': range = [{a}, {b}, {step}] is empty: "
                     "check the step's sign"
                 )
-            if (b - a) / step > 1_000_000:
+            if not math.isfinite((b - a) / step) or (b - a) / step > 1_000_000:
                 raise ValueError(
-                    f"axis '{self.label}': range = [{a}, {b}, {step}] has too many values"
+                    f"axis '{self.label}': range = [{a}, {b}, {step}] has too many values: "
+                    "use a larger step"
+                )
+            if self.size < 1:
+                raise ValueError(
+                    f"axis '{self.label}': range = [{a}, {b}, {step}] is empty: "
+                    "use a smaller step"
+                )
+        if self.logspace is not None:
+            a, b, n = self.logspace
+            top = max(a, b) if n > 1 else a
+            if top > MAX_EXPONENT:
+                raise ValueError(
+                    f"axis '{self.label}': logspace = [{_num(a)}, {_num(b)}, {n}] reaches "
+                    f"10^{_num(top)}, beyond the largest float (about 1.8e308): keep the "
+                    f"exponents at most {MAX_EXPONENT}"
                 )
         if self.values is not None and not self.values:
             raise ValueError(f"axis '{self.label}': values is empty: give at least one value")
@@ -115,6 +145,18 @@ class Axis(_Strict):
         return [self.field] if isinstance(self.field, str) else list(self.field)
 
     @property
+    def size(self) -> int:
+        """The number of values, without expanding them."""
+        if self.values is not None:
+            return len(self.values)
+        if self.linspace is not None:
+            return self.linspace[2]
+        if self.logspace is not None:
+            return self.logspace[2]
+        a, b, step = self.range
+        return max(0, math.ceil((b - a) / step - 1e-9))
+
+    @property
     def label(self) -> str:
         """The axis' column name: ``name``, else its fields joined by ``+``."""
         return self.name or "+".join(self.fields)
@@ -130,22 +172,31 @@ class Axis(_Strict):
         """
         if self.values is not None:
             return list(self.values)
-        if self.linspace is not None:
-            a, b, n = self.linspace
-            if n == 1:
-                return [_tidy(a)]
-            return [_tidy(a + (b - a) * k / (n - 1)) for k in range(n)]
-        if self.logspace is not None:
-            a, b, n = self.logspace
-            if n == 1:
-                return [_tidy(10.0**a)]
-            return [_tidy(10.0 ** (a + (b - a) * k / (n - 1))) for k in range(n)]
-        a, b, step = self.range
-        n = math.ceil((b - a) / step - 1e-9)
-        vals = [a + k * step for k in range(n)]
-        if all(float(x).is_integer() for x in (a, step)):
-            return [int(v) for v in vals]
-        return [_tidy(v) for v in vals]
+        try:
+            if self.linspace is not None:
+                a, b, n = self.linspace
+                if n == 1:
+                    return [_tidy(a)]
+                # a (1 - t) + b t: no overflow of b - a for huge ends
+                return [_tidy(a * (1 - k / (n - 1)) + b * (k / (n - 1))) for k in range(n)]
+            if self.logspace is not None:
+                a, b, n = self.logspace
+                if n == 1:
+                    return [_tidy(10.0**a)]
+                return [_tidy(10.0 ** (a * (1 - k / (n - 1)) + b * (k / (n - 1))))
+                        for k in range(n)]
+            a, b, step = self.range
+            vals = [a + k * step for k in range(self.size)]
+            if all(float(x).is_integer() for x in (a, step)):
+                return [int(v) for v in vals]
+            return [_tidy(v) for v in vals]
+        except OverflowError:
+            kind = "linspace" if self.linspace else "logspace" if self.logspace else "range"
+            spec = ", ".join(_num(x) for x in getattr(self, kind))
+            raise SweepError(
+                f"axis '{self.label}': {kind} = [{spec}] gives a value beyond the largest "
+                "float (about 1.8e308): use smaller ends"
+            ) from None
 
 
 class SweepOutputs(_Strict):
@@ -191,13 +242,54 @@ class SweepFile(_Strict):
         if isinstance(self.seeds, list) and len(set(self.seeds)) != len(self.seeds):
             raise ValueError("seeds lists a seed twice")
         if self.mode == "zip" and self.axes:
-            lens = {a.label: len(a.expanded()) for a in self.axes}
+            lens = {a.label: a.size for a in self.axes}
             if len(set(lens.values())) > 1:
                 raise ValueError(
                     "mode = 'zip' needs axes of equal length, got "
                     + ", ".join(f"{k}: {v}" for k, v in lens.items())
                 )
         return self
+
+    @property
+    def n_runs(self) -> int:
+        """The number of runs, from the axes' sizes and the seeds, without expanding them."""
+        seeds = self.seeds if isinstance(self.seeds, int) else len(self.seeds)
+        if not self.axes:
+            return seeds
+        if self.mode == "zip":
+            return self.axes[0].size * seeds
+        return math.prod(a.size for a in self.axes) * seeds
+
+    def size_text(self) -> str:
+        """How the number of runs comes about, e.g. ``100 x 100 values x 20 seeds``."""
+        seeds = self.seeds if isinstance(self.seeds, int) else len(self.seeds)
+        if not self.axes:
+            return f"{seeds} seeds"
+        if self.mode == "zip":
+            return f"{self.axes[0].size} zipped values x {seeds} seeds"
+        return " x ".join(str(a.size) for a in self.axes) + f" values x {seeds} seeds"
+
+    def check_size(self, source: str = "sweep") -> int:
+        """The number of runs; more than :data:`MAX_RUNS` raises :class:`SweepError`.
+
+        Parameters
+        ----------
+        source
+            Where the sweep comes from, the start of the message.
+
+        Returns
+        -------
+        int
+            :attr:`n_runs`.
+        """
+        n = self.n_runs
+        if n > MAX_RUNS:
+            raise SweepError(
+                f"{source}: the sweep has {self.size_text()} = {n} runs, more than the "
+                f"{MAX_RUNS} one sweep may have: split it into sweeps of at most {MAX_RUNS} "
+                "runs (fewer values or seeds each, each with its own --out)"
+            )
+        return n
 
     @property
     def seed_list(self) -> list[int]:
@@ -259,4 +351,9 @@ def validate_sweep(data: dict | SweepFile, source: str = "sweep") -> SweepFile:
     try:
         return SweepFile.model_validate(data)
     except ValidationError as e:
+        first = e.errors()[0]
+        loc = [p for p in first.get("loc", ()) if not str(p).startswith("function-")]
+        if not loc and first.get("type") == "value_error":  # a check of the whole file
+            msg = str(first.get("msg", "")).removeprefix("Value error, ")
+            raise SweepError(f"{source}: {msg}") from None
         raise SweepError(pydantic_one_line(e, source)) from None

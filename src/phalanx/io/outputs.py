@@ -32,10 +32,15 @@ PosixPath('out/ex1/result.nc')
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
+
+from phalanx.errors import PhalanxError
 
 #: the figures a run can have, in the order they are written: the keys of
 #: :data:`phalanx.io.plotting.FIGURES`, named here so that planning imports no matplotlib
@@ -381,3 +386,288 @@ def import_writers(pieces: Iterable[Piece]) -> None:
             from phalanx.io import report  # noqa: F401
     except Exception:  # noqa: BLE001 - imported again (and reported) where they are used
         pass
+
+
+# --- the output folder: refused when it holds other files, written aside, moved into place --
+
+#: the file naming what a run (or ``reproduce``) wrote into its output folder
+MANIFEST = "manifest.json"
+#: the files that mark a folder written before manifests (a run's, a ``reproduce``'s)
+_LEGACY_MARKS = (("metrics.json", "result.nc"), ("summary.json", "summary.md"))
+
+
+class OutputFolderError(PhalanxError):
+    """An output folder that cannot be used as asked (it holds other files, it cannot be
+    written): one line naming the folder and what to do."""
+
+
+def safe_name(name: str, taken: Iterable[str] = ()) -> str:
+    """A folder name made from ``name`` (e.g. a scenario's) that stays inside its parent.
+
+    Letters, digits, ``.``, ``-`` and ``_`` are kept and every other character becomes
+    ``_``; leading dots and ``_`` are dropped (no ``..``, no hidden folder), the name is cut to 100
+    characters, and an empty result is ``run``. A name in ``taken`` (compared without
+    case) gets ``-2``, ``-3``, ... .
+
+    Parameters
+    ----------
+    name : str
+        The name to use.
+    taken : iterable of str
+        Names already used in the same folder.
+
+    Returns
+    -------
+    str
+    """
+    clean = "".join(c if (c.isascii() and c.isalnum()) or c in "-_." else "_" for c in name)
+    clean = clean.lstrip("._")[:100].rstrip(".") or "run"
+    used = {t.casefold() for t in taken}
+    out, k = clean, 1
+    while out.casefold() in used:
+        k += 1
+        out = f"{clean}-{k}"
+    return out
+
+
+def _files_below(folder: Path) -> list[str]:
+    """Every file (and link) below ``folder``, as sorted POSIX paths relative to it."""
+    found = []
+    for root, dirs, files in os.walk(folder):
+        rel = Path(root).relative_to(folder)
+        found += [(rel / f).as_posix() for f in files]
+        found += [(rel / d).as_posix() for d in dirs if (Path(root) / d).is_symlink()]
+    return sorted(found)
+
+
+def foreign_files(folder: Path) -> list[str] | None:
+    """What in an existing output folder a run did not write.
+
+    Returns
+    -------
+    list of str or None
+        [] for an empty folder or one holding only a run's files (listed in its
+        :data:`MANIFEST`, or a folder written before manifests: ``metrics.json`` and
+        ``result.nc``, or ``summary.json`` and ``summary.md``, at its top); the other
+        files otherwise; None when ``folder`` does not exist.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        return None
+    present = _files_below(folder)
+    try:
+        listed = set(json.loads((folder / MANIFEST).read_text())["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        listed = None
+    if listed is None:
+        top = {p for p in present if "/" not in p}
+        if any(set(marks) <= top for marks in _LEGACY_MARKS):
+            return []
+        return present
+    return [p for p in present if p not in listed and p != MANIFEST]
+
+
+@contextmanager
+def deferred_interrupt():
+    """Hold back SIGINT (Ctrl-C) for the duration of the block: a SIGINT that arrives is
+    raised as KeyboardInterrupt when the block ends (outside the main thread, or where
+    signals cannot be handled, the block runs as it is)."""
+    import signal
+
+    got: list[int] = []
+    try:
+        previous = signal.signal(signal.SIGINT, lambda sig, frame: got.append(sig))
+    except (ValueError, OSError):  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if got:
+            raise KeyboardInterrupt
+
+
+class StagedFolder:
+    """An output folder written aside and moved into place when complete.
+
+    :meth:`open` checks the folder (refused when it holds files a run did not write, and,
+    without ``overwrite``, when it holds any file) and makes an empty folder beside it
+    (``.NAME.phalanx-tmp-PID``) to write into (:attr:`path`). :meth:`commit` writes the
+    :data:`MANIFEST` and renames that folder into place: the earlier run is moved aside and
+    removed only once the new one is in place, with SIGINT held back meanwhile, so the
+    folder is at any moment the complete earlier run or the complete new one. :meth:`discard`
+    (also what leaving a ``with`` block without :meth:`commit` does) removes the folder
+    aside and leaves the earlier run as it was. When no folder can be made beside it (an
+    unwritable parent, a mount point) the run is written into ``OUT/.phalanx-tmp-PID`` and
+    its files moved up at the end, the earlier run's removed first.
+
+    Parameters
+    ----------
+    target : Path
+        The output folder.
+    path : Path
+        Where the run is written meanwhile.
+    inside : bool
+        Whether ``path`` is inside ``target`` (see above).
+    command : str
+        The command writing it, for the manifest.
+    """
+
+    def __init__(self, target: Path, path: Path, inside: bool, command: str = "run"):
+        self.target, self.path, self.inside, self.command = target, path, inside, command
+        self.committed = False
+
+    @classmethod
+    def open(cls, out: str | Path, *, overwrite: bool = False, option: str = "--out",
+             command: str = "run") -> StagedFolder:
+        """Check an output folder and make the folder the run is written into.
+
+        Parameters
+        ----------
+        out : str or Path
+            The output folder (it may not exist yet).
+        overwrite : bool
+            Replace an earlier run in it (never files a run did not write).
+        option : str
+            The command-line option that named it, for the messages.
+        command : str
+            The command (``run``, ``reproduce``), written in the manifest.
+
+        Returns
+        -------
+        StagedFolder
+            Raises :class:`OutputFolderError` when the folder cannot be used.
+        """
+        given = Path(out)
+        where = f"{option} {given}"
+        target = Path(os.path.abspath(given))
+        if target.is_symlink() and target.is_dir():
+            target = target.resolve()
+        if target.exists() and not target.is_dir():
+            raise OutputFolderError(f"{where}: is a file, not a folder: choose a folder")
+        cwd = Path.cwd().resolve()
+        real = target.resolve()
+        if real == cwd or real in cwd.parents:
+            raise OutputFolderError(
+                f"{where}: is the current folder or holds it: choose a folder below it, "
+                "e.g. --out out"
+            )
+        if target.is_dir() and _files_below(target):
+            foreign = foreign_files(target)
+            if foreign:
+                shown = ", ".join(foreign[:3])
+                if len(foreign) > 3:
+                    shown += f" and {len(foreign) - 3} more"
+                raise OutputFolderError(
+                    f"{where}: holds files that no phalanx run wrote ({shown}): choose "
+                    "another folder, or move them away"
+                )
+            if not overwrite:
+                raise OutputFolderError(
+                    f"{where}: holds an earlier run: add --overwrite to replace it (its "
+                    "files are removed), or choose another folder"
+                )
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OutputFolderError(
+                f"{where}: cannot create the folder ({e.strerror}): choose a writable path"
+            ) from e
+        if target.exists() and not os.access(target, os.W_OK):
+            raise OutputFolderError(f"{where}: the folder is not writable: choose a writable path")
+        beside = os.access(target.parent, os.W_OK) and not (
+            target.exists() and os.stat(target).st_dev != os.stat(target.parent).st_dev
+        )
+        if beside:
+            base = target.parent / f".{target.name[:150]}.phalanx-tmp"
+        else:
+            base = target / ".phalanx-tmp"
+        try:
+            path = _fresh_folder(base)
+        except OSError as e:
+            raise OutputFolderError(
+                f"{where}: cannot create the folder ({e.strerror}): choose a writable path"
+            ) from e
+        return cls(target, path, inside=not beside, command=command)
+
+    def commit(self, meta: dict | None = None) -> Path:
+        """Write the manifest and put the run in place (see the class docstring).
+
+        Parameters
+        ----------
+        meta : dict or None
+            Added to the manifest (e.g. the scenario's name).
+
+        Returns
+        -------
+        Path
+            The output folder.
+        """
+        from phalanx._version import __version__
+
+        files = _files_below(self.path)
+        manifest = {"written_by": "phalanx", "phalanx_version": __version__,
+                    "command": self.command, **(meta or {}),
+                    "files": [f for f in files if f != MANIFEST]}
+        (self.path / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+        with deferred_interrupt():
+            if self.inside:
+                for entry in list(self.target.iterdir()):
+                    if entry != self.path:
+                        _remove(entry)
+                for entry in list(self.path.iterdir()):
+                    os.replace(entry, self.target / entry.name)
+                self.path.rmdir()
+            else:
+                old = None
+                if self.target.exists():
+                    if any(self.target.iterdir()):
+                        aside = self.target.parent / f".{self.target.name[:150]}.phalanx-old"
+                        old = _fresh_folder(aside, make=False)
+                        os.rename(self.target, old)
+                    else:
+                        self.target.rmdir()
+                os.rename(self.path, self.target)
+                if old is not None:
+                    _remove(old)
+            self.committed = True
+        return self.target
+
+    def discard(self) -> None:
+        """Remove what was written aside; the output folder stays as it was."""
+        if self.committed or not self.path.exists():
+            return
+        with deferred_interrupt():
+            _remove(self.path)
+
+    def __enter__(self) -> StagedFolder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.discard()
+
+
+def _fresh_folder(base: Path, make: bool = True) -> Path:
+    """A path ``BASE-PID[-K]`` that does not exist yet, made as an empty folder (``make``)."""
+    k = 0
+    while True:
+        path = base.with_name(f"{base.name}-{os.getpid()}" + (f"-{k}" if k else ""))
+        k += 1
+        if make:
+            try:
+                path.mkdir()
+            except FileExistsError:
+                continue
+            return path
+        if not os.path.lexists(path):
+            return path
+
+
+def _remove(path: Path) -> None:
+    import shutil
+
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)

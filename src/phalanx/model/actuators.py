@@ -28,8 +28,9 @@ no torque is left to speed a wheel up at ``w = w_max``, so the wheel speeds stay
 property of the motor at its present speed: it is sound where it is evaluated along the
 plant's integration (the ``continuous`` loop). Evaluated once per control period and
 held, it is not, for robots whose wheels reach w_max within a period (a TurtleBot3
-Burger at stall torque does in about 3 ms). The envelope needs the plant state: it is applied when ``apply_actuators``
-is given ``plant`` (N, 5); without it only the constant torque limits act.
+Burger at stall torque does in about 3 ms). The envelope needs the plant state: it is
+applied when ``apply_actuators`` is given ``plant`` (N, 5); without it only the constant
+torque limits act.
 """
 
 from __future__ import annotations

@@ -271,7 +271,8 @@ class SparseFormation:
         sd = self.w * (ax * bx + ay * by)
         f = 4.0 * jnp.stack([jnp.sum(s * ax, axis=1), jnp.sum(s * ay, axis=1)], axis=1)
         fd = 4.0 * jnp.stack(
-            [jnp.sum(2.0 * sd * ax + s * bx, axis=1), jnp.sum(2.0 * sd * ay + s * by, axis=1)], axis=1
+            [jnp.sum(2.0 * sd * ax + s * bx, axis=1), jnp.sum(2.0 * sd * ay + s * by, axis=1)],
+            axis=1,
         )
         g = self.kappa * (zx * zx + zy * zy - self.c)
         gd = self.kappa * 2.0 * (zx * vx + zy * vy)
@@ -332,7 +333,8 @@ def ring_edges(n: int, k: int) -> np.ndarray:
 
 
 def knn_edges(points: np.ndarray, k: int) -> np.ndarray:
-    """Edges (E, 2) tying each target point to its k nearest target points (a k-d tree, O(N log N))."""
+    """Edges (E, 2) tying each target point to its k nearest target points (a k-d tree,
+    O(N log N))."""
     from scipy.spatial import cKDTree
 
     p = np.asarray(points, dtype=float)

@@ -429,7 +429,8 @@ def uniform_angle_basis(n: int, width: float | None = None) -> FuzzyBasis:
 
 
 def h_inputs(z: Array, zdot: Array, theta: Array) -> Array:
-    """The input vector of :func:`paper_h_basis` for one robot: (z_x, z_y, zdot_x, zdot_y, theta)."""
+    """The input vector of :func:`paper_h_basis` for one robot: (z_x, z_y, zdot_x, zdot_y,
+    theta)."""
     return jnp.stack([z[0], z[1], zdot[0], zdot[1], theta])
 
 

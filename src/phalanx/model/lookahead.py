@@ -62,7 +62,9 @@ def h_term(theta: Array, omega: Array, qdot: Array) -> Array:
     return omega * jnp.stack([qdot[1], -qdot[0]])
 
 
-def body_from_lookahead(q: Array, qdot: Array, theta: Array, L: Array) -> tuple[Array, Array, Array]:
+def body_from_lookahead(
+    q: Array, qdot: Array, theta: Array, L: Array
+) -> tuple[Array, Array, Array]:
     """Invert (10)-(11): robot centre r (2,), forward speed v and turn rate omega, eq. (18).
 
     Corrected: ``omega = (-q'_x sin(theta) + q'_y cos(theta)) / L``.

@@ -66,7 +66,9 @@ def _check_inputs(k1, k2, Q, r, rho) -> np.ndarray:
         )
     Q = np.asarray(Q, float)
     if Q.shape != (4, 4):
-        raise ValueError(f"Q has shape {Q.shape}: it must be (4, 4), weighting E = [e1, e1', e2, e2']")
+        raise ValueError(
+            f"Q has shape {Q.shape}: it must be (4, 4), weighting E = [e1, e1', e2, e2']"
+        )
     if not np.all(np.isfinite(Q)):
         raise ValueError("Q has non-finite entries: give a finite symmetric PSD (4, 4) matrix")
     if not np.allclose(Q, Q.T, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(Q).max())):

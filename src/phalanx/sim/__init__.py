@@ -18,29 +18,35 @@ On CPU, call :func:`configure_xla_cpu` once before any JAX computation for the f
 (the command line does); importing phalanx changes no setting.
 """
 
-from phalanx.sim._fast.xla import configure_xla_cpu
-from phalanx.sim.batch import LANES_MIN_BATCH
-from phalanx.sim.compiled import simulate_batch, simulate_jit
-from phalanx.sim.loop import init, run, simulate, step, system_features
-from phalanx.sim.rk4 import rk4_step
-from phalanx.sim.types import (
-    ALL_FEATURES,
-    LOOPS,
-    STAGES,
-    STATUS_BOUND,
-    STATUS_NAMES,
-    STATUS_NONFINITE,
-    STATUS_OK,
-    Carry,
-    Features,
-    SimConfig,
-    System,
-    Trajectory,
-)
+import importlib
 
-__all__ = [
-    "ALL_FEATURES", "LANES_MIN_BATCH", "LOOPS", "STAGES", "STATUS_BOUND", "STATUS_NAMES",
-    "STATUS_NONFINITE", "STATUS_OK", "Carry", "Features", "SimConfig", "System",
-    "Trajectory", "configure_xla_cpu", "init", "rk4_step", "run", "simulate",
-    "simulate_batch", "simulate_jit", "step", "system_features",
-]
+# the public names and their modules, imported on first use: ``import phalanx.sim._fast.xla``
+# (what the command line does first) stays free of JAX
+_PUBLIC = {
+    "configure_xla_cpu": "phalanx.sim._fast.xla",
+    "LANES_MIN_BATCH": "phalanx.sim.batch",
+    "simulate_batch": "phalanx.sim.compiled",
+    "simulate_jit": "phalanx.sim.compiled",
+    "init": "phalanx.sim.loop",
+    "run": "phalanx.sim.loop",
+    "simulate": "phalanx.sim.loop",
+    "step": "phalanx.sim.loop",
+    "system_features": "phalanx.sim.loop",
+    "rk4_step": "phalanx.sim.rk4",
+    **{name: "phalanx.sim.types" for name in (
+        "ALL_FEATURES", "LOOPS", "STAGES", "STATUS_BOUND", "STATUS_NAMES", "STATUS_NONFINITE",
+        "STATUS_OK", "Carry", "Features", "SimConfig", "System", "Trajectory")},
+}
+
+
+def __getattr__(name):
+    if name in _PUBLIC:
+        return getattr(importlib.import_module(_PUBLIC[name]), name)
+    raise AttributeError(f"module 'phalanx.sim' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_PUBLIC))
+
+
+__all__ = sorted(_PUBLIC)

@@ -80,8 +80,9 @@ def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
     random = features.noise or features.random_disturbance
     leaf_axes = [0 if f else None for f in flags]
     member = [jax.ShapeDtypeStruct(x.shape[1:] if f else x.shape, x.dtype)
-              for x, f in zip(leaves, flags)]
-    lane_leaves = [jnp.moveaxis(x, 0, -1) if f and x.ndim else x for x, f in zip(leaves, flags)]
+              for x, f in zip(leaves, flags, strict=True)]
+    lane_leaves = [jnp.moveaxis(x, 0, -1) if f and x.ndim else x
+                   for x, f in zip(leaves, flags, strict=True)]
 
     def per_member(fn, *rest_axes):
         """vmap of fn(system, *rest) over the members, the System rebuilt inside."""

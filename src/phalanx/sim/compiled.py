@@ -18,12 +18,33 @@ from phalanx.sim._fast import lanes
 from phalanx.sim.types import ALL_FEATURES, Features, SimConfig
 
 
-def _with_features(cfg: SimConfig, system, features: Features | None) -> SimConfig:
+class _LastFeatures:
+    """The features of the last System seen: a call with the very same arrays again (JAX
+    arrays are immutable) skips reading them on the host (about 0.1 ms, 3 % of a run of
+    Example I)."""
+
+    def __init__(self):
+        self.leaves: tuple = ()
+        self.features: Features | None = None
+
+    def __call__(self, system) -> Features:
+        leaves = tuple(jax.tree.leaves((system.sensing, system.disturbance, system.failures,
+                                        system.actuators)))  # what the features depend on
+        if (self.features is not None and len(leaves) == len(self.leaves)
+                and all(a is b for a, b in zip(leaves, self.leaves, strict=True))):
+            return self.features
+        features = loop.system_features(system)
+        if all(isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) for x in leaves):
+            self.leaves, self.features = leaves, features
+        return features
+
+
+def _with_features(cfg: SimConfig, system, features: Features | None, last) -> SimConfig:
     if features is not None:
         return cfg._replace(features=features)
     if cfg.features is not None:
         return cfg
-    return cfg._replace(features=loop.system_features(system))
+    return cfg._replace(features=last(system))
 
 
 class _Compiled:
@@ -33,14 +54,16 @@ class _Compiled:
         self._jit = jax.jit(fn, static_argnames=("cfg",))
         self._batched = batched
         self._not_laneable: set = set()
+        self._last = _LastFeatures()
         self.__doc__ = doc
         self.__name__ = fn.__name__
 
     def __call__(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
-        cfg = _with_features(cfg, system, features).check()
+        cfg = _with_features(cfg, system, features, self._last).check()
         if not self._batched:
             return self._jit(system, plant0, keys, cfg=cfg)
-        if batch.lanes_supported(cfg.features, cfg) and np.shape(plant0)[0] >= batch.LANES_MIN_BATCH:
+        if (batch.lanes_supported(cfg.features, cfg)
+                and np.shape(plant0)[0] >= batch.LANES_MIN_BATCH):
             out = self._lanes(system, plant0, keys, cfg)
             if out is not None:
                 return out
@@ -58,7 +81,7 @@ class _Compiled:
         if key in self._not_laneable:
             return None
         shared = jax.tree.unflatten(
-            tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags)])
+            tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags, strict=True)])
         try:
             return batch.lanes_call(shared, plant0, keys, cfg, cfg.features, flags)
         except lanes.NotLaneable:

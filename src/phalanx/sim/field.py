@@ -93,7 +93,8 @@ def draw_steps(system: System, mode: Mode, key: Array, step0: Array, t0: Array, 
     noise = d = None
     if feats.noise:
         n = system.robots.L.shape[0]
-        noise = jax.vmap(lambda k: draw_noise(k, n, dtype))(k_noise) if feats.noise_draws else k_noise
+        noise = (jax.vmap(lambda k: draw_noise(k, n, dtype))(k_noise) if feats.noise_draws
+                 else k_noise)
     if feats.random_disturbance:
         ts = jax.lax.scan(lambda t, _: (t + dt, t), t0, None, length=m)[1]  # as the loop adds dt
         d = jax.vmap(lambda t, k: disturbance_at(system.disturbance, t, k))(ts, k_dist)
@@ -171,7 +172,6 @@ def zero_failed_velocity(system: System, t, plant):
 def first_stage(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, noise, d):
     """The evaluation at the start of a step: (what the rest of the step reuses,
     outputs (u_cmd, u, aux) at t)."""
-    feats = mode.features
     if cfg.loop == "continuous":
         return _fast(_closed_loop, mode)(system, mode, t, (plant, cstate), noise, d)
     u_cmd, u, dcs, aux = _fast(_command, mode)(system, mode, t, plant, cstate, noise)

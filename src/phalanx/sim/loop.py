@@ -47,7 +47,7 @@ from phalanx.sim.types import (
 def _concrete(part) -> dict | None:
     """The leaves of a System part as NumPy arrays; None if any is traced."""
     out = {}
-    for name, leaf in zip(part._fields, part):
+    for name, leaf in zip(part._fields, part, strict=True):
         if leaf is None:
             continue
         if isinstance(leaf, jax.core.Tracer):

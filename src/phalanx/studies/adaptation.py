@@ -42,7 +42,10 @@ def adaptation_study(scenario, out: str | Path) -> dict:
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    runs = {"adaptive fuzzy H-inf (31)": run(scenario), "feedback linearization (28), same guess": run(fl_with_same_guess(scenario))}
+    runs = {
+        "adaptive fuzzy H-inf (31)": run(scenario),
+        "feedback linearization (28), same guess": run(fl_with_same_guess(scenario)),
+    }
     guess = scenario.controller_config().model
     rows = {name: {k: r.metrics.get(k) for k in KEYS} for name, r in runs.items()}
     with plt.rc_context(STYLE):
@@ -56,13 +59,15 @@ def adaptation_study(scenario, out: str | Path) -> dict:
         for a in ax:
             a.set_xlabel("time [s]")
             a.legend(fontsize=8)
-        fig.suptitle(f"{scenario.name}: same wrong model (m_error = {guess.m_error:+.0%}, J_error = {guess.J_error:+.0%})")
+        fig.suptitle(f"{scenario.name}: same wrong model (m_error = {guess.m_error:+.0%}, "
+                     f"J_error = {guess.J_error:+.0%})")
         fig.tight_layout()
         save_figure(fig, out / "adaptation.png")
     (out / "adaptation.json").write_text(json.dumps(_clean(rows), indent=2) + "\n")
     lines = ["| controller | " + " | ".join(KEYS) + " |", "|---" * (len(KEYS) + 1) + "|"]
     for name, r in rows.items():
-        cells = [f"{v:.3g}" if isinstance(v, float) else ("" if v is None else str(v)) for v in r.values()]
+        cells = [f"{v:.3g}" if isinstance(v, float) else ("" if v is None else str(v))
+                 for v in r.values()]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     (out / "adaptation.md").write_text("\n".join(lines) + "\n")
     return rows

@@ -89,7 +89,8 @@ def enable_compilation_cache(path: str | None) -> None:
 def static_signature(built) -> tuple:
     """What forces a separate compilation: pytree structure, leaf shapes and dtypes, config.
 
-    Two :class:`~phalanx.config.scenario.BuiltRun` with equal signatures can be stacked into one batch.
+    Two :class:`~phalanx.config.scenario.BuiltRun` with equal signatures can be stacked into one
+    batch.
     """
     import jax
 
@@ -337,8 +338,9 @@ def run_many(
         hint = features_hint([builts[i] for i in idx])
         for k in range(0, len(idx), size):
             chunk = idx[k:k + size]
-            r = run_batch([builts[i] for i in chunk], pad_to=size, keep_trajectories=keep_trajectories,
-                          features_hint=hint, extra_metrics=extra_metrics)
+            r = run_batch([builts[i] for i in chunk], pad_to=size,
+                          keep_trajectories=keep_trajectories, features_hint=hint,
+                          extra_metrics=extra_metrics)
             for j, i in enumerate(chunk):
                 metrics[i] = r.metrics[j]
                 if keep_trajectories:

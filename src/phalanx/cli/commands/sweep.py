@@ -75,7 +75,11 @@ def sweep(
         "--batch-size", "-b",
         help="Runs per task (default: the file's batch_size, else chosen).")] = None,
     resume: Annotated[bool, typer.Option(
-        "--resume", help="Continue a sweep in OUT: skip the runs done.")] = False,
+        "--resume",
+        help="Continue the sweep in OUT: skip the runs done (the same sweep file only).",
+    )] = False,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Discard the results in OUT and start afresh.")] = False,
     dry_run: Annotated[bool, typer.Option(
         "--dry-run", help="Validate and print the plan; run nothing.")] = False,
     no_report: Annotated[bool, typer.Option(
@@ -89,11 +93,16 @@ def sweep(
     """Run a sweep: many variants of a scenario in batches on dask; a metrics table in OUT.
 
     OUT gets sweep.json, plan.parquet, metrics/part-*.parquet (a row per run), optional
-    trajectories/*.nc and report/ (summary table and plots).
+    trajectories/*.nc and report/ (summary table and plots). One sweep at a time writes
+    into OUT (it holds OUT/sweep.lock); --resume refuses a sweep file whose runs changed.
     """
     from phalanx.studies.sweep import load_sweep_file, make_tasks, run_sweep
 
     hooks = hooks_from_env()  # the environment is read here, once, at the command's start
+    if resume and overwrite:
+        from phalanx.studies.sweep import SweepError
+
+        raise SweepError("--resume and --overwrite: give one of them")
     plan = load_sweep_file(sweep_file)  # every variant validated before anything runs
     if dry_run:
         bs = (batch_size or plan.sweep.batch_size
@@ -115,7 +124,8 @@ def sweep(
         cc.keep_from_children()
     outcome = run_sweep(
         plan, target, scheduler=scheduler, workers=workers, batch_size=batch_size, resume=resume,
-        quiet=quiet, report=False if no_report else None, cache_dir=cache, hooks=hooks,
+        overwrite=overwrite, quiet=quiet, report=False if no_report else None, cache_dir=cache,
+        hooks=hooks,
     )
     if outcome.failed_tasks:
         typer.echo(

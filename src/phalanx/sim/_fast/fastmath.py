@@ -1,10 +1,9 @@
 """sin and cos in float64 from arithmetic only, so that XLA:CPU vectorises them.
 
-XLA:CPU evaluates float64 ``sin``/``cos`` by calling the C library element by element
-(9-12 ns per element here, against about 1 ns for a fused multiply-add chain), and the
-simulator needs both for every robot at every Runge-Kutta stage: with libm they were
-about half of a small swarm's step. These versions are plain polynomials that XLA fuses
-and vectorises with their neighbours.
+XLA:CPU evaluates float64 ``sin``/``cos`` by calling the C library element by element,
+and the simulator needs both for every robot at every Runge-Kutta stage. These versions
+are plain polynomials that XLA fuses and vectorises with their neighbours (the cost of
+each is in ``bench/README.md``).
 
 Method (the classic one of fdlibm and Cephes):
 
@@ -21,8 +20,9 @@ of 1e8 rad would be a robot spinning at 10 rad/s for four months. Non-finite inp
 NaN, as libm does. Beyond ``|x| = 2.1e8`` the reduction loses exactness gradually (the
 values stay in [-1, 1]).
 
-Used by the simulator on CPU in float64 (``PHALANX_FAST_TRIG=0`` switches back to libm);
-float32 and other backends keep XLA's own functions.
+Used by the simulator on CPU in float64 (:mod:`phalanx.sim._fast.rewrite`;
+``SimConfig.fast_trig=False`` switches back to libm); float32 and other backends keep
+XLA's own functions.
 """
 
 from __future__ import annotations

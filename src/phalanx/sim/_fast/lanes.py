@@ -2,43 +2,30 @@
 
 ``jax.vmap`` puts a batch on the leading axis of every array. For a swarm of a few robots
 XLA:CPU then loops over the tiny trailing robot and coordinate axes inside every kernel
-and vectorises nothing across members: a member of a batch costs about what a single run
-costs. Here the batch is the *last* axis of every array instead, so that each kernel of
-the step works on contiguous runs of B numbers and XLA vectorises across members.
+and vectorises nothing across members. Here the batch is the *last* axis of every array
+instead, so that each kernel works on contiguous runs of B numbers and XLA vectorises
+across members.
 
-How: the per-member step of :mod:`phalanx.sim.core` (the same code as a single run:
-measurement, formation, controller, actuators, plant, RK4) is traced once to a jaxpr
-with the shapes of one member, and that jaxpr is evaluated with every batched value
-carrying a trailing axis of size B (:func:`lane_eval`). Each primitive gets the rule it
-needs for a trailing batch axis (elementwise: broadcast; reductions, slices, transposes,
-reshapes: the same on the leading axes; small matrix products: products and sums); any
-primitive without a rule raises :class:`NotLaneable` and :func:`phalanx.sim.core.simulate_batch`
-falls back to vmap. Values that do not depend on a batched input (for instance a
-formation's target distances shared by every member) stay unbatched.
-
-Which runs: batches of at least ``simulate.LANES_MIN_BATCH`` members on CPU, either
-loop, with or without measurement noise and random disturbances (drawn ahead per member
-with the same keys as the vmap path), whose step uses only primitives with a rule here
-(Examples I, II and III do). The
-result is the same :class:`~phalanx.sim.core.Trajectory` as the vmap path, with the batch
-leading; it agrees with it to round-off (sums of small products possibly in another
-order; ``tests/test_lanes.py``). ``PHALANX_LANES=0`` switches the path off.
+How: a function written for one member (:func:`phalanx.sim.field.advance`, the step of a
+single run) is traced once to a jaxpr with the shapes of one member, and that jaxpr is
+evaluated with every batched value carrying a trailing axis of size B (:func:`lane_eval`).
+Each primitive gets the rule it needs for a trailing batch axis (elementwise: broadcast;
+reductions, slices, transposes, reshapes: the same on the leading axes; small matrix
+products: products and sums); a primitive without a rule raises :class:`NotLaneable`, and
+:func:`phalanx.sim.simulate_batch` falls back to vmap. Values that do not depend on a
+batched input (for instance target distances shared by every member) stay unbatched.
+Results agree with vmap to round-off (sums of small products possibly in another order;
+``tests/test_lanes.py``).
 """
 
 from __future__ import annotations
 
-import contextvars
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.extend.core import Literal
-
-# True while a member's step is traced for lane evaluation: code with a choice of
-# formulation picks the one that suits a trailing batch axis (e.g. the polynomial
-# formation sums over the pair axis instead of its Laplacian matrix product)
-TRACING = contextvars.ContextVar("phalanx_lanes_tracing", default=False)
 
 _UNROLL_CONTRACTION = 8  # contractions up to this length are written out as sums
 
@@ -243,13 +230,13 @@ def _eval(jaxpr, consts: list[_V], args: list[_V], B: int) -> list[_V]:
     def read(v):
         return _V(v.val, False) if isinstance(v, Literal) else env[v]
 
-    for v, c in zip(jaxpr.constvars, consts):
+    for v, c in zip(jaxpr.constvars, consts, strict=True):
         env[v] = c
-    for v, a in zip(jaxpr.invars, args):
+    for v, a in zip(jaxpr.invars, args, strict=True):
         env[v] = a
     for eqn in jaxpr.eqns:
         outs = _apply(eqn, [read(v) for v in eqn.invars], B)
-        for v, o in zip(eqn.outvars, outs):
+        for v, o in zip(eqn.outvars, outs, strict=True):
             env[v] = o
     return [read(v) for v in jaxpr.outvars]
 
@@ -260,7 +247,7 @@ def lane_eval(closed_jaxpr, args, batched, B: int):
     args: flat arguments; an argument with ``batched[i]`` has the member's shape plus a
     trailing axis of size B. Returns the flat outputs, each with a trailing axis of B.
     """
-    vals = [_V(a, bool(b)) for a, b in zip(args, batched)]
+    vals = [_V(a, bool(b)) for a, b in zip(args, batched, strict=True)]
     outs = _eval(closed_jaxpr.jaxpr, [_V(c, False) for c in closed_jaxpr.consts], vals, B)
     return [o.x if o.b else _to_lanes(o.x, np.shape(o.x), B) for o in outs]
 

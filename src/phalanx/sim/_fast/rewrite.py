@@ -62,7 +62,7 @@ def rewritten(fn, layout: str, fast_trig: bool = True):
 
         def traced(*a):
             leaves = list(flat)
-            for i, x in zip(dyn, a):
+            for i, x in zip(dyn, a, strict=True):
                 leaves[i] = x
             return fn(*jax.tree.unflatten(tree, leaves))
 
@@ -83,9 +83,9 @@ def _evaluate(jaxpr, consts, args, layout: str, fast_trig: bool):
     def read(v):
         return v.val if isinstance(v, Literal) else env[v]
 
-    for v, x in zip(jaxpr.constvars, consts):
+    for v, x in zip(jaxpr.constvars, consts, strict=True):
         env[v] = x
-    for v, x in zip(jaxpr.invars, args):
+    for v, x in zip(jaxpr.invars, args, strict=True):
         env[v] = x
     for eqn in jaxpr.eqns:
         invals = [read(v) for v in eqn.invars]
@@ -108,7 +108,7 @@ def _evaluate(jaxpr, consts, args, layout: str, fast_trig: bool):
             with eqn.ctx.manager:
                 ans = eqn.primitive.bind(*invals, **eqn.primitive.get_bind_params(eqn.params))
         if eqn.primitive.multiple_results or name in ("pjit", "jit"):
-            for v, a in zip(eqn.outvars, ans):
+            for v, a in zip(eqn.outvars, ans, strict=True):
                 env[v] = a
         else:
             env[eqn.outvars[0]] = ans

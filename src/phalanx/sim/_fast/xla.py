@@ -106,6 +106,10 @@ def configure_xla_cpu(*, devices: int | None = None,
 
 def backend_started() -> bool:
     """Whether JAX's backends have been initialised (then XLA_FLAGS is read already)."""
+    import sys
+
+    if "jax" not in sys.modules:  # nothing has started it (and it need not be imported)
+        return False
     try:
         from jax._src import xla_bridge
 

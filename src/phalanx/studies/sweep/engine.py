@@ -5,13 +5,20 @@ folder (:mod:`~phalanx.studies.sweep.store`), submits one dask task per batch of
 writes each task's part as it finishes. A task (:func:`run_task`) runs its batch as one
 ``jax.vmap`` call on a worker. The default cluster is a :class:`distributed.LocalCluster`
 with one single-threaded worker process per core, started and stopped here;
-``scheduler="tcp://host:port"`` uses an existing cluster. Workers set phalanx's XLA:CPU
+``scheduler="tcp://host:port"`` uses an existing cluster: it is probed first
+(:func:`probe_scheduler`: a TCP connection that must bring dask's greeting within
+:data:`PROBE_TIMEOUT_S`), so that a wrong address or another kind of service is refused in
+one line instead of a hang. Workers set phalanx's XLA:CPU
 options (:func:`phalanx.sim.configure_xla_cpu`) and ``jax_enable_x64`` themselves, and
 share JAX's persistent compilation cache.
 
-``resume=True`` skips runs already in ``metrics/``. A worker that dies mid-task has its
-task retried by the scheduler on another worker (``distributed.scheduler.allowed-failures``);
-a task that fails for good leaves its runs for a later ``resume``.
+A sweep holds its output folder's lock while it writes
+(:func:`~phalanx.studies.sweep.store.lock_output`): a second sweep into the same folder is
+refused. ``resume=True`` skips runs already in ``metrics/``, after checking that the sweep
+is the folder's (:func:`~phalanx.studies.sweep.store.check_resume`). A worker that dies
+mid-task has its task retried by the scheduler on another worker
+(``distributed.scheduler.allowed-failures``); a task that fails for good leaves its runs for
+a later ``resume``.
 
 Test hooks (:class:`SweepHooks`, for tests only; the command line fills them from its
 environment): ``pause_after_parts=k`` makes the driver print
@@ -26,6 +33,7 @@ import math
 import os
 import signal
 import socket
+import struct
 import sys
 import time
 import uuid
@@ -36,7 +44,9 @@ from phalanx.config.sweep import SweepError
 from phalanx.studies.sweep.plan import Plan, load_sweep_file, make_tasks
 from phalanx.studies.sweep.store import (
     DIVERGED,
+    ensure_folder,
     load_sweep,
+    lock_output,
     prepare_output,
     read_manifest,
     write_manifest,
@@ -49,6 +59,10 @@ DEFAULT_CACHE = "~/.cache/phalanx/jax"
 """JAX's persistent compilation cache on the workers (``~`` is each worker's home)."""
 SCHEMES = ("tcp", "tls", "ucx", "inproc", "ws", "wss")
 """The protocols a scheduler address may use."""
+PROBE_TIMEOUT_S = 5.0
+"""How long the scheduler probe waits to connect, and then for dask's greeting [s]."""
+CONNECT_TIMEOUT_S = 20.0
+"""How long dask's client may take to connect to the scheduler after the probe [s]."""
 
 
 @dataclass(frozen=True)
@@ -204,6 +218,147 @@ def check_address(addr: str) -> str:
     return addr
 
 
+def _host_port(addr: str) -> tuple[str, int]:
+    rest = addr.split("://", 1)[1].split("/", 1)[0]
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host:
+        raise SweepError(f"--scheduler {addr}: give the scheduler's address as tcp://HOST:PORT")
+    try:
+        number = int(port)
+        if not 0 < number < 65536:
+            raise ValueError
+    except ValueError:
+        raise SweepError(
+            f"--scheduler {addr}: port {port!r} is not a port number: give tcp://HOST:PORT"
+        ) from None
+    return host.strip("[]"), number
+
+
+def _recv(sock, n: int, deadline: float, partial: bool = False) -> bytes:
+    """Up to ``n`` bytes by ``deadline`` (TimeoutError, or what came when ``partial``)."""
+    data = b""
+    while len(data) < n:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            if partial:
+                break
+            raise TimeoutError
+        sock.settimeout(left)
+        try:
+            chunk = sock.recv(min(65536, n - len(data)))
+        except (TimeoutError, OSError):
+            if partial:
+                break
+            raise
+        if not chunk:
+            break
+        data += chunk
+    return data
+
+
+def _shown(data: bytes) -> str:
+    text = data[:60].decode("latin-1").split("\r")[0].split("\n")[0]
+    return "".join(c if c.isprintable() else " " for c in text).strip() or f"{len(data)} bytes"
+
+
+def _handshake() -> bytes:
+    """A dask client's handshake, framed as dask's TCP comm frames it (empty without msgpack)."""
+    try:
+        import msgpack
+    except ImportError:
+        return b""
+    frame = msgpack.packb({"compression": None, "python": list(sys.version_info[:3]),
+                           "pickle-protocol": 5}, use_bin_type=True)
+    prelude = struct.pack("QQ", 1, len(frame))
+    return struct.pack("Q", len(prelude) + len(frame)) + prelude + frame
+
+
+def probe_scheduler(addr: str, timeout: float = PROBE_TIMEOUT_S) -> None:
+    """Check that a dask scheduler answers at ``addr``, bounded in time.
+
+    A dask scheduler sends its handshake as soon as a connection opens: a frame count and
+    frame lengths (8-byte integers), then a msgpack table. The probe connects (at most
+    ``timeout``), sends a dask client's handshake (so that a service of another kind may
+    answer at once, e.g. with an HTTP error), reads the greeting (at most ``timeout`` more)
+    and checks it; a service that sends something else, or nothing, is refused. ``tls://`` is only connected to
+    (its greeting is encrypted); other protocols are left to dask.
+
+    Parameters
+    ----------
+    addr
+        The scheduler's address (:func:`check_address`).
+    timeout
+        Seconds to connect, and then to get the greeting.
+
+    Raises
+    ------
+    SweepError
+        One line: nothing listens, no answer in time, or not a dask scheduler.
+    """
+    addr = check_address(addr)
+    scheme = addr.split("://", 1)[0]
+    if scheme not in ("tcp", "tls"):
+        return
+    host, port = _host_port(addr)
+    start = ("start one with `dask scheduler` and `dask worker ADDRESS`, or leave "
+             "--scheduler out for a local cluster")
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout)
+    except TimeoutError:
+        raise SweepError(
+            f"--scheduler {addr}: no connection within {timeout:g} s: check the address; "
+            + start
+        ) from None
+    except OSError as e:
+        why = e.strerror or e.__class__.__name__
+        raise SweepError(f"--scheduler {addr}: cannot connect ({why}): {start}") from None
+    not_dask = (f"--scheduler {addr}: not a dask scheduler"
+                " ({}): give the address of `dask scheduler` (tcp://HOST:8786 by default)")
+    with sock:
+        if scheme == "tls":
+            return
+        deadline = time.monotonic() + timeout
+        try:
+            sock.settimeout(timeout)
+            sock.sendall(_handshake())
+        except OSError:
+            pass  # it may have answered and closed already: read what it sent
+        try:
+            head = _recv(sock, 16, deadline)
+        except TimeoutError:
+            raise SweepError(not_dask.format(f"it sent no dask greeting within {timeout:g} s")
+                             ) from None
+        except OSError as e:
+            raise SweepError(not_dask.format(f"the connection failed: {e.__class__.__name__}")
+                             ) from None
+        if len(head) < 16:
+            raise SweepError(not_dask.format(
+                f"it closed the connection after {_shown(head) if head else 'nothing'}"))
+        total, nframes = struct.unpack("QQ", head)
+        if not (1 <= nframes <= 64 and 8 + 8 * nframes <= total <= 1 << 20):
+            more = _recv(sock, 44, min(deadline, time.monotonic() + 0.5), partial=True)
+            raise SweepError(not_dask.format(f"it answered {_shown(head + more)!r}"))
+        try:
+            body = _recv(sock, total - 8, deadline)
+        except (TimeoutError, OSError):
+            body = b""
+        if len(body) < total - 8:
+            raise SweepError(not_dask.format("its greeting was cut short"))
+        lengths = struct.unpack(f"{nframes}Q", body[:8 * nframes])
+        if sum(lengths) != total - 8 - 8 * nframes:
+            raise SweepError(not_dask.format(f"it answered {_shown(head + body)!r}"))
+        try:
+            import msgpack
+
+            hello = msgpack.unpackb(body[8 * nframes:8 * nframes + lengths[0]])
+        except ImportError:
+            return
+        except Exception:  # noqa: BLE001 - anything not msgpack
+            hello = None
+        if not isinstance(hello, dict) or not ({"python", "compression"} & set(hello)):
+            raise SweepError(not_dask.format(f"it answered {_shown(head + body)!r}"))
+
+
 class _Cluster:
     """A dask client on a fresh LocalCluster (started and stopped here) or an existing one."""
 
@@ -218,9 +373,10 @@ class _Cluster:
 
         if self.scheduler:
             addr = check_address(self.scheduler)
+            probe_scheduler(addr)
             try:
-                self.client = Client(addr, timeout="20s")
-            except (OSError, TimeoutError) as e:
+                self.client = Client(addr, timeout=f"{CONNECT_TIMEOUT_S:g}s")
+            except Exception as e:  # noqa: BLE001 - any failure to connect is one line
                 raise SweepError(
                     f"--scheduler {addr}: cannot connect ({e.__class__.__name__}): start one "
                     "with `dask scheduler` and `dask worker ADDRESS`, or leave --scheduler "
@@ -451,6 +607,7 @@ def run_sweep(
     workers: int | None = None,
     batch_size: int | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     quiet: bool = False,
     report: bool | None = None,
     cache_dir: str | None = DEFAULT_CACHE,
@@ -474,7 +631,10 @@ def run_sweep(
         :func:`~phalanx.studies.sweep.plan.auto_batch_size`; a resumed sweep keeps its
         first batch size).
     resume
-        Continue the sweep in ``out``, skipping the runs done.
+        Continue the sweep in ``out``, skipping the runs done; the sweep must be the
+        folder's (:func:`~phalanx.studies.sweep.store.check_resume`).
+    overwrite
+        Discard the results in ``out`` first (not with ``resume``).
     quiet
         Print nothing.
     report
@@ -490,6 +650,13 @@ def run_sweep(
     -------
     SweepOutcome
         Sizes, timing, failed tasks and report files.
+
+    Raises
+    ------
+    SweepError
+        One line, before anything runs: a bad option, a scheduler that is not a dask one
+        (:func:`probe_scheduler`), a folder another sweep is writing into, or a resume of a
+        changed sweep.
     """
     t_start = time.perf_counter()
     hooks = hooks or SweepHooks()
@@ -499,10 +666,31 @@ def run_sweep(
         raise SweepError(f"--workers {workers}: give at least 1")
     if batch_size is not None and batch_size < 1:
         raise SweepError(f"--batch-size {batch_size}: give at least 1")
+    if resume and overwrite:
+        raise SweepError("--resume and --overwrite: give one of them")
     if scheduler:
-        check_address(scheduler)
-    done = prepare_output(out, plan, resume=resume)
+        probe_scheduler(scheduler)  # before anything is written
+    ensure_folder(out)
+    lock = lock_output(out)
+    try:
+        return _sweep_locked(plan, out, lock, t_start=t_start, scheduler=scheduler,
+                             workers=workers, batch_size=batch_size, resume=resume,
+                             overwrite=overwrite, quiet=quiet, report=report,
+                             cache_dir=cache_dir, stream=stream, hooks=hooks)
+    finally:
+        lock.release()
+
+
+def _sweep_locked(plan: Plan, out: Path, lock, *, t_start: float, scheduler, workers,
+                  batch_size, resume: bool, overwrite: bool, quiet: bool, report, cache_dir,
+                  stream, hooks: SweepHooks) -> SweepOutcome:
+    """:func:`run_sweep` once the folder's lock is held."""
+    done = prepare_output(out, plan, resume=resume, overwrite=overwrite)
     progress = Progress(plan.size, len(done), quiet, stream)
+    if lock.took_over is not None:
+        h = lock.took_over
+        progress.say(f"sweep: took over the lock of a sweep that is gone (pid {h.get('pid')} "
+                     f"on {h.get('host')}, since {h.get('started_utc', '?')})")
     by_id = {r.run_id: r for r in plan.runs}
     failed: list[str] = []
     old_bs = None

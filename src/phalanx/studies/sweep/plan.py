@@ -8,7 +8,12 @@ Runs with the same static shape (robot count, simulation settings, non-float con
 settings, formation, wheels) form a *shape group*; each group is cut into tasks of about
 ``batch_size`` runs, all padded to the group's size, so that a worker compiles once per
 shape. A run's ``run_id`` is a hash of its axis values and seed, the same in every plan of
-the same sweep.
+the same sweep; its ``scenario_hash`` is a hash of everything that decides its result (its
+resolved scenario, defaults filled in, and the sweep's outputs), which ``--resume`` compares
+(:func:`resolved_settings`).
+
+The size of a sweep is bounded before it is expanded
+(:meth:`~phalanx.config.sweep.SweepFile.check_size`, :data:`MAX_RUNS`).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from typing import Annotated, Any
 from pydantic import BaseModel
 
 from phalanx.config.sweep import (
+    MAX_RUNS,
     NONE,
     SPECIAL_AXES,
     Axis,
@@ -40,8 +46,10 @@ from phalanx.errors import ScenarioError
 
 BATCH_MEMORY_BYTES = 512 * 2**20
 """The most a task's records may take [bytes] when the batch size is chosen."""
-MAX_RUNS = 10_000_000
-"""The most runs one sweep may have."""
+IDENTITY_EXCLUDE = ("name", "description", "paper_figure", "outputs")
+"""Scenario fields that do not change a run's metrics (left out of its identity)."""
+UNSET = "-"
+"""The key of :attr:`RunSpec.settings` that lists the base's settings a run removes."""
 
 
 # --- Field paths ----------------------------------------------------------------------
@@ -228,7 +236,9 @@ class RunSpec:
 
     run_id: its id; coords: column -> value of each axis; seed; scenario: its tables;
     group: its shape group; features: the simulator's loop features it needs;
-    record_bytes: an estimate of its records' memory [bytes].
+    record_bytes: an estimate of its records' memory [bytes]; scenario_hash: a hash of
+    its :func:`resolved_settings`; settings: those settings where they differ from the
+    plan's ``base_settings`` (the key :data:`UNSET` lists the base's settings it removes).
     """
 
     run_id: str
@@ -238,6 +248,8 @@ class RunSpec:
     group: str
     features: dict = field(default_factory=dict)
     record_bytes: int = 0
+    scenario_hash: str = ""
+    settings: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -245,7 +257,8 @@ class Plan:
     """A validated sweep: its runs in order, the axes' column names and values.
 
     groups: shape group -> indices into ``runs``; base_hash: a hash of the base scenario
-    and the seed fields (a resumed sweep must have the same); sweep_text: the file as given.
+    and the seed fields; sweep_text: the file as given; base_settings: the base's
+    :func:`resolved_settings` (a run's are these with its ``settings``).
     """
 
     sweep: SweepFile
@@ -258,6 +271,7 @@ class Plan:
     runs: list[RunSpec]
     sweep_text: str = ""
     groups: dict[str, list[int]] = field(default_factory=dict)
+    base_settings: dict = field(default_factory=dict)
 
     @property
     def size(self) -> int:
@@ -268,6 +282,92 @@ class Plan:
         """:func:`auto_batch_size` for this sweep on ``n_workers`` workers."""
         biggest = max((r.record_bytes for r in self.runs), default=0)
         return auto_batch_size(self.size, n_workers, biggest)
+
+    def run_settings(self, run: RunSpec) -> dict:
+        """A run's whole :func:`resolved_settings` (the base's with the run's changes)."""
+        return apply_settings(self.base_settings, run.settings)
+
+
+def _flatten(obj, prefix: str, out: dict) -> dict:
+    if isinstance(obj, dict) and obj:
+        for k, v in obj.items():
+            _flatten(v, f"{prefix}.{k}" if prefix else str(k), out)
+    elif isinstance(obj, list) and obj:
+        for i, v in enumerate(obj):
+            _flatten(v, f"{prefix}.{i}" if prefix else str(i), out)
+    else:
+        out[prefix] = obj
+    return out
+
+
+def resolved_settings(s, outputs=None) -> dict:
+    """Everything that decides a run's result, as dotted field -> value.
+
+    The validated scenario with every default filled in (the controller's settings
+    included; :data:`IDENTITY_EXCLUDE` left out), and, given the sweep's outputs, what
+    decides the metrics and files it gets (``sweep.outputs.*``).
+
+    Parameters
+    ----------
+    s
+        A validated :class:`~phalanx.config.scenario.Scenario`.
+    outputs
+        The sweep's :class:`~phalanx.config.sweep.SweepOutputs` (None: left out).
+
+    Returns
+    -------
+    dict
+        Dotted field (``failures.0.time``) -> JSON value; an empty list or table is one
+        entry.
+    """
+    d = s.model_dump(mode="json", exclude=set(IDENTITY_EXCLUDE))
+    d["controller"] = s.controller_config().model_dump(mode="json")
+    flat = _flatten(d, "", {})
+    if outputs is not None:
+        flat["sweep.outputs.extra_metrics"] = outputs.extra_metrics
+        flat["sweep.outputs.trajectories"] = outputs.trajectories
+        if outputs.trajectories:
+            flat["sweep.outputs.trajectory_points"] = outputs.trajectory_points
+    return flat
+
+
+def settings_diff(base: dict, full: dict) -> dict:
+    """A run's settings where they differ from the base's (see :attr:`RunSpec.settings`)."""
+    diff = {k: v for k, v in full.items() if k not in base or base[k] != v}
+    gone = [k for k in base if k not in full]
+    if gone:
+        diff[UNSET] = gone
+    return diff
+
+
+def apply_settings(base: dict, diff: dict) -> dict:
+    """The inverse of :func:`settings_diff`: the base's settings with a run's changes."""
+    gone = set(diff.get(UNSET, ()))
+    out = {k: v for k, v in base.items() if k not in gone}
+    out.update({k: v for k, v in diff.items() if k != UNSET})
+    return out
+
+
+def first_difference(old: dict, new: dict) -> str:
+    """The first setting two :func:`resolved_settings` differ in, as one phrase.
+
+    Parameters
+    ----------
+    old, new
+        The settings a run had and has.
+
+    Returns
+    -------
+    str
+        E.g. ``"failures.0.time = 5.0 there, 3.0 now"`` (``""`` when they are equal).
+    """
+    missing = "(unset)"
+    for k in [*new, *(k for k in old if k not in new)]:
+        a, b = old.get(k, missing), new.get(k, missing)
+        if a != b:
+            return f"{k} = {json.dumps(a) if a is not missing else a} there, " \
+                   f"{json.dumps(b) if b is not missing else b} now"
+    return ""
 
 
 def stable_hash(obj, n: int = 16) -> str:
@@ -430,6 +530,7 @@ def plan_sweep(
     from phalanx.config.scenario import load_scenario_dict
 
     sw = validate_sweep(data, source)
+    sw.check_size(source)  # before anything is expanded
 
     if isinstance(sw.base, str):
         bpath = Path(sw.base)
@@ -472,7 +573,10 @@ def plan_sweep(
                 raise SweepError(
                     f"{source}: axis '{ax.label}': no such scenario field: {e}"
                 ) from None
-        vals = ax.expanded()
+        try:
+            vals = ax.expanded()
+        except SweepError as e:
+            raise SweepError(f"{source}: {e}") from None
         values[ax.label] = vals
         for v in vals:  # each value on its own, against the base
             d = copy.deepcopy(base)
@@ -496,6 +600,7 @@ def plan_sweep(
             f"{source}: the sweep has {n} runs: that is too many for one sweep; split it"
         )
     cells = {a.label: _column_values(values[a.label]) for a in axes}
+    base_settings = resolved_settings(base_s, sw.outputs)
     runs: list[RunSpec] = []
     groups: dict[str, list[int]] = {}
     seen: dict[str, dict] = {}
@@ -522,12 +627,16 @@ def plan_sweep(
             seen[rid] = coords
             g = _static_group(s)
             groups.setdefault(g, []).append(len(runs))
+            full = resolved_settings(s, sw.outputs)
             runs.append(
-                RunSpec(rid, dict(coords), seed, d, g, scenario_features(s), record_bytes(s))
+                RunSpec(rid, dict(coords), seed, d, g, scenario_features(s), record_bytes(s),
+                        scenario_hash=stable_hash(full),
+                        settings=settings_diff(base_settings, full))
             )
     base_hash = stable_hash({"base": base_s.model_dump(mode="json"), "seed_fields": seed_fields})
     return Plan(
-        sw, source, base, base_hash, [a.label for a in axes], values, seeds, runs, text, groups
+        sw, source, base, base_hash, [a.label for a in axes], values, seeds, runs, text, groups,
+        base_settings,
     )
 
 
