@@ -13,6 +13,7 @@ commands pass what it says down as arguments.
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import sys
@@ -366,7 +367,10 @@ def _json_safe(m):
 
 def _print_metrics(m: dict) -> None:
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
+
+    from phalanx.io.results import format_number
 
     t = Table(title="metrics", show_header=True)
     t.add_column("metric")
@@ -374,7 +378,7 @@ def _print_metrics(m: dict) -> None:
     for k, v in m.items():
         if isinstance(v, dict):
             continue
-        t.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
+        t.add_row(k, escape(format_number(v)))
     Console(stderr=True).print(t)
 
 
@@ -545,6 +549,8 @@ def reproduce(
 
 
 def write_summary(rows: dict, out: Path) -> None:
+    from phalanx.io.results import format_number
+
     (out / "summary.json").write_text(json.dumps(_json_safe(rows), indent=2) + "\n")
     cols = ["example", "paper figure", *SUMMARY_KEYS, "paper claim"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -553,7 +559,7 @@ def write_summary(rows: dict, out: Path) -> None:
         cells = [name, r.get("paper_figure") or ""]
         for k in SUMMARY_KEYS:
             v = r.get(k)
-            cells.append("" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v)))
+            cells.append(format_number(v))
         cells.append(verdict.get(r.get("paper_claim_reproduced"), ""))
         lines.append("| " + " | ".join(cells) + " |")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
@@ -570,7 +576,96 @@ def _register_commands() -> None:
         importlib.import_module(f"{commands.__name__}.{mod.name}").register(app)
 
 
+def _reflow(text: str | None) -> str | None:
+    """A docstring as help text: each paragraph one line, wrapped by the terminal's width
+    (a paragraph starting with ``\\b`` is kept as written), ``[...]`` not taken for Rich
+    markup."""
+    if not text:
+        return text
+    from rich.markup import escape
+
+    paragraphs = inspect.cleandoc(text).split("\n\n")
+    return "\n\n".join(
+        escape(p if p.startswith("\b") else " ".join(p.split())) for p in paragraphs
+    )
+
+
+def _polish_param(param) -> None:
+    """Help of one option or argument as a person reads it (see :class:`_Command`)."""
+    from typer import core
+
+    if getattr(param, "_phalanx_polished", False):
+        return
+    param._phalanx_polished = True
+    if getattr(param, "help", None):
+        from rich.markup import escape
+
+        param.help = escape(" ".join(param.help.split()))
+    if type(param) is core.TyperOption:
+        param.__class__ = _Option
+    elif type(param) is core.TyperArgument:
+        param.__class__ = _Argument
+
+
+def _command_classes():
+    """The help of the commands: flags without a ``<bool>`` type, arguments named as
+    ``SCENARIO`` (not ``{scenario}``) in the usage line and their panel."""
+    from typer import core
+
+    class Option(core.TyperOption):
+        def display_type_rich(self, ctx):
+            if self.is_flag and self.metavar is None:
+                return None
+            return super().display_type_rich(ctx)
+
+    class Argument(core.TyperArgument):
+        @property
+        def display_name_raw(self) -> str:
+            return self.metavar or (self.name or "").upper()
+
+        def _usage_display_name(self) -> str:
+            name = self.display_name_raw if self.required else f"[{self.display_name_raw}]"
+            return name + ("..." if self.nargs != 1 else "")
+
+        def display_type_rich(self, ctx):
+            return self.display_type(ctx) if hasattr(self, "display_type") else None
+
+    class Command(core.TyperCommand):
+        def get_params(self, ctx):
+            params = super().get_params(ctx)
+            for p in params:
+                _polish_param(p)
+            return params
+
+    class Group(core.TyperGroup):
+        def get_params(self, ctx):
+            params = super().get_params(ctx)
+            for p in params:
+                _polish_param(p)
+            return params
+
+    return Option, Argument, Command, Group
+
+
+_Option, _Argument, _Command, _Group = _command_classes()
+
+
+def _polish_help(typer_app: typer.Typer) -> None:
+    """Every command's help: its docstring reflowed (:func:`_reflow`), its options and
+    arguments through :class:`_Command`."""
+    from typer import core
+
+    group_cls = getattr(typer_app.info, "cls", None)  # a type, or typer's default placeholder
+    if not isinstance(group_cls, type) or group_cls is core.TyperGroup:
+        typer_app.info.cls = _Group
+    for info in typer_app.registered_commands:
+        if info.cls in (None, core.TyperCommand):
+            info.cls = _Command
+        info.help = _reflow(info.help if info.help is not None else inspect.getdoc(info.callback))
+
+
 _register_commands()
+_polish_help(app)
 
 
 def _click_exception_types() -> tuple[type, ...]:

@@ -502,3 +502,49 @@ def animate(
     finally:
         r.close()
     return AnimationInfo(path, len(idx), fps, length, size, ds["time"].values[idx])
+
+
+def show(
+    run,
+    *,
+    fps: float = 10.0,
+    duration: float | None = None,
+    max_frames: int = 60,
+    size: int = 400,
+    trail: float | None = None,
+    until: float | None = None,
+):
+    """An animation of a run for a notebook: a GIF shown inline.
+
+    IPython is not a dependency of phalanx: with IPython installed the answer is an
+    ``IPython.display.HTML`` (an ``<img>`` holding the GIF), which a notebook shows where
+    it is the cell's last value; without IPython it is the GIF's bytes.
+
+    Parameters
+    ----------
+    run : xarray.Dataset, Result or path
+        The run.
+    fps, duration, max_frames, size, trail, until
+        As in :func:`render_animation` (smaller defaults: a notebook's preview).
+
+    Returns
+    -------
+    IPython.display.HTML or bytes
+
+    Raises
+    ------
+    AnimationError
+        One line, for a bad option.
+    """
+    import base64
+
+    data, _ = render_animation(
+        run, "gif", fps=fps, duration=duration, max_frames=max_frames, size=size,
+        trail=trail, until=until,
+    )
+    try:
+        from IPython.display import HTML
+    except ImportError:
+        return data
+    src = "data:image/gif;base64," + base64.b64encode(data).decode("ascii")
+    return HTML(f'<img src="{src}" alt="animation of the run" style="max-width:{size}px">')

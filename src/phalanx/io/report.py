@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from phalanx._version import __version__
+from phalanx.io.results import format_number
 
 #: settings of the animation embedded in reports: a preview, small and quick to make (a
 #: report is mailed around, and ``phalanx run`` makes one every time); ``phalanx animate``
@@ -292,13 +293,14 @@ def scenario_toml(scenario: dict) -> str:
 
 
 def _fmt(v) -> str:
+    """A value of a report's tables: numbers by :func:`phalanx.io.results.format_number`."""
     if v is None:
         return "—"
-    if isinstance(v, bool):
+    if isinstance(v, (bool, np.bool_)):
         return "yes" if v else "no"
-    if isinstance(v, float):
-        return "—" if not math.isfinite(v) else f"{v:.4g}"
-    return str(v)
+    if isinstance(v, (float, np.floating)) and not math.isfinite(float(v)):
+        return "—"
+    return format_number(v)
 
 
 def _data_uri(data: bytes, mime: str) -> str:
@@ -422,6 +424,24 @@ def _metrics_html(metrics: dict, ds) -> str:
             "Everything below is up to the divergence.</p>"
         ) + out
     return out
+
+
+def metrics_table(run) -> str:
+    """The metrics of a run as the HTML table of its report (rounded numbers, units and
+    meanings), e.g. for a notebook.
+
+    Parameters
+    ----------
+    run : Result, xarray.Dataset or path
+        The run.
+
+    Returns
+    -------
+    str
+        An HTML fragment.
+    """
+    ds, metrics = _ds_metrics(run)
+    return _metrics_html(metrics, ds)
 
 
 def _provenance_html(ds, source: str | None) -> str:

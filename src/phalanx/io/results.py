@@ -30,6 +30,44 @@ from phalanx.errors import ResultFileError
 FORMAT_VERSION = 1
 
 
+def format_number(value, digits: int = 4) -> str:
+    """A number as reports, summaries and tables print it: ``digits`` significant digits.
+
+    The one formatting of numbers meant for people (HTML reports, ``summary.md``, the
+    command line's tables, :meth:`Result._repr_html_`); JSON and NetCDF files keep every
+    digit. Sums of time steps such as 0.22000000000000006 print as 0.22, 88.29000000000826
+    as 88.29; numbers from ``10**digits`` up to 1e9 print as whole numbers, not in
+    exponent notation.
+
+    Parameters
+    ----------
+    value : float, int, bool, None or NumPy scalar
+        The number; anything else is printed with ``str``.
+    digits : int
+        Significant digits of a float.
+
+    Returns
+    -------
+    str
+        ``"nan"``, ``"inf"`` and ``"-inf"`` for the non-finite floats, ``""`` for None.
+    """
+    if value is None:
+        return ""
+    if isinstance(value, (bool, np.bool_)):
+        return str(bool(value))
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if not isinstance(value, (float, np.floating)):
+        return str(value)
+    v = float(value)
+    if not math.isfinite(v):
+        return str(v)
+    if 10**digits <= abs(v) < 1e9:
+        return f"{v:.0f}"
+    text = f"{v:.{digits}g}"
+    return "0" if text == "-0" else text
+
+
 def _clean(obj):
     """Metrics as strict JSON: NaN and inf become None."""
     if isinstance(obj, dict):
@@ -105,6 +143,27 @@ class Result:
     def scenario(self) -> dict:
         """The scenario of the run, every default filled in (the attribute ``scenario``)."""
         return json.loads(self.dataset.attrs.get("scenario", "{}"))
+
+    def _repr_html_(self) -> str:
+        """How a notebook shows a Result: its metrics (rounded, :func:`format_number`) and
+        the trajectory figure as an inline PNG. Needs no display (figures are drawn with
+        Agg); a figure that cannot be drawn is replaced by one line saying why."""
+        from phalanx.io.report import esc, metrics_table
+
+        title = esc(self.dataset.attrs.get("title", "run"))
+        status = " (diverged)" if self.diverged else ""
+        parts = [f"<h4>phalanx result: {title}{status}</h4>", metrics_table(self)]
+        try:
+            from phalanx.io.plotting import plot_trajectory
+            from phalanx.io.report import _image, _png_bytes
+
+            png = _png_bytes(plot_trajectory(self.dataset))
+            parts.append(
+                "<div>" + _image(png, "image/png", f"trajectory of {title}", "fig") + "</div>"
+            )
+        except Exception as e:  # noqa: BLE001 - a notebook's view never fails on a figure
+            parts.append(f"<p>(no trajectory figure: {esc(type(e).__name__)}: {esc(e)})</p>")
+        return "<div class='phalanx-result'>" + "".join(parts) + "</div>"
 
 
 def _import_netcdf_writer() -> None:

@@ -10,14 +10,22 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
+    from phalanx.cli.app import paper_examples_dir
+
+    # examples/paper of the working folder, else the copy shipped in the package: a path
+    # that exists from any folder
+    default_scenario = paper_examples_dir() / "example2.toml"
+
     @app.command()
     def adaptation(
         scenario: Annotated[
             Path,
             typer.Argument(
-                help="Scenario using the adaptive controller (e.g. examples/paper/example2.toml)."
+                help="Scenario using the adaptive controller (default: the paper's Example II: "
+                "examples/paper of the working folder, else the copy shipped with phalanx)."
+                "with phalanx)."
             ),
-        ] = Path("examples/paper/example2.toml"),
+        ] = default_scenario,
         out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
             "adaptation"
         ),
@@ -37,8 +45,10 @@ def register(app: typer.Typer) -> None:
             )
         jax.config.update("jax_enable_x64", True)
         rows = adaptation_study(s, out)
+        from phalanx.io.results import format_number
+
         for name, r in rows.items():
             typer.echo(
-                f"{name}: shape error {r['shape_error']:.3g} m, "
-                f"final potential {r['final_potential']:.3g}"
+                f"{name}: shape error {format_number(r['shape_error'])} m, "
+                f"final potential {format_number(r['final_potential'])}"
             )

@@ -20,6 +20,11 @@ import typer
 
 from phalanx.errors import PhalanxError
 
+#: the metrics of every run, the values of ``sweep-report --metric`` (listed in its help)
+REPORT_METRICS = (
+    "shape_error", "final_potential", "settling_time_s", "min_distance", "peak_force",
+    "peak_torque", "control_effort", "centroid_drift", "wall_time_s",
+)
 HOOK_PAUSE = "PHALANX_SWEEP_TEST_PAUSE_AFTER_PARTS"
 HOOK_KILL = "PHALANX_SWEEP_TEST_KILL_WORKER_ONCE"
 
@@ -142,7 +147,9 @@ def sweep(
 def sweep_report(
     folder: Annotated[Path, typer.Argument(metavar="DIR", help="Output folder of phalanx sweep.")],
     metric: Annotated[str, typer.Option(
-        "--metric", "-m", help="Metric to plot against the axes.")] = "shape_error",
+        "--metric", "-m", metavar="METRIC",
+        help="Metric to plot against the axes: " + ", ".join(REPORT_METRICS)
+        + " (or any other column of the results).")] = "shape_error",
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
 ):
     """Write a sweep's summary table and plots into DIR/report."""

@@ -9,7 +9,8 @@ The public API of sweeps, re-exported from its modules:
 - :mod:`~phalanx.studies.sweep.engine`: running it on a dask cluster (:func:`run_sweep`,
   :class:`Progress`, :class:`SweepHooks`);
 - :mod:`~phalanx.studies.sweep.store`: the output folder (:func:`load_sweep`,
-  :func:`completed_runs`);
+  :func:`completed_runs`), its lock (:func:`lock_output`) and what ``--resume`` accepts
+  (:func:`check_resume`);
 - :mod:`~phalanx.studies.sweep.report`: its summary table and plots (:func:`write_report`).
 
 >>> from phalanx.studies.sweep import load_sweep, run_sweep
@@ -17,13 +18,22 @@ The public API of sweeps, re-exported from its modules:
 >>> load_sweep("runs/tiny")  # doctest: +SKIP
 """
 
-from phalanx.config.sweep import NONE, SPECIAL_AXES, Axis, SweepError, SweepFile, SweepOutputs
+from phalanx.config.sweep import (
+    MAX_RUNS,
+    NONE,
+    SPECIAL_AXES,
+    Axis,
+    SweepError,
+    SweepFile,
+    SweepOutputs,
+)
 from phalanx.studies.sweep.engine import (
     DEFAULT_CACHE,
     Progress,
     SweepHooks,
     SweepOutcome,
     check_address,
+    probe_scheduler,
     run_sweep,
     run_task,
 )
@@ -38,6 +48,7 @@ from phalanx.studies.sweep.plan import (
     make_tasks,
     plan_sweep,
     record_bytes,
+    resolved_settings,
     run_id_of,
     scenario_features,
     set_field,
@@ -45,10 +56,14 @@ from phalanx.studies.sweep.plan import (
 from phalanx.studies.sweep.report import summary_table, write_report
 from phalanx.studies.sweep.store import (
     FORMAT_VERSION,
+    LOCK_NAME,
     STRING_COLUMNS,
+    OutputLock,
     atomic_write,
+    check_resume,
     completed_runs,
     load_sweep,
+    lock_output,
     prepare_output,
     read_manifest,
     write_part,
@@ -58,10 +73,13 @@ __all__ = [
     "BATCH_MEMORY_BYTES",
     "DEFAULT_CACHE",
     "FORMAT_VERSION",
+    "LOCK_NAME",
+    "MAX_RUNS",
     "NONE",
     "SPECIAL_AXES",
     "STRING_COLUMNS",
     "Axis",
+    "OutputLock",
     "Plan",
     "Progress",
     "RunSpec",
@@ -74,15 +92,19 @@ __all__ = [
     "auto_batch_size",
     "check_address",
     "check_field",
+    "check_resume",
     "completed_runs",
     "group_batch_size",
     "load_sweep",
     "load_sweep_file",
+    "lock_output",
     "make_tasks",
     "plan_sweep",
     "prepare_output",
+    "probe_scheduler",
     "read_manifest",
     "record_bytes",
+    "resolved_settings",
     "run_id_of",
     "run_sweep",
     "run_task",

@@ -280,8 +280,8 @@ def probe_scheduler(addr: str, timeout: float = PROBE_TIMEOUT_S) -> None:
     frame lengths (8-byte integers), then a msgpack table. The probe connects (at most
     ``timeout``), sends a dask client's handshake (so that a service of another kind may
     answer at once, e.g. with an HTTP error), reads the greeting (at most ``timeout`` more)
-    and checks it; a service that sends something else, or nothing, is refused. ``tls://`` is only connected to
-    (its greeting is encrypted); other protocols are left to dask.
+    and checks it; a service that sends something else, or nothing, is refused. ``tls://``
+    is only connected to (its greeting is encrypted); other protocols are left to dask.
 
     Parameters
     ----------
