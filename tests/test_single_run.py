@@ -47,8 +47,8 @@ def runs():
     cfg = sim.SimConfig(dt=0.01, n_records=700, record_every=3)  # R = 701 > a lane chunk
     key = jax.random.PRNGKey(0)
     fast = sim.simulate_jit(system, plant0, key, cfg)
-    general = jax.jit(sim.simulate, static_argnums=(3, 4))(
-        system, plant0, key, cfg, sim.ALL_FEATURES)
+    general = jax.jit(sim.simulate, static_argnums=3)(
+        system, plant0, key, cfg._replace(features=sim.ALL_FEATURES))
     return system, cfg, fast, general
 
 
@@ -81,7 +81,7 @@ def test_recorded_times_are_the_loops_own_sums(runs):
 
 def test_u_is_the_command_and_d_zero_without_actuators_or_disturbance(runs):
     _, _, fast, _ = runs
-    assert fast.u is fast.u_cmd
+    np.testing.assert_array_equal(np.asarray(fast.u), np.asarray(fast.u_cmd))
     assert fast.d.shape == fast.u_cmd.shape and float(jnp.max(jnp.abs(fast.d))) == 0.0
 
 
@@ -92,7 +92,6 @@ def test_saturated_inputs_are_still_recorded(paper_poses):
                     jnp.zeros(n), jnp.zeros(n), inf, inf)
     system, plant0 = _example1(paper_poses, act)
     tr = sim.simulate_jit(system, plant0, jax.random.PRNGKey(0), sim.SimConfig(0.01, 50))
-    assert tr.u is not tr.u_cmd
     assert float(jnp.max(jnp.abs(tr.u[:, :, 0]))) <= 0.05 + 1e-12
     assert float(jnp.max(jnp.abs(tr.u_cmd[:, :, 0]))) > 0.05
 

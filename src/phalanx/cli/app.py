@@ -370,7 +370,7 @@ def _print_metrics(m: dict) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    from phalanx.io.results import format_number
+    from phalanx.io.numbers import format_number
 
     t = Table(title="metrics", show_header=True)
     t.add_column("metric")
@@ -549,7 +549,7 @@ def reproduce(
 
 
 def write_summary(rows: dict, out: Path) -> None:
-    from phalanx.io.results import format_number
+    from phalanx.io.numbers import format_number
 
     (out / "summary.json").write_text(json.dumps(_json_safe(rows), indent=2) + "\n")
     cols = ["example", "paper figure", *SUMMARY_KEYS, "paper claim"]

@@ -87,9 +87,9 @@ def as_dataset(run):
     if hasattr(run, "dataset") and hasattr(run, "metrics"):
         return run.dataset
     if isinstance(run, (str, Path)):
-        from phalanx.io.results import load_result
+        from phalanx.io.resultfile import read_result_file
 
-        return load_result(run).dataset
+        return read_result_file(run)[0]
     return run
 
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from phalanx._version import __version__
-from phalanx.io.results import format_number
+from phalanx.io.numbers import format_number
 
 #: settings of the animation embedded in reports: a preview, small and quick to make (a
 #: report is mailed around, and ``phalanx run`` makes one every time); ``phalanx animate``

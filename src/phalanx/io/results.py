@@ -25,47 +25,8 @@ import numpy as np
 import xarray as xr
 
 from phalanx._version import __version__
-from phalanx.errors import ResultFileError
-
-FORMAT_VERSION = 1
-
-
-def format_number(value, digits: int = 4) -> str:
-    """A number as reports, summaries and tables print it: ``digits`` significant digits.
-
-    The one formatting of numbers meant for people (HTML reports, ``summary.md``, the
-    command line's tables, :meth:`Result._repr_html_`); JSON and NetCDF files keep every
-    digit. Sums of time steps such as 0.22000000000000006 print as 0.22, 88.29000000000826
-    as 88.29; numbers from ``10**digits`` up to 1e9 print as whole numbers, not in
-    exponent notation.
-
-    Parameters
-    ----------
-    value : float, int, bool, None or NumPy scalar
-        The number; anything else is printed with ``str``.
-    digits : int
-        Significant digits of a float.
-
-    Returns
-    -------
-    str
-        ``"nan"``, ``"inf"`` and ``"-inf"`` for the non-finite floats, ``""`` for None.
-    """
-    if value is None:
-        return ""
-    if isinstance(value, (bool, np.bool_)):
-        return str(bool(value))
-    if isinstance(value, (int, np.integer)):
-        return str(int(value))
-    if not isinstance(value, (float, np.floating)):
-        return str(value)
-    v = float(value)
-    if not math.isfinite(v):
-        return str(v)
-    if 10**digits <= abs(v) < 1e9:
-        return f"{v:.0f}"
-    text = f"{v:.{digits}g}"
-    return "0" if text == "-0" else text
+from phalanx.io.numbers import format_number  # noqa: F401 - where it was first
+from phalanx.io.resultfile import FORMAT_VERSION, read_result_file
 
 
 def _clean(obj):
@@ -232,31 +193,9 @@ def load_result(path: str | Path) -> Result:
     ------
     ResultFileError
         One line, when the file is missing, unreadable, not a phalanx result or of
-        another format version.
+        another format version (:func:`phalanx.io.resultfile.read_result_file`).
     """
-    path = Path(path)
-    if not path.exists():
-        raise ResultFileError(f"{path}: no such file: give the result.nc of a run")
-    try:
-        ds = xr.open_dataset(path, engine="h5netcdf").load()
-    except Exception as e:  # noqa: BLE001 - any reader failure is the file's fault here
-        raise ResultFileError(
-            f"{path}: not a readable NetCDF result ({e.__class__.__name__}): "
-            "give the result.nc of a run"
-        ) from e
-    ver = ds.attrs.get("format_version")
-    if ver is None or "phalanx_version" not in ds.attrs:
-        raise ResultFileError(
-            f"{path}: not a phalanx result (no phalanx_version attribute): "
-            "give the result.nc of a run"
-        )
-    if int(ver) != FORMAT_VERSION:
-        raise ResultFileError(
-            f"{path}: result format {ver} (phalanx {ds.attrs['phalanx_version']}) is not "
-            f"readable by phalanx {__version__} (format {FORMAT_VERSION}): rerun the scenario "
-            "with this version"
-        )
-    metrics = json.loads(ds.attrs.get("metrics", "{}"))
+    ds, metrics = read_result_file(path)
     return Result(ds, metrics)
 
 

@@ -23,7 +23,6 @@ def register(app: typer.Typer) -> None:
             typer.Argument(
                 help="Scenario using the adaptive controller (default: the paper's Example II: "
                 "examples/paper of the working folder, else the copy shipped with phalanx)."
-                "with phalanx)."
             ),
         ] = default_scenario,
         out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
@@ -45,7 +44,7 @@ def register(app: typer.Typer) -> None:
             )
         jax.config.update("jax_enable_x64", True)
         rows = adaptation_study(s, out)
-        from phalanx.io.results import format_number
+        from phalanx.io.numbers import format_number
 
         for name, r in rows.items():
             typer.echo(
