@@ -3,10 +3,9 @@
 Checks: a run of 3000 steps ends where three runs of 1000 from the returned carries end
 (with measurement noise: the draws follow the step index); ``step`` is one step of ``run``;
 vmap of ``run`` is the runs one by one; ``jax.grad`` through ``run`` matches central finite
-differences, with respect to the initial state and to a floating leaf of the System.
+differences, with respect to the initial state and to a floating leaf of the System
+(tests/test_gradient.py).
 """
-
-import os
 
 import jax
 import jax.numpy as jnp
@@ -97,55 +96,3 @@ def test_vmap_of_run_is_each_run_alone(noisy):
     for i in range(3):
         alone = jax.jit(one)(plant0s[i], keys[i])
         np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(alone), rtol=0, atol=1e-11)
-
-
-# --- gradients -----------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def clean():
-    return _built(simulation={"duration": 1.0})
-
-
-def _final_potential(system, plant0, key, cfg, steps):
-    carry, traj = sim.run(system, sim.init(system, plant0, key, cfg), cfg, steps)
-    return traj.potential[-1]
-
-
-@pytest.mark.parametrize("features", [
-    "found",
-    pytest.param("all", marks=pytest.mark.skipif(
-        not os.environ.get("PHALANX_SLOW_TESTS"),
-        reason="the general loop's gradient compiles in about a minute: PHALANX_SLOW_TESTS=1")),
-])
-def test_gradient_of_final_potential_matches_finite_differences(clean, features):
-    """d F(z(T)) / d plant0 and d F(z(T)) / d m (the robots' masses, a System leaf), against
-    central differences of the same discrete map. With ``features="all"`` the System's
-    event, noise and actuator parts are in the loop (as when the System is traced)."""
-    b = clean
-    feats = sim.system_features(b.system) if features == "found" else sim.ALL_FEATURES
-    cfg = b.cfg._replace(record_every=100, features=feats)
-    steps = 100  # 1 s of Example I: the formation is still far from its shape
-    f = jax.jit(lambda s, p: _final_potential(s, p, b.key, cfg, steps))
-    g_plant, g_sys = jax.jit(jax.grad(lambda s, p: _final_potential(s, p, b.key, cfg, steps),
-                                      argnums=(1, 0)))(b.system, b.plant0)
-    assert np.all(np.isfinite(np.asarray(g_plant)))
-    eps = 1e-6
-    p0 = np.asarray(b.plant0)
-    for i, j in [(0, 0), (2, 1), (4, 2), (1, 3), (5, 4)]:
-        e = np.zeros_like(p0)
-        e[i, j] = eps
-        fd = (float(f(b.system, jnp.asarray(p0 + e)))
-              - float(f(b.system, jnp.asarray(p0 - e)))) / (2 * eps)
-        assert float(g_plant[i, j]) == pytest.approx(fd, rel=1e-5, abs=1e-9), (i, j)
-    m = np.asarray(b.system.robots.m)
-    for i in (0, 3):
-        e = np.zeros_like(m)
-        e[i] = eps
-
-        def with_m(mm):
-            return b.system._replace(robots=b.system.robots._replace(m=jnp.asarray(mm)))
-
-        fd = (float(f(with_m(m + e), b.plant0)) - float(f(with_m(m - e), b.plant0))) / (2 * eps)
-        assert float(g_sys.robots.m[i]) == pytest.approx(fd, rel=1e-5, abs=1e-9), i
-    assert abs(float(g_sys.robots.m[0])) > 1e-8  # the mass matters to F(T) at all
