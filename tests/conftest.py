@@ -32,3 +32,16 @@ PAPER_POSES = np.array(
 @pytest.fixture
 def paper_poses():
     return PAPER_POSES.copy()
+
+
+def cli(capsys, *args):
+    """Run the command line in this process: (exit code, stdout, stderr)."""
+    from phalanx.cli.app import main
+
+    try:
+        main([str(a) for a in args])
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    return code, out, err

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import jax
 import pytest
+from conftest import cli
 
 import phalanx
 from phalanx.cli.app import main
@@ -21,15 +22,6 @@ jax.config.update("jax_enable_x64", True)
 
 EXAMPLE1 = files("phalanx") / "paper_examples" / "example1.toml"
 
-
-def cli(capsys, *args):
-    try:
-        main([str(a) for a in args])
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def assert_user_error(capsys, *args, says: str = ""):

@@ -14,11 +14,11 @@ from importlib.resources import files
 import jax
 import numpy as np
 import pytest
+from conftest import cli
 
 import phalanx
 from phalanx.analysis.metrics import MIN_ADVISED_STEP, divergence_advice
 from phalanx.cli import app as cli_app
-from phalanx.cli.app import main
 from phalanx.io.outputs import MANIFEST, safe_name
 
 jax.config.update("jax_enable_x64", True)
@@ -34,15 +34,6 @@ def scenario_file(tmp_path, name="short", *, plots=False, duration=0.5, stem="sh
     p.write_text(text + ("" if plots else NO_PLOTS))
     return p
 
-
-def cli(capsys, *args):
-    try:
-        main([str(a) for a in args])
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def leftovers(parent):

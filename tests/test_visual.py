@@ -13,9 +13,9 @@ from importlib.resources import files
 import jax
 import numpy as np
 import pytest
+from conftest import cli
 
 import phalanx
-from phalanx.cli.app import main
 from phalanx.config.scenario import load_scenario_dict
 
 jax.config.update("jax_enable_x64", True)
@@ -48,15 +48,6 @@ def failed_result():
 def result_file(result, tmp_path_factory):
     return result.save(tmp_path_factory.mktemp("run") / "result.nc")
 
-
-def cli(capsys, *args):
-    try:
-        main([str(a) for a in args])
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 # --- animation ------------------------------------------------------------------
