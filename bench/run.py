@@ -7,7 +7,7 @@ spread (quartiles, min, max, repeats) is under ``spread``. Timings that are comp
 measured alternately in the same process (phalanx and the C loop take turns), so that the
 load of a shared machine hits both alike. See bench/README.md.
 
-Benchmarks (``--only``): example1, cold, example2, batch, scaling, numpy, float32.
+Benchmarks (``--only``): example1, cold, example2, batch, scaling, numpy, float32, safety.
 """
 
 from __future__ import annotations
@@ -615,6 +615,123 @@ def bench_float32(args):
         "largest difference of the recorded states from the float64 run")
 
 
+def _safe_system(system, n, neighbors=6, range_m=1.5):
+    from phalanx.controllers.safe import SafeController
+    from phalanx.model.safety import cbf_filter
+
+    rob = system.robots
+    filt = cbf_filter(radius=np.full(n, 0.05), L=np.asarray(rob.L), m=np.asarray(rob.m),
+                      J=np.asarray(rob.J), gamma=3.0, margin=0.02, range_m=range_m,
+                      neighbors=neighbors)
+    return system._replace(controller=SafeController(system.controller, filt, jnp.asarray(DT)))
+
+
+def _robotarium_qp(x, dxi, gamma=100.0, safety_radius=0.17, magnitude_limit=0.2):
+    """The Robotarium's single-integrator barrier certificate (rps/utilities/barrier_certificates
+    .py, create_single_integrator_barrier_certificate), as it solves it: one QP of 2N variables
+    and N (N - 1) / 2 pair constraints with cvxopt. x, dxi: (2, N)."""
+    from cvxopt import matrix, solvers
+
+    solvers.options["show_progress"] = False
+    n = dxi.shape[1]
+    m = n * (n - 1) // 2
+    A = np.zeros((m, 2 * n))
+    b = np.zeros(m)
+    count = 0
+    for i in range(n - 1):
+        for j in range(i + 1, n):
+            err = x[:, i] - x[:, j]
+            h = err @ err - safety_radius**2
+            A[count, 2 * i:2 * i + 2] = -2 * err
+            A[count, 2 * j:2 * j + 2] = 2 * err
+            b[count] = gamma * h**3
+            count += 1
+    norms = np.linalg.norm(dxi, 2, 0)
+    idx = norms > magnitude_limit
+    dxi = dxi.copy()
+    dxi[:, idx] *= magnitude_limit / norms[idx]
+    H = 2 * np.identity(2 * n)
+    f = -2 * dxi.reshape(-1, order="F")
+    result = solvers.qp(matrix(H), matrix(f), matrix(A), matrix(b))["x"]
+    return np.reshape(result, (2, n), order="F")
+
+
+def bench_safety(args):
+    """Safety filter: step cost against the unfiltered step (N = 6 and 100, batched), and per
+    call against the Robotarium's barrier certificate (cvxopt QP) at the same N."""
+    reps = 3 if args.quick else 5
+    # --- whole steps, batched: filtered / unfiltered, measured alternately
+    cases = []
+    system6, plant6 = build_example1()
+    cases.append(("n6", system6, jnp.asarray(_batch_poses(64)), 64))
+    n = 100
+    pts = lattice_points(n, 1.0)
+    form = sparse_formation(pts, k=6)
+    system100 = _system_for(form, n)
+    plant100 = jnp.stack([_start(pts, s, 0.1) for s in range(8)])
+    cases.append(("n100", system100, plant100, 8))
+    cfg = sim.SimConfig(dt=DT, n_records=1, record_every=200 if args.quick else 500)
+    for label, system, plant_b, b in cases:
+        nn = plant_b.shape[1]
+        variants = {"plain": _stack(system, b), "cbf": _stack(_safe_system(system, nn), b)}
+        keys = jax.random.split(jax.random.PRNGKey(1), b)
+        for sb in variants.values():
+            block(sim.simulate_batch(sb, plant_b, keys, cfg))
+        ts = {k: [] for k in variants}
+        for _ in range(reps):
+            for k, sb in variants.items():
+                t0 = time.perf_counter()
+                block(sim.simulate_batch(sb, plant_b, keys, cfg))
+                ts[k].append((time.perf_counter() - t0) / (b * cfg.n_steps))
+        ratio = [c / p for c, p in zip(ts["cbf"], ts["plain"], strict=True)]
+        put(f"safety_{label}_step_plain_s", ts["plain"], "s",
+            f"per member step, batch {b}, FL controller")
+        put(f"safety_{label}_step_cbf_s", ts["cbf"], "s", "the same with the CBF filter")
+        put(f"safety_{label}_cbf_over_plain", ratio, "x",
+            "goal <= 2 at N = 6, <= 3 at N = 100 (6 nearest neighbours in range)")
+        log(f"  {label}: filtered / plain = {np.median(ratio):.2f}")
+    # --- one filter call per step: the Robotarium's QP (cvxopt) and phalanx's kinematic form
+    try:
+        import cvxopt  # noqa: F401
+    except ImportError:
+        NOTES["safety_robotarium"] = "skipped: pip install cvxopt (the bench extra)"
+        return
+    from phalanx.model.safety import cbf_filter
+
+    rng = np.random.default_rng(0)
+    for nn in (6, 100):
+        side = 0.3 * np.sqrt(nn)
+        x = rng.uniform(-side, side, (2, nn))
+        dxi = rng.normal(0, 0.1, (2, nn))
+        calls = 200 if nn == 6 else 20
+        filt = cbf_filter(radius=np.full(nn, 0.05), L=np.full(nn, 0.03), m=np.full(nn, 0.07),
+                          J=np.full(nn, 1e-4), gamma=3.0, margin=0.02, range_m=1.0,
+                          neighbors=min(6, nn - 1), form="kinematic")
+        fv = jax.jit(filt.filter_velocity)
+        zj, vj = jnp.asarray(x.T), jnp.asarray(dxi.T)
+        block(fv(zj, vj))
+        ours, theirs = [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                block(fv(zj, vj))
+            ours.append((time.perf_counter() - t0) / calls)
+            t0 = time.perf_counter()
+            for _ in range(max(calls // 10, 2)):
+                _robotarium_qp(x, dxi)
+            theirs.append((time.perf_counter() - t0) / max(calls // 10, 2))
+        put(f"safety_robotarium_n{nn}_call_s", theirs, "s",
+            "Robotarium barrier certificate (cvxopt, centralised), one call")
+        put(f"safety_phalanx_n{nn}_call_s", ours, "s",
+            "phalanx kinematic CBF filter (exact per-robot QPs, jit), one call from Python")
+        put(f"safety_n{nn}_robotarium_over_phalanx",
+            [t / o for t, o in zip(theirs, ours, strict=True)], "x")
+        put(f"safety_robotarium_n{nn}_robot_steps_per_s", nn / float(np.median(theirs)), "1/s")
+        put(f"safety_phalanx_n{nn}_robot_steps_per_s", nn / float(np.median(ours)), "1/s")
+        log(f"  N = {nn}: Robotarium QP {np.median(theirs) * 1e3:.2f} ms, phalanx "
+            f"{np.median(ours) * 1e3:.3f} ms per call")
+
+
 BENCHES = {
     "example1": bench_example1,
     "cold": bench_cold,
@@ -623,6 +740,7 @@ BENCHES = {
     "scaling": bench_scaling,
     "numpy": bench_numpy,
     "float32": bench_float32,
+    "safety": bench_safety,
 }
 
 

@@ -103,7 +103,10 @@ def test_the_largest_seed_gives_a_key_of_its_two_halves():
 
 def _random_start(text: str, count: int) -> str:
     text = text.replace("count = 6", f"count = {count}").replace(HEXAGON, 'shape = "polygon"')
-    return re.sub(r"poses = \[.*?\n\]\n", "[robots.random]\nseed = 1\n", text, flags=re.S)
+    side = 0.2 * count**0.5  # room for the bodies (radius 0.05 m) to start apart
+    return re.sub(r"poses = \[.*?\n\]\n",
+                  f"[robots.random]\nseed = 1\nx = [{-side}, {side}]\ny = [{-side}, {side}]\n",
+                  text, flags=re.S)
 
 
 def test_a_swarm_too_large_for_memory_is_refused_with_the_fix(capsys, tmp_path):

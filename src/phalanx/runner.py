@@ -39,9 +39,11 @@ def metrics_of(built: BuiltRun, traj, *, extra: bool = True) -> dict:
         Metric name -> value, as in ``metrics.json`` (see :mod:`phalanx.analysis.metrics`).
     """
     from phalanx.analysis.metrics import compute_metrics, extra_metrics
+    from phalanx.model.robots import PRESETS
 
     nv = max(int(traj.n_valid), 1)
     cfg = built.cfg
+    scene = getattr(built, "scene", None)
     m = compute_metrics(
         np.asarray(traj.t)[:nv],
         np.asarray(traj.plant)[:nv],
@@ -57,6 +59,9 @@ def metrics_of(built: BuiltRun, traj, *, extra: bool = True) -> dict:
         substeps=cfg.substeps,
         system=built.system,
         target_points=built.target_points,
+        scene=scene if scene is not None else built.scenario.scene(),
+        preset=PRESETS[built.scenario.robots.preset or "paper"],
+        cstate=traj.cstate,
     )
     if extra:
         m.update(extra_metrics(built.scenario.controller_config().kind, built, traj))

@@ -56,13 +56,14 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
         ``hinf_rhs_disturbance``), ``hinf_ratio`` = lhs / rhs, ``hinf_holds``,
         ``hinf_w_rms`` and ``hinf_robots`` (the robots counted, 1-based)."""
     from phalanx.controllers.adaptive_fuzzy import optimal_parameters
+    from phalanx.controllers.base import innermost
     from phalanx.model.fuzzy import basis_vector, h_inputs
     from phalanx.model.lookahead import drift, input_matrix
     from phalanx.model.riccati import error_matrices
     from phalanx.model.sensing import true_measurement
 
     cfg = built.scenario.controller_config()
-    ctrl = built.system.controller
+    ctrl = innermost(built.system.controller)
     nv = max(int(traj.n_valid), 2)
     t = np.asarray(traj.t)[:nv]
     plant = jnp.asarray(np.asarray(traj.plant)[:nv])

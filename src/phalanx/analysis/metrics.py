@@ -3,7 +3,9 @@
 Keys written to ``metrics.json`` (all SI units):
 
 - ``final_potential``: F(z) at the end, eq. (3).
-- ``shape_error``: final RMS over the formation's pairs of | |z_i - z_j| - target_ij | [m].
+- ``shape_error``: final RMS over the formation's pairs of | |z_i - z_j| - target_ij | [m]
+  (distance targets) or of | (z_j - z_i) - (p_j - p_i) | (displacement and bearing targets,
+  which fix the shape up to translation only; :func:`shape_error_series`).
 - ``settling_time_s``: the first time after which the shape error stays below 2 % of
   the formation's largest target distance (``None`` when it never does) [s].
 - ``min_distance``: the smallest distance between two robot centres over the run [m].
@@ -11,6 +13,29 @@ Keys written to ``metrics.json`` (all SI units):
 - ``control_effort``: int |u|^2 dt summed over robots (trapezoid on the record grid).
 - ``centroid_drift``: distance the look-ahead points' centroid moved, start to end [m].
 - ``diverged`` and, when true, ``divergence`` = {time_s, robot (1-based), cause, advice}.
+
+Safety keys (:func:`safety_metrics`; the run's :class:`~phalanx.model.scene.Scene`: each
+body a disc of radius ``rho_i`` [m] about its wheel-axle centre ``plant[..., :2]``, not
+the look-ahead point; clearances as in :mod:`phalanx.model.scene`):
+
+- ``collisions``: contact events [count]: a pair of bodies, a body and an obstacle, or a
+  body and one of the arena's four walls *starting* to overlap, i.e. their clearance is
+  >= 0 at one record and < 0 at the next. An overlap lasting many records counts once; one
+  present at the first record counts not at all (a run cannot start overlapped). Only
+  the records are checked: a contact that starts and ends between two records is missed
+  (record more often, ``simulation.record_every``, to catch short ones).
+- ``min_clearance``: the smallest clearance over the records [m], pairs, obstacles and
+  walls together; negative: an overlap that deep; ``null`` when there is nothing to hit
+  (one robot, no obstacle, no arena).
+- ``peak_wheel_speed_ratio``: the largest |w_R|, |w_L| over ``max_wheel_speed`` of the
+  robot preset [1] (wheel speeds of the plant's v, omega); ``peak_wheel_torque_ratio``:
+  the largest |tau_R|, |tau_L| of the input reaching the plant over ``max_wheel_torque``
+  [1]. Above 1: past the limit. ``null`` for a preset without wheels or that limit.
+- ``safety_infeasible_steps``: steps in which the safety filter could not meet all its
+  constraints [count] (its controller state's ``infeasible`` counter; 0 without a filter).
+
+The pairs are compared with a k-d tree per record above :data:`_DENSE_MAX_N` robots and
+the records are taken in blocks, so memory stays bounded for large swarms.
 
 Some controllers add metrics of their own (:func:`extra_metrics`, looked up by the
 controller's kind): the adaptive fuzzy H-infinity controller adds the ``hinf_*`` keys of
@@ -34,10 +59,28 @@ def lookahead_points(plant: np.ndarray, L: np.ndarray) -> np.ndarray:
 
 
 def shape_error_series(z: np.ndarray, pairs) -> np.ndarray:
-    """RMS over pairs of | |z_i - z_j| - target | for each record, (R,) [m]."""
+    """RMS over pairs of what the formation's family fixes, for each record, (R,) [m].
+
+    ``pairs = (i, j, target)`` (the formation's ``shape_pairs()``): with target distances
+    (P,), the error of each pair is | |z_i - z_j| - target | (distance targets: the shape up
+    to translation and rotation); with target displacements p_j - p_i (P, 2), it is
+    | (z_j - z_i) - target | (displacement and bearing targets: the shape up to translation
+    only, so a turned or scaled formation counts as wrong).
+    """
     i, j, target = pairs
+    target = np.asarray(target, dtype=float)
+    if target.ndim == 2:
+        err = np.linalg.norm(z[:, j, :] - z[:, i, :] - target, axis=-1)
+        return np.sqrt(np.mean(err**2, axis=-1))
     dist = np.linalg.norm(z[:, i, :] - z[:, j, :], axis=-1)
     return np.sqrt(np.mean((dist - target) ** 2, axis=-1))
+
+
+def target_lengths(pairs) -> np.ndarray:
+    """The target length [m] of each pair of ``pairs`` (target distances, or the lengths of
+    target displacements)."""
+    target = np.asarray(pairs[2], dtype=float)
+    return np.linalg.norm(target, axis=-1) if target.ndim == 2 else target
 
 
 def settling_time(t: np.ndarray, err: np.ndarray, threshold: float) -> float | None:
@@ -50,12 +93,220 @@ def settling_time(t: np.ndarray, err: np.ndarray, threshold: float) -> float | N
 
 
 def min_robot_distance(plant: np.ndarray) -> float:
-    r = plant[..., :2]
-    n = r.shape[1]
-    if n < 2:
-        return float("inf")
-    i, j = np.triu_indices(n, k=1)
-    return float(np.min(np.linalg.norm(r[:, i] - r[:, j], axis=-1)))
+    """The smallest distance [m] between two robot centres over the records of plant
+    (R, N, 5) (inf for one robot); memory bounded in N as :func:`pair_contacts`."""
+    r = np.asarray(plant)[..., :2]
+    return pair_contacts(r, np.zeros(r.shape[1]))[2]
+
+
+#: up to this many robots all pairs of a block of records are compared at once; above, a
+#: k-d tree per record finds the close pairs (no N x N array)
+_DENSE_MAX_N = 128
+#: elements per block of records in the pair and obstacle arrays (bounds their memory)
+_BLOCK = 1 << 20
+
+
+def contact_onsets(overlap: np.ndarray, before: np.ndarray | None = None) -> int:
+    """Contact events in ``overlap`` (R, ...) bool: entries False at one record and True at
+    the next. before: the overlap (...) of the record before the first (None: an overlap at
+    the first record is no event)."""
+    hit = np.asarray(overlap, bool)
+    if before is not None:
+        hit = np.concatenate([np.asarray(before, bool)[None], hit])
+    return int(np.count_nonzero(hit[1:] & ~hit[:-1]))
+
+
+def pair_contacts(xy: np.ndarray, radius: np.ndarray) -> tuple[int, float, float]:
+    """Contacts between the bodies along a trajectory.
+
+    Parameters
+    ----------
+    xy : ndarray
+        Body centres (R, N, 2) [m] (the wheel-axle centres ``plant[..., :2]``).
+    radius : ndarray
+        Body radii (N,) [m].
+
+    Returns
+    -------
+    tuple
+        ``(events, min_clearance, min_distance)``: the pairs that start to overlap (clearance
+        >= 0 at one record, < 0 at the next; see :mod:`phalanx.model.scene`), the smallest
+        pair clearance [m] and the smallest centre distance [m] over the records (inf for one
+        robot). Up to :data:`_DENSE_MAX_N` robots all pairs of a block of records are
+        compared; above, a k-d tree per record (:func:`phalanx.model.scene.closest_pair`,
+        :func:`~phalanx.model.scene.overlapping_pairs`). Records with a non-finite centre
+        are skipped (and end an overlap).
+    """
+    from phalanx.model.scene import closest_pair, overlapping_pairs
+
+    xy = np.asarray(xy, float)
+    rho = np.asarray(radius, float)
+    n_rec, n = xy.shape[:2]
+    if n < 2 or n_rec == 0:
+        return 0, float("inf"), float("inf")
+    events, c_min, d_min = 0, np.inf, np.inf
+    if n <= _DENSE_MAX_N:
+        i, j = np.triu_indices(n, k=1)
+        rsum = rho[i] + rho[j]
+        block = max(1, _BLOCK // len(i))
+        prev = None
+        x, y = np.ascontiguousarray(xy[..., 0]), np.ascontiguousarray(xy[..., 1])
+        for k0 in range(0, n_rec, block):
+            xb, yb = x[k0:k0 + block], y[k0:k0 + block]
+            dx = np.take(xb, i, axis=1) - np.take(xb, j, axis=1)  # (C, P)
+            dy = np.take(yb, i, axis=1) - np.take(yb, j, axis=1)
+            d = np.sqrt(dx * dx + dy * dy)
+            c = d - rsum
+            ok = np.isfinite(c)
+            if ok.all():
+                d_min, c_min = min(d_min, float(d.min())), min(c_min, float(c.min()))
+            elif ok.any():
+                d_min = min(d_min, float(d[ok].min()))
+                c_min = min(c_min, float(c[ok].min()))
+            hit = c < 0  # NaN: False
+            events += contact_onsets(hit, prev)
+            prev = hit[-1]
+        return events, c_min, d_min
+    prev_keys = np.zeros(0, np.int64)
+    for k in range(n_rec):
+        p = xy[k]
+        if not np.all(np.isfinite(p)):
+            prev_keys = np.zeros(0, np.int64)
+            continue
+        c, d = closest_pair(p, rho)
+        c_min, d_min = min(c_min, c), min(d_min, d)
+        if c < 0:
+            hit = overlapping_pairs(p, rho).astype(np.int64)
+            keys = hit[:, 0] * n + hit[:, 1]
+            if k > 0:  # an overlap at the first record is no event
+                events += int(np.count_nonzero(~np.isin(keys, prev_keys)))
+            prev_keys = keys
+        else:
+            prev_keys = np.zeros(0, np.int64)
+    return events, float(c_min), float(d_min)
+
+
+def scene_contacts(xy: np.ndarray, scene) -> tuple[int, float]:
+    """Contacts between the bodies and the obstacles and walls along a trajectory.
+
+    Parameters
+    ----------
+    xy : ndarray
+        Body centres (R, N, 2) [m].
+    scene : phalanx.model.scene.Scene
+        Radii, obstacles and arena.
+
+    Returns
+    -------
+    tuple
+        ``(events, min_clearance)``: the (body, obstacle) and (body, wall) pairs that start
+        to overlap (each of the four walls on its own), and their smallest clearance [m]
+        (inf without obstacles and arena). The records are taken in blocks, so memory is
+        bounded whatever R and N.
+    """
+    from phalanx.model.scene import obstacle_clearances, wall_clearances
+
+    xy = np.asarray(xy, float)
+    n_rec, n = xy.shape[:2]
+    if n_rec == 0 or (scene.n_obstacles == 0 and scene.arena is None):
+        return 0, float("inf")
+    corners = max([len(p) for p in scene.polygons], default=1)
+    block = max(1, _BLOCK // (n * max(corners, scene.n_obstacles + 4)))
+    events, c_min, prev = 0, np.inf, None
+    for k0 in range(0, n_rec, block):
+        p = xy[k0:k0 + block]
+        c = np.concatenate([obstacle_clearances(p, scene), wall_clearances(p, scene)], axis=-1)
+        ok = np.isfinite(c)
+        if ok.any():
+            c_min = min(c_min, float(c[ok].min()))
+        hit = c < 0
+        events += contact_onsets(hit, prev)
+        prev = hit[-1]
+    return events, float(c_min)
+
+
+def wheel_limit_ratios(plant: np.ndarray, u: np.ndarray, preset) -> tuple[float | None,
+                                                                         float | None]:
+    """The largest |wheel speed| over the speed limit and |wheel torque| over the torque
+    limit, over every robot, wheel and record.
+
+    Wheel speeds ``w_R,L = (v +- omega W / 2) / R`` of the plant's (v, omega), wheel torques
+    ``tau_R,L = (F R +- 2 tau R / W) / 2`` of the input (F, tau) reaching the plant
+    (:func:`phalanx.model.actuators.wheel_speeds`, :func:`~phalanx.model.actuators.wheel_torques`).
+
+    Parameters
+    ----------
+    plant : ndarray
+        Plant states (R, N, 5).
+    u : ndarray
+        Inputs reaching the plant (R, N, 2): F [N], tau [N m].
+    preset : phalanx.model.robots.RobotPreset or None
+        The robots' preset: ``wheel_radius`` R [m], ``track`` W [m], ``max_wheel_speed``
+        [rad/s], ``max_wheel_torque`` [N m].
+
+    Returns
+    -------
+    tuple
+        ``(speed ratio, torque ratio)``, each None without wheel geometry or that limit.
+    """
+    if preset is None or not preset.wheel_radius or not preset.track:
+        return None, None
+    from phalanx.model.actuators import wheel_speeds, wheel_torques
+
+    R, W = float(preset.wheel_radius), float(preset.track)
+    plant, u = np.asarray(plant, float), np.asarray(u, float)
+    speed = torque = None
+    if preset.max_wheel_speed and plant.size:
+        w = np.asarray(wheel_speeds(plant[..., 3], plant[..., 4], R, W))
+        speed = float(np.max(np.abs(w))) / float(preset.max_wheel_speed)
+    if preset.max_wheel_torque and u.size:
+        tw = np.asarray(wheel_torques(u, R, W))
+        torque = float(np.max(np.abs(tw))) / float(preset.max_wheel_torque)
+    return speed, torque
+
+
+def infeasible_steps(cstate) -> float:
+    """The safety filter's count of steps whose constraints could not all be met: the sum of
+    the controller state's ``infeasible`` counter (0 when the state has none)."""
+    count = getattr(cstate, "infeasible", None)
+    if count is None and isinstance(cstate, dict):
+        count = cstate.get("infeasible")
+    return 0.0 if count is None else float(np.sum(np.asarray(count)))
+
+
+def safety_metrics(plant: np.ndarray, u: np.ndarray, scene, preset=None, cstate=None) -> dict:
+    """The safety keys of the metrics (module docstring) of one run's records, and
+    ``min_distance`` from the same pass over the pairs.
+
+    Parameters
+    ----------
+    plant : ndarray
+        Plant states (R, N, 5); the bodies are discs about ``plant[..., :2]``.
+    u : ndarray
+        Inputs reaching the plant (R, N, 2).
+    scene : phalanx.model.scene.Scene
+        Body radii (N,) [m], obstacles, arena.
+    preset : phalanx.model.robots.RobotPreset or None
+        For the wheel ratios (:func:`wheel_limit_ratios`); None: no wheels.
+    cstate : object or None
+        The controller state at the end of the run (:func:`infeasible_steps`).
+
+    Returns
+    -------
+    dict
+    """
+    xy = np.asarray(plant, float)[..., :2]
+    pair_events, pair_min, d_min = pair_contacts(xy, scene.radius)
+    obst_events, obst_min = scene_contacts(xy, scene)
+    speed, torque = wheel_limit_ratios(plant, u, preset)
+    return {
+        "min_distance": d_min,
+        "collisions": pair_events + obst_events,
+        "min_clearance": min(pair_min, obst_min),
+        "peak_wheel_speed_ratio": speed,
+        "peak_wheel_torque_ratio": torque,
+        "safety_infeasible_steps": infeasible_steps(cstate),
+    }
 
 
 #: RK4's stability limit on the negative real axis: |h lambda| <= 2.785 for a step h
@@ -205,7 +456,9 @@ def run_stiffness(system, plant: np.ndarray, potential: np.ndarray, L: np.ndarra
     float or None
         None when the potential's Hessian cannot be computed (a potential of another kind).
     """
-    formation, controller = system.formation, system.controller
+    from phalanx.controllers.base import innermost
+
+    formation, controller = system.formation, innermost(system.controller)
     z = lookahead_points(plant, L)
     pot = np.asarray(potential, dtype=float)
     ok = np.isfinite(pot) & np.all(np.isfinite(z), axis=(1, 2))
@@ -347,6 +600,9 @@ def compute_metrics(
     substeps: int,
     system=None,
     target_points=None,
+    scene=None,
+    preset=None,
+    cstate=None,
 ) -> dict:
     """The metrics dictionary of one run (valid records only; keys in the module docstring).
 
@@ -377,6 +633,13 @@ def compute_metrics(
         loop's stiffness (:func:`run_stiffness`); None: a fixed rule.
     target_points : ndarray or None
         The formation's target points (N, 2) [m], where the stiffness is also evaluated.
+    scene : phalanx.model.scene.Scene or None
+        The run's bodies, obstacles and arena: with it the safety keys are added
+        (:func:`safety_metrics`); None: they are left out.
+    preset : phalanx.model.robots.RobotPreset or None
+        The robots' preset, for the wheel ratios (with ``scene``).
+    cstate : object or None
+        The controller state at the end, for ``safety_infeasible_steps`` (with ``scene``).
 
     Returns
     -------
@@ -386,7 +649,7 @@ def compute_metrics(
 
     z = lookahead_points(plant, L)
     err = shape_error_series(z, pairs)
-    largest = float(np.max(pairs[2])) if len(pairs[2]) else 1.0
+    largest = float(np.max(target_lengths(pairs))) if len(pairs[2]) else 1.0
     dt_rec = np.diff(t)
     usq = np.sum(u**2, axis=(1, 2))
     effort = float(np.sum(0.5 * (usq[1:] + usq[:-1]) * dt_rec)) if len(t) > 1 else 0.0
@@ -395,14 +658,18 @@ def compute_metrics(
         "shape_error": float(err[-1]),
         "settling_time_s": settling_time(t, err, SETTLING_FRACTION * largest),
         "settling_threshold_m": SETTLING_FRACTION * largest,
-        "min_distance": min_robot_distance(plant),
+        "min_distance": None,
         "peak_force": float(np.max(np.abs(u[..., 0]))),
         "peak_torque": float(np.max(np.abs(u[..., 1]))),
         "control_effort": effort,
         "centroid_drift": float(np.linalg.norm(z[-1].mean(0) - z[0].mean(0))),
-        "duration_s": float(t[-1]),
-        "diverged": bool(status != STATUS_OK),
     }
+    if scene is not None:
+        m.update(safety_metrics(plant, u, scene, preset, cstate))
+    else:
+        m["min_distance"] = min_robot_distance(plant)
+    m["duration_s"] = float(t[-1])
+    m["diverged"] = bool(status != STATUS_OK)
     if status != STATUS_OK:
         cause = STATUS_NAMES[int(status)]
         rate = None

@@ -24,6 +24,14 @@ Example (the defaults, i.e. Example II)::
     m_error = 0.5      # guess = 1.5 x the true mass
     J_error = -0.5     # guess = 0.5 x the true inertia
 
+For robots with actuator limits (all off by default)::
+
+    limits = "turtlebot3_burger" # the actuator limits the controller is designed for
+    gradient_limit = "auto"     # bounded gradient f_b, f_max = max_speed (or a number [m^3])
+    anti_windup = true          # back-calculation of the integral (24) ...
+    anti_windup_rate = 5.0      # ... at this rate [1/s]
+    saturation_aware = true     # the auxiliary system of Chen, Ge, Ren (2011)
+
 Other membership functions and rule grids: ``[controller.fuzzy_h]`` / ``[controller.fuzzy_g]``
 with ``sets = [{name, variable, kind, params}, ...]`` and ``groups = [{variables, sets}]``
 (see :mod:`phalanx.model.fuzzy`); the H basis has the inputs (z_x, z_y, zdot_x, zdot_y, theta),
@@ -37,9 +45,88 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, field_validator, model_validator
 
-from phalanx.config._common import ControllerConfig, Flag, Gain, ModelGuess, NonNeg, Number
+from phalanx.config._common import (
+    ControllerConfig,
+    Flag,
+    Gain,
+    ModelGuess,
+    NonNeg,
+    Number,
+    PositiveOrInf,
+)
 
-__all__ = ["AdaptiveFuzzyConfig", "FuzzyBasisSpec", "FuzzySetSpec", "RuleGridSpec"]
+__all__ = ["AdaptiveFuzzyConfig", "FuzzyBasisSpec", "FuzzySetSpec", "RuleGridSpec",
+           "check_gradient_limit", "check_limits", "check_saturation_settings",
+           "design_limits", "finite_or_none", "resolve_gradient_limit"]
+
+
+def check_limits(name: str) -> str:
+    """A ``limits`` setting: ``none`` or a robot preset; ValueError (one line) otherwise."""
+    from phalanx.model.robots import PRESETS
+
+    if name != "none" and name not in PRESETS:
+        raise ValueError(f"unknown robot preset: use 'none' or one of {', '.join(PRESETS)}")
+    return name
+
+
+def check_saturation_settings(limits: str, flags: dict[str, bool]) -> None:
+    """Options that need the actuator limits (``flags``: name -> on) with ``limits`` none,
+    or a preset without wheel limits: ValueError (one line) naming the fix."""
+    from phalanx.model.robots import PRESETS
+
+    on = [k for k, v in flags.items() if v]
+    if not on:
+        return
+    p = PRESETS.get(limits)
+    if p is None or not (p.wheel_radius and p.track and p.max_wheel_torque):
+        what = "limits = 'none'" if p is None else f"preset {limits!r} has no wheel limits"
+        raise ValueError(
+            f"{' and '.join(k + ' = true' for k in on)} needs the actuator limits the "
+            f"controller is designed for ({what}): set limits to a robot preset with wheels, "
+            "e.g. limits = 'turtlebot3_burger'"
+        )
+
+
+def finite_or_none(x: float | None) -> float | None:
+    """x, or None where it is None or inf (an option that is off)."""
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def check_gradient_limit(value, limits: str) -> None:
+    """``gradient_limit = "auto"`` needs ``limits``, a preset with a speed limit; ValueError
+    (one line) otherwise."""
+    from phalanx.model.robots import PRESETS
+
+    p = PRESETS.get(limits)
+    if value == "auto" and (p is None or not p.max_speed):
+        what = "limits = 'none'" if p is None else f"preset {limits!r} has no speed limit"
+        raise ValueError(
+            f"gradient_limit = 'auto' takes the robot's speed from limits ({what}): set "
+            "limits to a robot preset, e.g. limits = 'turtlebot3_burger', or give a number [m^3]"
+        )
+
+
+def resolve_gradient_limit(value, limits: str, speed_per_gradient: float = 1.0):
+    """The gradient limit f_max [m^3] of a setting, or None (off: None or inf).
+
+    ``"auto"``: the f_max at which the controller's target velocity of the look-ahead point,
+    ``speed_per_gradient * f_b`` (1 for (28) and (31): z' = -f_b), reaches the speed limit
+    of the ``limits`` preset: f_max = max_speed / speed_per_gradient.
+    """
+    from phalanx.model.robots import PRESETS
+
+    if value == "auto":
+        return float(PRESETS[limits].max_speed) / float(speed_per_gradient)
+    return finite_or_none(value)
+
+
+def design_limits(name: str, n: int, dtype):
+    """The :class:`~phalanx.model.actuators.Actuators` of preset ``name`` for n robots (the
+    controller's own copy of its limits), or None for ``none``."""
+    from phalanx.model.actuators import preset_actuators
+    from phalanx.model.robots import PRESETS
+
+    return None if name == "none" else preset_actuators(PRESETS[name], n, dtype)
 
 
 class FuzzySetSpec(BaseModel):
@@ -138,6 +225,11 @@ class AdaptiveFuzzyConfig(ControllerConfig):
     the balls; law, g_margin, g_start, leak_H, leak_G [1/s], normalize_g_update, projection,
     g_scaling: see :func:`phalanx.controllers.adaptive_fuzzy.adaptive_fuzzy`; error_start:
     ``paper`` or ``zero`` (24); model: the guess of m, J; fuzzy_h, fuzzy_g: other rule bases.
+    gradient_limit [m^3]: the bounded formation gradient (none: off; ``auto``: the speed
+    limit of ``limits``, z' = -f_b); limits: the robot preset whose wheel and speed limits
+    the controller is designed for (``none``); anti_windup,
+    anti_windup_rate [1/s]: back-calculation of the integral (24); saturation_aware: the
+    auxiliary system of Chen, Ge and Ren (2011). The last two need ``limits``.
     """
 
     kind: Literal["adaptive_fuzzy_hinf"]
@@ -164,6 +256,17 @@ class AdaptiveFuzzyConfig(ControllerConfig):
     model: ModelGuess = ModelGuess(m_error=0.5, J_error=-0.5)
     fuzzy_h: FuzzyBasisSpec | None = None
     fuzzy_g: FuzzyBasisSpec | None = None
+    gradient_limit: PositiveOrInf | Literal["auto"] | None = None
+    limits: str = "none"
+    anti_windup: Flag = False
+    anti_windup_rate: Gain = 5.0
+    saturation_aware: Flag = False
+
+
+    @field_validator("limits")
+    @classmethod
+    def _limits(cls, v):
+        return check_limits(v)
 
     def Q_matrix(self) -> np.ndarray:
         """Q of (45) as a (4, 4) array (the identity by default)."""
@@ -200,6 +303,9 @@ class AdaptiveFuzzyConfig(ControllerConfig):
             self.fuzzy_h.check(H_VARIABLES, "controller.fuzzy_h")
         if self.fuzzy_g is not None:
             self.fuzzy_g.check(G_VARIABLES, "controller.fuzzy_g")
+        check_saturation_settings(self.limits, {"anti_windup": self.anti_windup,
+                                                "saturation_aware": self.saturation_aware})
+        check_gradient_limit(self.gradient_limit, self.limits)
         return self
 
     def build(self, *, m_true, J_true, L, n, dtype):
@@ -215,5 +321,10 @@ class AdaptiveFuzzyConfig(ControllerConfig):
             projection=self.projection, g_scaling=self.g_scaling, error_start=self.error_start,
             h_basis=self.fuzzy_h.build(H_VARIABLES) if self.fuzzy_h else None,
             g_basis=self.fuzzy_g.build(G_VARIABLES) if self.fuzzy_g else None,
+            gradient_limit=resolve_gradient_limit(self.gradient_limit, self.limits),
+            saturation=(design_limits(self.limits, n, dtype)
+                        if (self.anti_windup or self.saturation_aware) else None),
+            anti_windup_rate=self.anti_windup_rate if self.anti_windup else None,
+            saturation_aware=self.saturation_aware,
             dtype=dtype,
         )

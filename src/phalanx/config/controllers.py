@@ -30,12 +30,29 @@ from types import MappingProxyType
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from phalanx.arrays import const
-from phalanx.config._common import ControllerConfig, Gain, ModelGuess, NonNeg, PositiveOrInf
-from phalanx.config.adaptive import AdaptiveFuzzyConfig
+from phalanx.config._common import (
+    ControllerConfig,
+    Flag,
+    Gain,
+    ModelGuess,
+    NonNeg,
+    PositiveOrInf,
+)
+from phalanx.config.adaptive import (
+    AdaptiveFuzzyConfig,
+    check_gradient_limit,
+    check_limits,
+    check_saturation_settings,
+    design_limits,
+    resolve_gradient_limit,
+)
 from phalanx.errors import ScenarioError, pydantic_one_line
+
+GradientLimit = PositiveOrInf | Literal["auto"] | None
+"""A gradient limit f_max [m^3] (inf: off), ``"auto"`` (from the ``limits`` preset) or None."""
 
 __all__ = [
     "ALIASES",
@@ -62,13 +79,34 @@ __all__ = [
 
 class FeedbackLinearizationConfig(ControllerConfig):
     """Feedback linearization (28). k1, k2: gains of (27); error_start: ``paper`` (e(0) = z(0),
-    the centroid is driven to the origin) or ``zero`` (e(0) = 0, the centroid stays)."""
+    the centroid is driven to the origin) or ``zero`` (e(0) = 0, the centroid stays).
+
+    For robots with actuator limits (off by default): limits, the robot preset whose wheel
+    and speed limits the controller is designed for; gradient_limit [m^3], the bounded
+    formation gradient f_b (:mod:`phalanx.controllers.limits`; ``auto``: f_max = the
+    preset's max_speed, the bound of the target velocity z' = -f_b); anti_windup with
+    anti_windup_rate [1/s], back-calculation of the integral (24) (needs ``limits``)."""
 
     kind: Literal["feedback_linearization"]
     k1: Gain = 15.0
     k2: Gain = 4.0
     error_start: Literal["paper", "zero"] = "paper"
     model: ModelGuess = ModelGuess()
+    gradient_limit: GradientLimit = None
+    limits: str = "none"
+    anti_windup: Flag = False
+    anti_windup_rate: Gain = 5.0
+
+    @field_validator("limits")
+    @classmethod
+    def _limits(cls, v):
+        return check_limits(v)
+
+    @model_validator(mode="after")
+    def _needs_limits(self):
+        check_saturation_settings(self.limits, {"anti_windup": self.anti_windup})
+        check_gradient_limit(self.gradient_limit, self.limits)
+        return self
 
     def build(self, *, m_true, J_true, L, n, dtype):
         from phalanx.controllers.feedback_linearization import FeedbackLinearization
@@ -78,8 +116,10 @@ class FeedbackLinearizationConfig(ControllerConfig):
             k1=const(self.k1, dtype), k2=const(self.k2, dtype),
             m_model=const(m, dtype), J_model=const(J, dtype),
             L=const(L, dtype), error_start=self.error_start,
+            gradient_limit=_gradient_limit(self.gradient_limit, self.limits, 1.0, n, dtype),
+            saturation=design_limits(self.limits, n, dtype) if self.anti_windup else None,
+            anti_windup_rate=const(self.anti_windup_rate, dtype) if self.anti_windup else None,
         )
-
 
 
 class KinematicConfig(ControllerConfig):
@@ -147,13 +187,28 @@ class KinematicConfig(ControllerConfig):
 class PDGradientConfig(ControllerConfig):
     """PD-plus-gradient baseline (:mod:`phalanx.controllers.pd_gradient`):
     u = D T(theta)^T (-k_p f - k_d z'), D = diag(m_hat, J_hat / L^2) (``scaling = "model"``,
-    then D T^T = M_hat of (15)) or the identity (``"none"``). Passive for any positive model."""
+    then D T^T = M_hat of (15)) or the identity (``"none"``). Passive for any positive model.
+    gradient_limit [m^3]: the bounded formation gradient f_b (off by default; ``auto``:
+    f_max = (kd / kp) max_speed of the ``limits`` preset, so that the terminal velocity
+    (kp / kd) f_b stays below the speed limit)."""
 
     kind: Literal["pd_gradient"]
     kp: Gain = 15.0
     kd: Gain = 15.0
     scaling: Literal["model", "none"] = "model"
     model: ModelGuess = ModelGuess()
+    gradient_limit: GradientLimit = None
+    limits: str = "none"
+
+    @field_validator("limits")
+    @classmethod
+    def _limits(cls, v):
+        return check_limits(v)
+
+    @model_validator(mode="after")
+    def _needs_limits(self):
+        check_gradient_limit(self.gradient_limit, self.limits)
+        return self
 
     def build(self, *, m_true, J_true, L, n, dtype):
         from phalanx.controllers.pd_gradient import PDGradient
@@ -163,6 +218,8 @@ class PDGradientConfig(ControllerConfig):
             k_p=const(self.kp, dtype), k_d=const(self.kd, dtype),
             m_model=const(m, dtype), J_model=const(J, dtype),
             L=const(L, dtype), scaling=self.scaling,
+            gradient_limit=_gradient_limit(self.gradient_limit, self.limits,
+                                           self.kp / self.kd, n, dtype),
         )
 
 
@@ -170,7 +227,9 @@ class FuzzySMCConfig(ControllerConfig):
     """Adaptive fuzzy sliding-mode baseline after reference [34] (our reconstruction,
     :mod:`phalanx.controllers.fuzzy_smc`): s = z' + lam f; u = M_hat(theta) (-Theta^T xi(X)
     - k_s s - eta s / max(|s|, phi)); Theta' = gamma (xi s^T - sigma Theta); xi: 8N rules
-    over the swarm's 4N states (two sets per variable)."""
+    over the swarm's 4N states (two sets per variable). gradient_limit [m^3]: the bounded
+    formation gradient f_b in s (off by default; ``auto``: f_max = max_speed / lam of the
+    ``limits`` preset: z' = -lam f_b on the sliding surface)."""
 
     kind: Literal["fuzzy_smc"]
     lam: Gain = 1.0
@@ -182,6 +241,18 @@ class FuzzySMCConfig(ControllerConfig):
     position_slope: Gain = 3.0
     velocity_slope: Gain = 10.0
     model: ModelGuess = ModelGuess()
+    gradient_limit: GradientLimit = None
+    limits: str = "none"
+
+    @field_validator("limits")
+    @classmethod
+    def _limits(cls, v):
+        return check_limits(v)
+
+    @model_validator(mode="after")
+    def _needs_limits(self):
+        check_gradient_limit(self.gradient_limit, self.limits)
+        return self
 
     def build(self, *, m_true, J_true, L, n, dtype):
         from phalanx.controllers.fuzzy_smc import FuzzySMC
@@ -195,7 +266,16 @@ class FuzzySMCConfig(ControllerConfig):
             lam=a(self.lam), k_s=a(self.k_s), eta=a(self.eta), phi=a(self.phi),
             gamma=a(self.gamma), sigma=a(self.sigma), position_slope=a(self.position_slope),
             velocity_slope=a(self.velocity_slope), m_model=a(m), J_model=a(J), L=a(L),
+            gradient_limit=_gradient_limit(self.gradient_limit, self.limits, self.lam, n,
+                                           dtype),
         )
+
+
+def _gradient_limit(value, limits: str, speed_per_gradient: float, n: int, dtype):
+    """(N,) gradient limits [m^3] of a setting, or None where it is off (None or inf); see
+    :func:`phalanx.config.adaptive.resolve_gradient_limit`."""
+    v = resolve_gradient_limit(value, limits, speed_per_gradient)
+    return None if v is None else const(np.full(n, v), dtype)
 
 
 # --- The registry ---------------------------------------------------------------------

@@ -29,6 +29,7 @@ from pydantic import (
 )
 
 from phalanx.config._common import Flag
+from phalanx.config.safety import Arena, Obstacle, Safety, build_scene, check_scene
 from phalanx.errors import ScenarioError, pydantic_one_line
 
 # Numbers are strict: "0.01" (a string) or true (a boolean) where a number is expected is
@@ -89,13 +90,15 @@ class RandomStart(_Strict):
 
 
 class Robots(_Strict):
-    """The swarm. m [kg], J [kg m^2], L [m]: one value for all or one per robot."""
+    """The swarm. m [kg], J [kg m^2], L [m], radius [m] (the body, a disc about the wheel-axle
+    centre; default the preset's): one value for all or one per robot."""
 
     count: Annotated[int, Field(ge=1, le=1_000_000, strict=True)]
     preset: str | None = None
     m: PositiveFloat | list[PositiveFloat] | None = None
     J: PositiveFloat | list[PositiveFloat] | None = None
     L: PositiveFloat | list[PositiveFloat] | None = None
+    radius: PositiveFloat | list[PositiveFloat] | None = None
     poses: list[tuple[FiniteFloat, FiniteFloat, FiniteFloat]] | None = None
     random: RandomStart | None = None
 
@@ -121,7 +124,7 @@ class Robots(_Strict):
                 f"robots.poses has {len(self.poses)} poses for robots.count = {self.count}: "
                 "give one pose per robot"
             )
-        for name in ("m", "J", "L"):
+        for name in ("m", "J", "L", "radius"):
             v = getattr(self, name)
             if isinstance(v, list) and len(v) != self.count:
                 raise ValueError(
@@ -140,15 +143,49 @@ class Robots(_Strict):
         L = _per_robot(self.L if self.L is not None else p.L, n, "robots.L")
         return m, J, L
 
-    def initial_poses(self) -> np.ndarray:
+    def radii(self) -> np.ndarray:
+        """(N,) body radii [m]."""
+        from phalanx.model.robots import PRESETS
+
+        p = PRESETS[self.preset or "paper"]
+        return _per_robot(self.radius if self.radius is not None else p.radius, self.count,
+                          "robots.radius")
+
+    def initial_poses(self, scene=None) -> np.ndarray:
+        """(N, 3) start poses (x, y, theta) [m, m, rad]. A random draw is redrawn where bodies
+        overlap, or (with ``scene``, a :class:`~phalanx.model.scene.Scene`) where a body
+        overlaps an obstacle or leaves the arena."""
         if self.poses is not None:
             return np.asarray(self.poses, dtype=float)
         r = self.random
         rng = np.random.default_rng(r.seed)
         n = self.count
-        return np.stack(
+        poses = np.stack(
             [rng.uniform(*r.x, n), rng.uniform(*r.y, n), rng.uniform(*r.heading, n)], axis=1
         )
+        # bodies may not overlap: a robot that overlaps an earlier one (or an obstacle, or
+        # leaves the arena) is drawn again from the same stream, so a draw without overlaps is
+        # what it always was
+        from phalanx.model.scene import obstacle_clearances, overlapping_pairs, wall_clearances
+
+        rho = self.radii()
+        if n > 1 or scene is not None:
+            for _ in range(100):
+                pairs = overlapping_pairs(poses[:, :2], rho)
+                bad = np.zeros(n, bool)
+                bad[pairs[:, 1]] = True
+                if scene is not None:
+                    for c in (obstacle_clearances(poses[:, :2], scene),
+                              wall_clearances(poses[:, :2], scene)):
+                        if c.size:
+                            bad |= np.any(c < 0, axis=1)
+                if not bad.any():
+                    break
+                k = int(bad.sum())
+                poses[bad] = np.stack(
+                    [rng.uniform(*r.x, k), rng.uniform(*r.y, k), rng.uniform(*r.heading, k)], 1
+                )
+        return poses
 
 
 SHAPES = ("hexagon", "polygon", "line", "points", "distances")
@@ -161,9 +198,22 @@ class Formation(_Strict):
     ``points`` (give ``points``), ``distances`` (give a symmetric ``distances`` table).
     distance_mode: ``squared`` (default: squared targets, exact shape) or ``literal``
     ((51) as printed, hexagon only: Table 1's distances compared with squared distances).
-    graph: ``complete`` (all pairs, the paper's) or ``knn`` (each robot tied to its
-    ``neighbors`` nearest targets).
+    graph: ``complete`` (all pairs, the paper's), ``knn`` (each robot tied to its
+    ``neighbors`` nearest targets) or ``edges`` (the pairs listed in ``edges``, robot
+    numbers from 1).
     global_weight, global_targets: the optional global term Q_i = kappa (|z_i|^2 - c_i)^2.
+    kind: the formation family (:mod:`phalanx.model.formations`): ``distance`` (edge
+    lengths, the potential above), ``displacement`` (relative positions p_j - p_i in a
+    common frame) or ``bearing`` (unit bearings, the scale held by the target distance of
+    ``scale_edge``, default [1, 2], which must be an edge of the graph).
+
+    Before a run the graph is checked to hold the shape at the target points
+    (:mod:`phalanx.model.rigidity`): distance rigidity (rank 2N - 3) for ``knn`` and
+    ``edges`` graphs of distance targets (the complete graph is accepted as it is: all
+    pairwise distances fix any point set, a line included; sparse graphs on collinear
+    targets are refused, as none is infinitesimally rigid), bearing rigidity (rank 2N - 3,
+    every graph; collinear targets are refused) and connectivity for displacement targets.
+    Swarms of more than :data:`phalanx.model.rigidity.MAX_CHECKED_ROBOTS` are not checked.
     """
 
     shape: Literal["hexagon", "polygon", "line", "points", "distances"] = "hexagon"
@@ -172,10 +222,13 @@ class Formation(_Strict):
     points: list[tuple[FiniteFloat, FiniteFloat]] | None = None
     distances: list[list[NonNegFloat]] | None = None
     distance_mode: Literal["squared", "literal"] = "squared"
-    graph: Literal["complete", "knn"] = "complete"
+    graph: Literal["complete", "knn", "edges"] = "complete"
     neighbors: Count = 4
+    edges: list[list[Annotated[int, Field(strict=True)]]] | None = None
     global_weight: NonNegFloat = 0.0
     global_targets: NonNegFloat | list[NonNegFloat] = 0.0
+    kind: Literal["distance", "displacement", "bearing"] = "distance"
+    scale_edge: list[Annotated[int, Field(strict=True)]] | None = None
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -233,11 +286,209 @@ class Formation(_Strict):
                 "formation.graph = 'knn' needs target points, not a distances table: use "
                 "graph = 'complete' or give formation.points"
             )
+        self._family_keys()
         return self
 
-    def check(self, n: int) -> None:
+    def _family_keys(self) -> None:
+        """The checks of ``kind``, ``graph``, ``edges`` and ``scale_edge`` that need no robot
+        count (ValueError, one line)."""
+        kind = self.kind
+        if kind != "distance":
+            if self.shape == "distances":
+                raise ValueError(
+                    f"formation.kind = '{kind}' needs target points (a distances table fixes "
+                    f"no {kind}s): give formation.shape = 'points' with formation.points, or "
+                    "use kind = 'distance'"
+                )
+            if self.distance_mode == "literal":
+                raise ValueError(
+                    f"formation.distance_mode = 'literal' is for kind = 'distance', not "
+                    f"'{kind}': remove it"
+                )
+            if self.global_weight > 0:
+                raise ValueError(
+                    f"formation.global_weight (the global term Q_i) is for kind = 'distance', "
+                    f"not '{kind}': remove it or use kind = 'distance'"
+                )
+        if self.edges is not None and self.graph != "edges":
+            raise ValueError(
+                f"formation.edges is given but formation.graph = '{self.graph}': set "
+                "graph = \"edges\" to use them, or remove formation.edges"
+            )
+        if self.graph == "edges":
+            if self.edges is None:
+                raise ValueError(
+                    "formation.graph = 'edges' needs formation.edges = [[i, j], ...] (robot "
+                    "numbers from 1): give the edges, or use graph = 'complete'"
+                )
+            if not self.edges:
+                raise ValueError(
+                    "formation.edges = []: give at least one edge [i, j] (robot numbers from 1)"
+                )
+            seen = {}
+            for k, e in enumerate(self.edges):
+                if len(e) != 2:
+                    raise ValueError(
+                        f"formation.edges[{k}] = {list(e)}: an edge is two robot numbers "
+                        "[i, j]: give two"
+                    )
+                if min(e) < 1:
+                    raise ValueError(
+                        f"formation.edges[{k}] = {list(e)}: robots are numbered from 1: use "
+                        "numbers 1 ... robots.count"
+                    )
+                if e[0] == e[1]:
+                    raise ValueError(
+                        f"formation.edges[{k}] = {list(e)} joins robot {e[0]} to itself: "
+                        "remove it (an edge joins two robots)"
+                    )
+                key = (min(e), max(e))
+                if key in seen:
+                    j = seen[key]
+                    raise ValueError(
+                        f"formation.edges[{k}] = {list(e)} repeats formation.edges[{j}] = "
+                        f"{list(self.edges[j])}: give each edge once (edges have no direction)"
+                    )
+                seen[key] = k
+        if self.scale_edge is not None:
+            e = self.scale_edge
+            if kind != "bearing":
+                raise ValueError(
+                    f"formation.scale_edge sets the scale of a bearing formation, not of "
+                    f"kind = '{kind}': remove it or use kind = 'bearing'"
+                )
+            if len(e) == 0:
+                raise ValueError(
+                    "formation.scale_edge = []: a bearing formation needs a scale reference "
+                    "(bearings fix no size): give an edge, e.g. scale_edge = [1, 2]"
+                )
+            if len(e) != 2:
+                raise ValueError(
+                    f"formation.scale_edge = {list(e)}: give two robot numbers [i, j], e.g. "
+                    "[1, 2]"
+                )
+            if min(e) < 1 or e[0] == e[1]:
+                raise ValueError(
+                    f"formation.scale_edge = {list(e)}: give two different robots, numbered "
+                    "from 1, e.g. [1, 2]"
+                )
+
+    def _edge_list(self, n: int, pts) -> np.ndarray:
+        """The graph's edges (E, 2), 0-based, i < j."""
+        from phalanx.model.formations import knn_graph, weight_edges
+
+        if self.graph == "edges":
+            return np.sort(np.asarray(self.edges, dtype=np.int64) - 1, axis=1)
+        if self.graph == "knn":
+            return weight_edges(knn_graph(pts, self.neighbors))
+        i, j = np.triu_indices(n, k=1)
+        return np.stack([i, j], axis=1)
+
+    def _graph_points(self, n: int):
+        """Target points for the graph checks (a planar fit of a distances table)."""
+        pts = self.target_points(n)
+        if pts is None:
+            from phalanx.model.geometry import points_from_distances
+
+            pts = points_from_distances(np.asarray(self.distances, dtype=float))
+        return pts
+
+    def _check_graph(self, n: int) -> None:
+        """Edges and scale edge within 1 ... n, and a graph that holds the shape
+        (:mod:`phalanx.model.rigidity`); ValueError (one line) otherwise."""
+        from phalanx.model import rigidity
+
+        if self.graph == "edges":
+            for k, e in enumerate(self.edges):
+                if max(e) > n:
+                    raise ValueError(
+                        f"formation.edges[{k}] = {list(e)}: there are {n} robots "
+                        f"(robots.count = {n}): use robot numbers 1 ... {n}"
+                    )
+        kind = self.kind
+        if kind == "bearing":
+            if n < 2:
+                raise ValueError(
+                    "formation.kind = 'bearing' needs at least 2 robots (its scale is an "
+                    f"edge's length), got robots.count = {n}: add robots or use kind = "
+                    "'distance'"
+                )
+            given = self.scale_edge is not None
+            a, b = self.scale_edge if given else (1, 2)
+            if max(a, b) > n:
+                raise ValueError(
+                    f"formation.scale_edge = [{a}, {b}]: there are {n} robots: use robot "
+                    f"numbers 1 ... {n}"
+                )
+        pts = self._graph_points(n)
+        edges = self._edge_list(n, pts)
+        if kind == "bearing":
+            have = {(int(i), int(j)) for i, j in edges}
+            if (min(a, b) - 1, max(a, b) - 1) not in have:
+                some = ", ".join(f"[{i + 1}, {j + 1}]" for i, j in edges[:3])
+                where = ("formation.edges" if self.graph == "edges"
+                         else f"the {self.graph} graph (neighbors = {self.neighbors})")
+                if given:
+                    raise ValueError(
+                        f"formation.scale_edge = [{a}, {b}] is not an edge of {where}: use "
+                        f"one of its edges, e.g. {some}"
+                    )
+                raise ValueError(
+                    f"formation.kind = 'bearing' has no scale reference: the default "
+                    f"formation.scale_edge = [1, 2] is not an edge of {where}: set "
+                    f"formation.scale_edge to one of its edges, e.g. {some}"
+                )
+        if n > rigidity.MAX_CHECKED_ROBOTS or n < 2:
+            return
+        if kind == "bearing" and rigidity.collinear(pts) and n > 2:
+            raise ValueError(
+                "formation.kind = 'bearing': the target points are collinear, so bearings fix "
+                "only the line's direction, not where on it the robots sit (no graph is "
+                "bearing rigid): use kind = 'displacement' or 'distance'"
+            )
+        if self.graph == "complete":
+            return  # rigid: the complete graph (distance: all distances fix any points)
+        if kind == "distance" and rigidity.collinear(pts) and n > 2:
+            raise ValueError(
+                f"formation.graph = '{self.graph}': the target points are collinear, and no "
+                "sparse graph is infinitesimally rigid on a line (bending it changes no edge "
+                "length to first order); all pairwise distances hold it: use graph = "
+                "'complete', or kind = 'displacement'"
+            )
+        r = rigidity.rigidity(kind, pts, edges, limit=6)
+        if r.rigid:
+            return
+        what = {
+            "distance": f"the rigidity matrix has rank {r.rank}, 2N - 3 = {r.needed} needed",
+            "bearing": f"the bearing rigidity matrix has rank {r.rank}, 2N - 3 = {r.needed} "
+                       "needed",
+            "displacement": f"the graph falls apart into {r.missing + 1} pieces that can move "
+                            "apart",
+        }[kind]
+        more = f"{r.missing} more edge{'s' if r.missing > 1 else ''}"
+        if self.graph == "knn":
+            from phalanx.model.formations import knn_graph, weight_edges
+
+            k = rigidity.smallest_rigid_knn(
+                kind, pts, lambda p, k: weight_edges(knn_graph(p, k)))
+            fix = f"use neighbors = {k} (or more)" if k is not None else "use more neighbors"
+            raise ValueError(
+                f"formation.graph = 'knn' with neighbors = {self.neighbors} does not hold the "
+                f"shape as {kind} targets ({what}, at the target points; it lacks {more}): "
+                f"{fix}, or graph = 'complete'"
+            )
+        sug = ", ".join(f"[{i + 1}, {j + 1}]" for i, j in r.suggested)
+        tail = " ..." if r.missing > len(r.suggested) else ""
+        raise ValueError(
+            f"formation.edges: these {len(edges)} edges do not hold the shape as {kind} "
+            f"targets ({what}, at the target points): add {more} to formation.edges, e.g. "
+            f"{sug}{tail}"
+        )
+
+    def check(self, n: int, *, graph: bool = True) -> None:
         """The checks against the number of robots ``n`` (what :meth:`build` needs): raises
-        ValueError (one line naming the keys and the fix)."""
+        ValueError (one line naming the keys and the fix). ``graph``: also check the
+        interaction graph (edges within 1 ... n, the scale edge, rigidity)."""
         if self.shape == "hexagon" and n != 6:
             raise ValueError(
                 f"formation.shape = 'hexagon' needs robots.count = 6, got {n}: "
@@ -269,12 +520,14 @@ class Formation(_Strict):
                 f"formation.global_targets has {len(self.global_targets)} entries for "
                 f"robots.count = {n}: give one value or {n}"
             )
+        if graph:
+            self._check_graph(n)
 
     def target_points(self, n: int) -> np.ndarray | None:
         from phalanx.model.formations import regular_polygon
 
         try:
-            self.check(n)
+            self.check(n, graph=False)
         except ValueError as e:
             raise ScenarioError(str(e)) from None
         if self.shape == "hexagon":
@@ -290,7 +543,10 @@ class Formation(_Strict):
 
     def build(self, n: int, dtype):
         from phalanx.model.formations import (
+            bearing_formation,
+            displacement_formation,
             distance_table,
+            edge_weights,
             knn_graph,
             polynomial_formation,
             table1_hexagon,
@@ -304,6 +560,15 @@ class Formation(_Strict):
         weights = None
         if self.graph == "knn":
             weights = knn_graph(pts, self.neighbors)
+        elif self.graph == "edges":
+            weights = edge_weights(n, np.asarray(self.edges, dtype=np.int64) - 1)
+        if self.kind == "displacement":
+            return displacement_formation(pts, weights=weights, dtype=dtype), pts
+        if self.kind == "bearing":
+            a, b = self.scale_edge if self.scale_edge is not None else (1, 2)
+            return bearing_formation(
+                pts, weights=weights, scale_edge=(a - 1, b - 1), dtype=dtype
+            ), pts
         c = _per_robot(self.global_targets, n, "formation.global_targets")
         return polynomial_formation(
             dist, distance_mode=self.distance_mode, weights=weights, kappa=self.global_weight, c=c,
@@ -424,6 +689,9 @@ class Scenario(_Strict):
     failures: list[FailureEvent] = Field(default_factory=list)
     disturbances: list[DisturbanceEvent] = Field(default_factory=list)
     actuators: Actuators = Actuators()
+    safety: Safety = Safety()
+    obstacles: list[Obstacle] = Field(default_factory=list)
+    arena: Arena | None = None
     outputs: Outputs = Outputs()
 
     @model_validator(mode="after")
@@ -451,7 +719,43 @@ class Scenario(_Strict):
                     "actuators.wheels = true needs a robot preset with wheel geometry, "
                     f"not '{p.name}'"
                 )
+        if self.safety.kind == "cbf" and self.safety.form == "kinematic":
+            kind = self.controller.get("kind") if isinstance(self.controller, dict) else None
+            if kind != "kinematic":
+                raise ValueError(
+                    f"safety.form = 'kinematic' filters a velocity command: it needs "
+                    f"controller.kind = 'kinematic', not {kind!r}; use safety.form = 'dynamic'"
+                )
         return self
+
+    def scene(self):
+        """The run's :class:`~phalanx.model.scene.Scene`: body radii, obstacles, arena."""
+        return build_scene(self.robots.radii(), self.obstacles, self.arena)
+
+    def initial_poses(self) -> np.ndarray:
+        """(N, 3) start poses; a random draw keeps the bodies off each other, the obstacles
+        and the walls (:meth:`Robots.initial_poses`)."""
+        scene = self.scene() if (self.obstacles or self.arena is not None) else None
+        return self.robots.initial_poses(scene)
+
+    def scene_check(self) -> None:
+        """Refuse overlapping starts, covered starts or targets, starts outside the arena:
+        ScenarioError, one line."""
+        try:
+            targets = self.formation.target_points(self.robots.count)
+        except ScenarioError:
+            targets = None
+        try:
+            check_scene(self.scene(), self.obstacles, self.initial_poses()[:, :2], targets)
+        except ValueError as e:
+            msg = str(e)
+            if self.robots.random is not None and "overlap at the start" in msg:
+                r = self.robots.random
+                msg = (f"robots.random: {self.robots.count} bodies of radius up to "
+                       f"{self.robots.radii().max():g} m do not fit without overlapping in "
+                       f"x = [{r.x[0]:g}, {r.x[1]:g}], y = [{r.y[0]:g}, {r.y[1]:g}]: widen "
+                       "robots.random.x and .y or lower robots.radius")
+            raise ScenarioError(msg) from None
 
     def controller_config(self):
         from phalanx.config.controllers import parse_controller
@@ -654,6 +958,7 @@ def scenario_from_dict(data: dict, source: str = "scenario") -> Scenario:
     try:
         controller = s.controller_config()
         check_resources(s, controller)
+        s.scene_check()
     except ScenarioError as e:
         raise ScenarioError(f"{source}: {e}") from None
     return s
@@ -673,11 +978,47 @@ class BuiltRun:
 
     def __init__(self, scenario: Scenario, system, plant0, key, cfg, target_points):
         self.scenario = scenario
+        self.scene = scenario.scene()
         self.system = system
         self.plant0 = plant0
         self.key = key
         self.cfg = cfg
         self.target_points = target_points
+
+
+def _safe(s: Scenario, controller, actuators, m, J, L, dtype):
+    """The controller followed by the scenario's ``[safety]`` filter."""
+    import jax.numpy as jnp
+
+    from phalanx.controllers.safe import SafeController
+    from phalanx.model.safety import cbf_filter
+
+    scene = s.scene()
+    f = s.safety
+    filt = cbf_filter(
+        radius=scene.radius, L=L, m=m, J=J, circles=scene.circles, polygons=scene.polygons,
+        arena=scene.arena, gamma=f.gamma, margin=f.margin, range_m=f.range_m,
+        neighbors=f.max_neighbors, form=f.form, actuators=actuators, dtype=dtype,
+    )
+    return SafeController(controller, filt, jnp.asarray(s.simulation.dt, dtype))
+
+
+def _with_obstacles(s: Scenario, formation, L, dtype):
+    """The formation plus the repulsive terms of the obstacles with a weight."""
+    import jax.numpy as jnp
+
+    from phalanx.model.obstacles import WithObstacles
+    from phalanx.model.safety import pad_polygons
+
+    scene = s.scene()
+    order = ([o for o in s.obstacles if o.kind == "circle"]
+             + [o for o in s.obstacles if o.kind == "polygon"])
+    return WithObstacles(
+        base=formation, reach=jnp.asarray(scene.radius + L, dtype),
+        circles=jnp.asarray(scene.circles, dtype), polygons=pad_polygons(scene.polygons, dtype),
+        weights=jnp.asarray([o.weight for o in order], dtype),
+        influence=jnp.asarray([o.influence_m for o in order], dtype),
+    )
 
 
 def build(s: Scenario, *, formation=None) -> BuiltRun:
@@ -697,6 +1038,7 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
     from phalanx.model.sensing import sensing_from_snr
     from phalanx.sim.types import SimConfig, System
 
+    s.scene_check()  # (also for a Scenario made in Python, not read from a file)
     dtype = jnp.float64 if s.simulation.dtype == "float64" else jnp.float32
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
@@ -748,6 +1090,10 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
             full((n,), p.max_wheel_speed, dtype) if (a.wheels and p.max_wheel_speed) else None
         ),
     )
+    if s.safety.kind == "cbf":
+        controller = _safe(s, controller, act, m, J, L, dtype)
+    if any(o.weight > 0 for o in s.obstacles):
+        formation = _with_obstacles(s, formation, L, dtype)
     system = System(
         robots=robots,
         formation=formation,
@@ -757,7 +1103,7 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
         failures=Failures(const(fail, dtype)),
         actuators=act,
     )
-    poses = s.robots.initial_poses()
+    poses = s.initial_poses()
     plant0 = const(np.concatenate([poses, np.zeros((n, 2))], axis=1), dtype)
     sim = s.simulation
     cfg = SimConfig(

@@ -41,6 +41,34 @@ Not in the paper's proof: the leakage, the normalisation and the margin change (
 (leakage adds -sigma phi~^T (phi - phi_0), bounded but not sign-definite), so the bound
 (46) is checked on runs (:mod:`phalanx.analysis.hinf`), not guaranteed.
 
+Options for robots with actuator limits (off by default; then the law is the above
+exactly). ``saturation`` is the controller's copy of the actuator limits it is designed for
+(:class:`~phalanx.model.actuators.Actuators`); Delta u = sat(u) - u is the saturation error
+of its own actuator model at the measured speeds (:mod:`phalanx.controllers.limits`) and
+Delta a = Ghat Delta u its effect on z'' in the controller's model.
+
+- ``gradient_limit`` f_max [m^3]: f, f' replaced by the bounded f_b, f_b' in (24)-(31).
+- ``anti_windup_rate`` k_aw [1/s] (with ``saturation``): back-calculation of the integral
+  of (24), I' = f - (k_aw / k2) Delta a.
+- ``saturation_aware`` (with ``saturation``): the auxiliary system of Chen, Ge and Ren,
+  "Robust adaptive control of uncertain MIMO nonlinear systems with input saturation",
+  Automatica 47 (2011) 452-465, which filters the saturation error through known stable
+  dynamics and takes its response out of the tracking error. Here the known dynamics are
+  the nominal error dynamics (27), so the auxiliary state chi (4,) per robot, in the
+  coordinates of E, follows
+
+      chi' = A chi + B Delta a,   A = diag(A_1, A_1),  A_1 = [[0, 1], [-k2, -k1]],
+      B = [[0, 0], [1, 0], [0, 0], [0, 1]],  chi(0) = 0
+
+  (Chen et al.'s lambda' = -K lambda + Delta u with -K = A, and Delta u mapped into the
+  error space by the model), and the corrected error E~ = E - chi replaces E in the robust
+  term (42) and the adaptation (43)-(44): s = B^T P (E - chi). Up to the model error
+  (G - Ghat) Delta u, E~ obeys the error dynamics of the unsaturated loop, so the
+  parameters do not adapt to (and u_a does not push against) the part of the error the
+  saturation caused. Unlike Chen et al. there is no dead-zone on |chi| and no extra
+  |Delta u| term in the chi dynamics: A is Hurwitz and Delta u is bounded whenever u is,
+  so chi is bounded (their terms serve their Lyapunov proof, which is not repeated here).
+
 Shapes: N robots, n_H rules of the H basis (21 for Table 3a), n_G of the G basis (3 for
 Table 3b); per robot z, z', e, e', s, u are (2,) (u = (F [N], tau [N m])).
 """
@@ -64,6 +92,8 @@ from phalanx.controllers.feedback_linearization import (
     formation_error,
     init_error_state,
 )
+from phalanx.controllers.limits import bounded_gradient, integral_rate, saturation_error
+from phalanx.model.actuators import Actuators
 from phalanx.model.fuzzy import (
     FuzzyBasis,
     basis_matrix,
@@ -91,12 +121,15 @@ class AdaptiveState(NamedTuple):
     phi_H: (N, n_H, 2) consequents of Hhat (n_H = 21 for Table 3a).
     phi_G: (N, n_G, 2, 2) consequents of Ghat (n_G = 3 for Table 3b).
     phi_G0: (N, n_G, 2, 2) phi_G(0), the centre of the leakage (constant).
+    chi: (N, 4) the auxiliary system's state (the part of E the input saturation caused),
+    only with ``saturation_aware``; else None.
     """
 
     error: ErrorState
     phi_H: Array
     phi_G: Array
     phi_G0: Array
+    chi: Array | None = None
 
 
 # --- Projection ----------------------------------------------------------------------
@@ -324,7 +357,10 @@ class AdaptiveFuzzy:
     into the balls [1/s]; leak_H, leak_G: leakage rates [1/s]; s_deadzone: dead-zone on
     |s| for the adaptation (0: none); normalize_g_update, projection, g_scaling: switches
     (boolean arrays, so that every law shares one compiled loop); h_basis, g_basis: fuzzy
-    bases. Static: error_start ("paper": e(0) = z(0); "zero": e(0) = 0).
+    bases. Options (None: off; see the module docstring): gradient_limit [m^3] (N,);
+    saturation, the actuator limits the controller is designed for; anti_windup_rate
+    [1/s]. Static: error_start ("paper": e(0) = z(0); "zero": e(0) = 0);
+    saturation_aware (the auxiliary system, needs ``saturation``).
     """
 
     k1: Array
@@ -350,6 +386,10 @@ class AdaptiveFuzzy:
     h_basis: FuzzyBasis
     g_basis: FuzzyBasis
     error_start: str = "paper"
+    gradient_limit: Array | None = None
+    saturation: Actuators | None = None
+    anti_windup_rate: Array | None = None
+    saturation_aware: bool = False
 
     @property
     def g_start(self) -> str:
@@ -370,7 +410,8 @@ class AdaptiveFuzzy:
         """The error state (24) and phi_H(0), phi_G(0) (:meth:`initial_parameters`)."""
         n = meas.z.shape[0]
         phi_H, phi_G = self.initial_parameters(n)
-        return AdaptiveState(init_error_state(meas, self.error_start), phi_H, phi_G, phi_G)
+        chi = jnp.zeros((n, 4), phi_G.dtype) if self.saturation_aware else None
+        return AdaptiveState(init_error_state(meas, self.error_start), phi_H, phi_G, phi_G, chi)
 
     def input_scale(self) -> Array:
         """S = diag(m_guess, J_guess / L) per robot, (N, 2); ones when g_scaling is off."""
@@ -379,12 +420,15 @@ class AdaptiveFuzzy:
 
     def step(self, t, state: AdaptiveState, meas: Measurement, signals: Signals):
         """u of (31) and the rates (43)-(44). See ``Controller.step``."""
+        signals = bounded_gradient(signals, self.gradient_limit)
         e, edot = formation_error(state.error, meas, signals)
         BtP = jnp.asarray(self.P)[jnp.array([1, 3]), :]  # B^T P, (2, 4)
+        aware = self.saturation_aware
+        chi = state.chi if aware else jnp.zeros(e.shape[:1] + (4,), e.dtype)
 
-        def one(z, zd, th, ei, edi, fdi, pH, pG, pG0, Sd):
+        def one(z, zd, th, ei, edi, fdi, pH, pG, pG0, Sd, ch):
             E = jnp.stack([ei[0], edi[0], ei[1], edi[1]])
-            s = BtP @ E
+            s = BtP @ (E - ch) if aware else BtP @ E   # E - chi: the saturation-aware error
             u_a = -s / self.r                                                        # (42)
             zH = basis_vector(self.h_basis, h_inputs(z, zd, th))
             zG = basis_vector(self.g_basis, th[None])
@@ -413,19 +457,37 @@ class AdaptiveFuzzy:
 
         u, dpH, dpG, aux = jax.vmap(one)(
             meas.z, meas.zdot, meas.theta, e, edot, signals.fdot, state.phi_H, state.phi_G,
-            state.phi_G0, self.input_scale(),
+            state.phi_G0, self.input_scale(), chi,
         )
-        derr = ErrorState(integral=signals.f, z_ref=jnp.zeros_like(state.error.z_ref))
+        rate, dchi = signals.f, None
+        if self.saturation is not None and (aware or self.anti_windup_rate is not None):
+            du = saturation_error(u, self.saturation, meas)
+            da = jnp.einsum("nab,nb->na", aux["Ghat"], du)  # Ghat Delta u [m/s^2]
+            if self.anti_windup_rate is not None:
+                rate = integral_rate(signals.f, da, self.k2, self.anti_windup_rate)
+            if aware:  # chi' = A chi + B Delta a, (27) per axis
+                dchi = jnp.stack([
+                    chi[:, 1], -self.k2 * chi[:, 0] - self.k1 * chi[:, 1] + da[:, 0],
+                    chi[:, 3], -self.k2 * chi[:, 2] - self.k1 * chi[:, 3] + da[:, 1],
+                ], axis=1)
+                aux["chi"] = chi
+            aux["du"] = du
+        derr = ErrorState(integral=rate, z_ref=jnp.zeros_like(state.error.z_ref))
         aux = {"e": e, "edot": edot, "integral": state.error.integral, **aux}
-        return u, AdaptiveState(derr, dpH, dpG, jnp.zeros_like(state.phi_G0)), aux
+        if aware and dchi is None:
+            dchi = jnp.zeros_like(chi)
+        dstate = AdaptiveState(derr, dpH, dpG, jnp.zeros_like(state.phi_G0),
+                               dchi if aware else None)
+        return u, dstate, aux
 
 
 jax.tree_util.register_dataclass(
     AdaptiveFuzzy,
     data_fields=["k1", "k2", "gamma1", "gamma2", "r", "P", "m_guess", "J_guess", "L",
                  "g_margin", "D_H", "D_G", "eps", "pull", "leak_H", "leak_G", "s_deadzone",
-                 "normalize_g_update", "projection", "g_scaling", "h_basis", "g_basis"],
-    meta_fields=["error_start"],
+                 "normalize_g_update", "projection", "g_scaling", "h_basis", "g_basis",
+                 "gradient_limit", "saturation", "anti_windup_rate"],
+    meta_fields=["error_start", "saturation_aware"],
 )
 
 
@@ -439,6 +501,8 @@ def adaptive_fuzzy(
     s_deadzone: float = 0.0, D_H: float = 20.0, D_G: float | None = None,
     eps: float | None = None, pull: float = 10.0, error_start: str = "paper",
     h_basis: FuzzyBasis | None = None, g_basis: FuzzyBasis | None = None,
+    gradient_limit=None, saturation: Actuators | None = None,
+    anti_windup_rate: float | None = None, saturation_aware: bool = False,
     dtype=jnp.float64,
 ) -> AdaptiveFuzzy:
     """Build :class:`AdaptiveFuzzy`, solving (45) for P (SciPy, once).
@@ -485,6 +549,15 @@ def adaptive_fuzzy(
         e(0) = z(0) (the centroid is driven to the origin) or e(0) = 0, eq. (24).
     h_basis, g_basis : FuzzyBasis, optional
         Rule bases of (29) and (30) (default Tables 3a and 3b).
+    gradient_limit : float or array_like, shape (N,), optional
+        f_max [m^3] of the bounded gradient (module docstring); None: off.
+    saturation : Actuators, optional
+        The actuator limits the controller is designed for ((N,) fields); needed by
+        ``anti_windup_rate`` and ``saturation_aware``.
+    anti_windup_rate : float, optional
+        k_aw [1/s] of the back-calculation of (24); None: off.
+    saturation_aware : bool
+        The auxiliary system of Chen, Ge and Ren (2011) (module docstring).
     dtype : dtype
         Float type of the controller's arrays.
 
@@ -556,6 +629,19 @@ def adaptive_fuzzy(
         raise ValueError(f"eps={eps} must be >= 0 (the nominal start is singular somewhere)")
     if g_start == "zero":
         margin = np.zeros(2)
+    if saturation is None and (saturation_aware or anti_windup_rate is not None):
+        raise ValueError(
+            "saturation_aware and anti_windup_rate need the actuator limits the controller is "
+            "designed for: pass saturation (an Actuators)"
+        )
+    if anti_windup_rate is not None and not (np.isfinite(anti_windup_rate)
+                                             and anti_windup_rate > 0):
+        raise ValueError(f"anti_windup_rate={anti_windup_rate} must be finite and > 0")
+    if gradient_limit is not None:
+        gl = np.broadcast_to(np.asarray(gradient_limit, float), (n,))
+        if np.any(~(gl > 0)):
+            raise ValueError(f"gradient_limit={gradient_limit} must be > 0 (inf: off)")
+        gradient_limit = const(gl, dtype)
 
     def a(x):
         return const(x, dtype)
@@ -567,4 +653,7 @@ def adaptive_fuzzy(
         s_deadzone=a(s_deadzone), normalize_g_update=jnp.asarray(normalize_g_update),
         projection=jnp.asarray(projection), g_scaling=jnp.asarray(g_scaling),
         h_basis=h_basis, g_basis=g_basis, error_start=error_start,
+        gradient_limit=gradient_limit, saturation=saturation,
+        anti_windup_rate=None if anti_windup_rate is None else a(anti_windup_rate),
+        saturation_aware=bool(saturation_aware),
     )

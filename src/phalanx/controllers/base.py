@@ -79,3 +79,11 @@ class Controller(Protocol):
             Diagnostics with leading axis N, recorded by the simulator.
         """
         ...
+
+
+def innermost(controller: Any) -> Any:
+    """The controller inside any wrappers (e.g. a safety filter's ``inner``), for reading its
+    gains and settings."""
+    while hasattr(controller, "inner"):
+        controller = controller.inner
+    return controller

@@ -13,6 +13,16 @@ paper's start e(0) = z(0) (the formation's centroid is driven to the origin);
 ``G`` is the corrected input matrix (13) built from the controller's *model*
 ``m_model``, ``J_model``; with the true values this is Example I, with wrong values it is
 the "same wrong m and J" baseline.
+
+Options for robots with actuator limits (:mod:`phalanx.controllers.limits`; off by default,
+then the law is (28) exactly):
+
+- ``gradient_limit`` f_max [m^3]: f and f' replaced by the bounded f_b, f_b' everywhere in
+  (24)-(28) (e' = z' + f_b, I' = f_b): the target velocity z' = -f_b is at most f_max.
+- ``saturation`` (the controller's copy of the actuator limits it is designed for) with
+  ``anti_windup_rate`` k_aw [1/s]: back-calculation of the integral (24),
+  I' = f - (k_aw / k2) G Delta u, Delta u = sat(u) - u of the controller's own actuator
+  model at the measured speeds.
 """
 
 from __future__ import annotations
@@ -25,6 +35,13 @@ import jax.numpy as jnp
 from jax import Array
 
 from phalanx.controllers.base import Signals
+from phalanx.controllers.limits import (
+    acceleration_error,
+    bounded_gradient,
+    integral_rate,
+    saturation_error,
+)
+from phalanx.model.actuators import Actuators
 from phalanx.model.lookahead import h_term, input_matrix_inverse
 from phalanx.model.sensing import Measurement
 
@@ -85,7 +102,11 @@ class FeedbackLinearization:
 
     k1 [1/s], k2 [1/s^2]: gains of (27); m_model [kg], J_model [kg m^2], L [m]: (N,) the
     controller's model. Static: error_start (``"paper"`` or ``"zero"``, see
-    :func:`init_error_state`). State: :class:`ErrorState`; aux: e, edot, integral (N, 2).
+    :func:`init_error_state`). Options (None: off, see the module docstring):
+    gradient_limit [m^3] (N,); saturation, the actuator limits the controller is designed
+    for (:class:`~phalanx.model.actuators.Actuators`, (N,) fields), and anti_windup_rate
+    [1/s]: with both, the back-calculation of (24). State: :class:`ErrorState`; aux: e,
+    edot, integral (N, 2), and du (N, 2) (Delta u [N, N m]) with the anti-windup.
     """
 
     k1: Array
@@ -94,6 +115,9 @@ class FeedbackLinearization:
     J_model: Array
     L: Array
     error_start: str = "paper"
+    gradient_limit: Array | None = None
+    saturation: Actuators | None = None
+    anti_windup_rate: Array | None = None
 
     def init(self, meas: Measurement, signals: Signals) -> ErrorState:
         """See :meth:`phalanx.controllers.base.Controller.init`."""
@@ -101,6 +125,7 @@ class FeedbackLinearization:
 
     def step(self, t, state: ErrorState, meas: Measurement, signals: Signals):
         """u of (28); see :meth:`phalanx.controllers.base.Controller.step`."""
+        signals = bounded_gradient(signals, self.gradient_limit)
         e, edot = formation_error(state, meas, signals)
         v = -signals.fdot - self.k1 * edot - self.k2 * e
 
@@ -109,12 +134,20 @@ class FeedbackLinearization:
             return input_matrix_inverse(theta, m, J, L) @ (H + vi)
 
         u = jax.vmap(one)(meas.theta, meas.omega, meas.zdot, v, self.m_model, self.J_model, self.L)
-        dstate = ErrorState(integral=signals.f, z_ref=jnp.zeros_like(state.z_ref))
-        return u, dstate, {"e": e, "edot": edot, "integral": state.integral}
+        aux = {"e": e, "edot": edot, "integral": state.integral}
+        rate = signals.f
+        if self.saturation is not None and self.anti_windup_rate is not None:
+            du = saturation_error(u, self.saturation, meas)
+            da = acceleration_error(du, meas.theta, self.m_model, self.J_model, self.L)
+            rate = integral_rate(signals.f, da, self.k2, self.anti_windup_rate)
+            aux["du"] = du
+        dstate = ErrorState(integral=rate, z_ref=jnp.zeros_like(state.z_ref))
+        return u, dstate, aux
 
 
 jax.tree_util.register_dataclass(
     FeedbackLinearization,
-    data_fields=["k1", "k2", "m_model", "J_model", "L"],
+    data_fields=["k1", "k2", "m_model", "J_model", "L", "gradient_limit", "saturation",
+                 "anti_windup_rate"],
     meta_fields=["error_start"],
 )

@@ -34,6 +34,11 @@ adaptive fuzzy SMC argument (Wang 1997, ch. 26); with a wrong positive m_hat, J_
 G M_hat = R diag(m_hat/m, J_hat/J) R^T is positive definite and the reaching law keeps its
 sign. The additive rule base cannot represent the interactions in f', so eta and k_s do
 much of the work; s -> 0 gives z' = -lam f, the gradient flow (7).
+
+``gradient_limit`` f_max [m^3] (off by default) replaces f by the bounded f_b of
+:mod:`phalanx.controllers.limits` in s: on the sliding surface z' = -lam f_b, at most
+lam f_max. The law has no formation-error integral (24); its adaptation has the leakage
+sigma, which bounds Theta also while the input saturates.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from phalanx.controllers.base import Signals
+from phalanx.controllers.limits import bounded_gradient
 from phalanx.model.lookahead import input_matrix_inverse
 from phalanx.model.sensing import Measurement
 
@@ -93,7 +99,8 @@ class FuzzySMC:
     lam [1/s per m^2 of f]: weight of f in s; k_s [1/s]: linear reaching gain; eta [m/s^2]:
     switching gain; phi [m/s]: boundary layer; gamma: adaptation rate; sigma [1/s]: leakage
     (sigma-modification); position_slope [1/m], velocity_slope [s/m]: sigmoid slopes;
-    m_model [kg], J_model [kg m^2], L [m]: (N,) the controller's nominal model.
+    m_model [kg], J_model [kg m^2], L [m]: (N,) the controller's nominal model;
+    gradient_limit [m^3] (N,) or None (off).
     """
 
     lam: Array
@@ -107,6 +114,7 @@ class FuzzySMC:
     m_model: Array
     J_model: Array
     L: Array
+    gradient_limit: Array | None = None
 
     @staticmethod
     def rules_per_robot(n: int) -> int:
@@ -127,7 +135,7 @@ class FuzzySMC:
     def step(self, t, state: Array, meas: Measurement, signals: Signals):
         """u = M_hat v and Theta'; aux: s, w_hat (N, 2). See ``Controller.step``."""
         n = meas.z.shape[0]
-        s = meas.zdot + self.lam * signals.f  # (N, 2)
+        s = meas.zdot + self.lam * bounded_gradient(signals, self.gradient_limit).f  # (N, 2)
         xi = rule_strengths(swarm_inputs(meas), self.slopes(n))  # (8N,), the same for all
         w_hat = jnp.einsum("irc,r->ic", state, xi)  # (N, 2)
         s_norm = jnp.sqrt(jnp.sum(s**2, axis=1, keepdims=True))
@@ -144,6 +152,6 @@ class FuzzySMC:
 jax.tree_util.register_dataclass(
     FuzzySMC,
     data_fields=["lam", "k_s", "eta", "phi", "gamma", "sigma", "position_slope",
-                 "velocity_slope", "m_model", "J_model", "L"],
+                 "velocity_slope", "m_model", "J_model", "L", "gradient_limit"],
     meta_fields=[],
 )

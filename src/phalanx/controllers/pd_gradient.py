@@ -20,6 +20,12 @@ Why it is a fair baseline: it is passive for ANY positive model. With the plant 
 so the swarm comes to rest at a critical point of F (LaSalle) whatever m_hat, J_hat are;
 model errors change the transient, not stability. It does not reject a constant
 disturbance d: at rest k_p f = (D T^T)^-1 d, a formation offset of order |d| / k_p.
+
+``gradient_limit`` f_max [m^3] (off by default) replaces f by the bounded f_b of
+:mod:`phalanx.controllers.limits`: the terminal velocity of z is then at most
+(k_p / k_d) f_max. f_b is not in general the gradient of a potential, so the argument
+above does not carry over as it stands: the bound is a practical option, not a proof.
+The law has no integral and no adaptation: nothing winds up under saturation.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from phalanx.controllers.base import Signals
+from phalanx.controllers.limits import bounded_gradient
 from phalanx.model.sensing import Measurement
 
 SCALINGS = ("model", "none")
@@ -64,8 +71,8 @@ class PDGradient:
     """u = D T^T (-k_p f - k_d z'). See the module docstring.
 
     k_p [1/s^2 per m^2 of f]: gradient gain; k_d [1/s]: damping; m_model [kg], J_model
-    [kg m^2], L [m]: (N,) the controller's model (only ``scaling = "model"`` uses m and J).
-    Static: scaling (``"model"`` or ``"none"``).
+    [kg m^2], L [m]: (N,) the controller's model (only ``scaling = "model"`` uses m and J);
+    gradient_limit [m^3] (N,) or None (off). Static: scaling (``"model"`` or ``"none"``).
     """
 
     k_p: Array
@@ -74,6 +81,7 @@ class PDGradient:
     J_model: Array
     L: Array
     scaling: str = "model"
+    gradient_limit: Array | None = None
 
     def init(self, meas: Measurement, signals: Signals) -> tuple:
         """No state (an empty pytree)."""
@@ -81,7 +89,8 @@ class PDGradient:
 
     def step(self, t, state, meas: Measurement, signals: Signals):
         """u = D T^T a; aux: a_ref (N, 2). See :meth:`phalanx.controllers.base.Controller.step`."""
-        a = -self.k_p * signals.f - self.k_d * meas.zdot
+        f = bounded_gradient(signals, self.gradient_limit).f
+        a = -self.k_p * f - self.k_d * meas.zdot
         if self.scaling == "model":
             m, J = self.m_model, self.J_model
         else:
@@ -91,5 +100,6 @@ class PDGradient:
 
 
 jax.tree_util.register_dataclass(
-    PDGradient, data_fields=["k_p", "k_d", "m_model", "J_model", "L"], meta_fields=["scaling"]
+    PDGradient, data_fields=["k_p", "k_d", "m_model", "J_model", "L", "gradient_limit"],
+    meta_fields=["scaling"],
 )

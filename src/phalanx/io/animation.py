@@ -5,7 +5,10 @@ and their look-ahead points z_i = (x_i + L cos theta_i, y_i + L sin theta_i) of 
 fading trails of the robot centres, the target polygon fitted (rotation and translation,
 :func:`phalanx.model.geometry.fit_similarity`) to the current look-ahead points, the time and
 the formation potential F(z) of (51), and a strip of F(t) with the current time marked.
-Failed robots (held stationary) are drawn grey with a red cross.
+Failed robots (held stationary) are drawn grey with a red cross. With the run's scene
+(:mod:`phalanx.model.scene`, the dataset's attribute ``scene``) each robot's body disc moves
+with it and the obstacles (filled grey) and the arena (a rectangle) are drawn, all inside
+the frame's fixed limits.
 
 The frame count is bounded (``max_frames``) so that long runs give short files:
 
@@ -100,7 +103,7 @@ class FrameRenderer:
         import matplotlib.pyplot as plt
         from matplotlib.collections import LineCollection
         from matplotlib.lines import Line2D
-        from matplotlib.patches import Polygon
+        from matplotlib.patches import Patch, Polygon
 
         from phalanx.io import plotting as P
 
@@ -122,13 +125,20 @@ class FrameRenderer:
             ax = fig.add_axes([0.1, 0.3, 0.86, 0.64])
             axp = fig.add_axes([0.1, 0.07, 0.86, 0.15])
         self.ax, self.axp = ax, axp
-        # fixed limits over the whole run (centres, look-ahead points, final fitted target)
+        scene = P.scene_of(ds)
+        rho = None if scene is None else np.asarray(scene.radius, float)
+        if rho is not None and len(rho) != self.n:
+            rho = None
+        # fixed limits over the whole run (centres, look-ahead points, final fitted target,
+        # obstacles and arena)
         pts = np.concatenate([
             np.stack([self.x.ravel(), self.y.ravel()], 1), self.z.reshape(-1, 2),
             P.fitted_target_ring(ds, self.z[-1]),
+            *([] if scene is None else [P.scene_points(scene)]),
         ])
         lo, hi = np.nanmin(pts, 0), np.nanmax(pts, 0)
-        c, half = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 0.2) * 1.12 + 2 * self.rsize
+        reach = 2 * self.rsize + (0.0 if rho is None or not len(rho) else float(rho.max()))
+        c, half = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 0.2) * 1.12 + reach
         ax.set_xlim(c[0] - half, c[0] + half)
         ax.set_ylim(c[1] - half, c[1] + half)
         ax.set_aspect("equal", adjustable="box")
@@ -137,6 +147,14 @@ class FrameRenderer:
         ax.tick_params(labelsize=8)
         ax.grid(True, alpha=0.3)
         ax.set_title(str(ds.attrs.get("title", "run")), fontsize=10)
+        scene_handles = [] if scene is None else P.draw_scene(ax, scene, zorder=0.5)
+        self.discs = None
+        if rho is not None and self.n:
+            self.discs = P.body_discs(ax, np.c_[self.x[0], self.y[0]], rho,
+                                      [P.robot_color(i) for i in range(self.n)], filled=True,
+                                      zorder=0.8)
+            scene_handles.append(Patch(facecolor=(0.5, 0.5, 0.5, 0.18), edgecolor="0.4",
+                                       label="body"))
         self.trails = LineCollection([], linewidths=1.4, zorder=2)
         ax.add_collection(self.trails)
         (self.ring,) = ax.plot([], [], "k--", lw=1.0, zorder=1)
@@ -188,6 +206,7 @@ class FrameRenderer:
             handles.append(
                 Line2D([], [], marker="x", ls="none", color="crimson", mew=2, label="failed")
             )
+        handles += scene_handles
         ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.8, frameon=True)
         # potential strip
         pot = P._positive(self.pot)
@@ -206,7 +225,9 @@ class FrameRenderer:
         self._t_decimals = int(min(4, max(1, math.ceil(-math.log10(max(step, 1e-9)) - 1e-6))))
         # Blitting: draw the static parts (axes, ticks, legend, grey F(t)) once, then only the
         # moving artists on a copy of that background in each frame.
+        # (drawn in this order: the discs under everything else that moves)
         self.moving = [
+            *([] if self.discs is None else [self.discs]),
             self.ring,
             self.trails,
             *self.bodies,
@@ -252,6 +273,12 @@ class FrameRenderer:
             self.bodies[i].set_facecolor(P.FAILED_COLOR if failed[i] else P.robot_color(i))
             for w, pts in zip(self.wheels[i], P.robot_wheels(xi, yi, ti, self.rsize), strict=True):
                 w.set_xy(pts)
+        if self.discs is not None:
+            self.discs.set_offsets(np.c_[self.x[k], self.y[k]])
+            edge = self._rgb.copy()
+            edge[failed] = _to_rgb(P.FAILED_COLOR)
+            self.discs.set_edgecolor(edge)
+            self.discs.set_facecolor(np.c_[edge, np.full(self.n, 0.18)])
         zk = self.z[k]
         self.rods.set_segments(np.stack([np.stack([self.x[k], self.y[k]], 1), zk], 1))
         self.look.set_offsets(zk)
@@ -276,6 +303,13 @@ class FrameRenderer:
         import matplotlib.pyplot as plt
 
         plt.close(self.fig)
+
+
+def _to_rgb(color) -> tuple[float, float, float]:
+    """A matplotlib colour as (r, g, b) in [0, 1]."""
+    from matplotlib.colors import to_rgb
+
+    return to_rgb(color)
 
 
 def _gif_bytes(frames, fps: float) -> bytes:

@@ -10,7 +10,8 @@ sizes that read in print (one column, about 15 cm) and on screen.
 name               what                                                          paper
 =================  ===========================================================  ==============
 ``trajectory``     paths of the robot centres, start (hollow) and end (filled)  Figs 3a-5a
-                   poses as differential-drive bodies, fitted target polygon
+                   poses as differential-drive bodies, fitted target polygon;
+                   body discs (footprints) at start and end, obstacles, arena
 ``potential``      formation potential F(z(t)) (51) on a log axis                Figs 3b-5b
 ``shape_error``    RMS shape error [m] with the settling threshold and time
 ``distances``      every pair's distance |z_i - z_j| [m] with its target
@@ -18,6 +19,11 @@ name               what                                                         
 ``speeds``         forward speed v [m/s] and turn rate omega [rad/s]
 ``controller``     norms of the controller's recorded diagnostics (``ctrl_*``)
 =================  ===========================================================  ==============
+
+The run's scene (its dataset's attribute ``scene``, :mod:`phalanx.model.scene`) is drawn
+where there is one: obstacles (discs and convex polygons) filled grey, the arena as a
+rectangle, and each robot's body as a disc of its radius about its wheel-axle centre.
+Result files without a scene (earlier versions) are drawn without them.
 
 matplotlib's Agg backend is used (no screen needed).
 """
@@ -56,6 +62,8 @@ STYLE = {
 }
 COLORS = plt.get_cmap("tab10").colors
 FAILED_COLOR = "0.55"
+#: fill and edge of obstacles, and the arena's walls
+OBSTACLE_COLOR, OBSTACLE_EDGE, ARENA_COLOR = "0.62", "0.35", "0.2"
 #: robots beyond this count are summarised (median and range) instead of one line each
 MAX_ROBOT_LINES = 12
 
@@ -194,12 +202,79 @@ def _new_axes(ax, figsize):
     return ax.figure, ax
 
 
+# --- the scene: obstacles, arena, body discs -----------------------------------
+
+
+def scene_of(ds):
+    """The run's :class:`~phalanx.model.scene.Scene` (its attribute ``scene``), or None for a
+    result without one."""
+    from phalanx.model.scene import scene_from_attrs
+
+    return scene_from_attrs(ds.attrs)
+
+
+def scene_points(scene) -> np.ndarray:
+    """Points (P, 2) [m] that bound the scene's obstacles and arena (for axis limits)."""
+    pts = [np.zeros((0, 2))]
+    for cx, cy, r in np.asarray(scene.circles, float).reshape(-1, 3):
+        pts.append(np.array([[cx - r, cy - r], [cx + r, cy + r]]))
+    pts += [np.asarray(v, float).reshape(-1, 2) for v in scene.polygons]
+    if scene.arena is not None:
+        x0, x1, y0, y1 = np.asarray(scene.arena, float)
+        pts.append(np.array([[x0, y0], [x1, y1]]))
+    return np.concatenate(pts)
+
+
+def draw_scene(ax, scene, *, zorder: float = 0.5) -> list:
+    """Draw a scene's obstacles (filled grey) and arena (a rectangle); returns legend
+    handles for what was drawn."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle, Patch, Rectangle
+
+    style_ = {"facecolor": OBSTACLE_COLOR, "edgecolor": OBSTACLE_EDGE, "lw": 0.8,
+              "zorder": zorder}
+    for cx, cy, r in np.asarray(scene.circles, float).reshape(-1, 3):
+        ax.add_patch(Circle((cx, cy), r, **style_))
+    for v in scene.polygons:
+        ax.add_patch(Polygon(np.asarray(v, float), closed=True, **style_))
+    handles = []
+    if scene.n_obstacles:
+        handles.append(Patch(facecolor=OBSTACLE_COLOR, edgecolor=OBSTACLE_EDGE, label="obstacle"))
+    if scene.arena is not None:
+        x0, x1, y0, y1 = np.asarray(scene.arena, float)
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=ARENA_COLOR,
+                               lw=1.6, zorder=zorder))
+        handles.append(Line2D([], [], color=ARENA_COLOR, lw=1.6, label="arena"))
+    return handles
+
+
+def body_discs(ax, xy: np.ndarray, radius: np.ndarray, colors, *, filled: bool,
+               zorder: float = 2.5):
+    """Body discs of radii (N,) [m] about centres xy (N, 2) [m], edged in colors (N, 3|4):
+    filled faintly, or dashed and hollow. One collection (cheap for large swarms); returns
+    it (its offsets can be moved)."""
+    from matplotlib.collections import EllipseCollection
+
+    d = 2.0 * np.asarray(radius, float)
+    rgb = np.asarray([matplotlib.colors.to_rgb(c) for c in colors], float)
+    face = np.c_[rgb, np.full(len(rgb), 0.18)] if filled else "none"
+    coll = EllipseCollection(
+        d, d, np.zeros_like(d), units="xy", offsets=np.asarray(xy, float),
+        offset_transform=ax.transData, facecolors=face, edgecolors=rgb, linewidths=0.8,
+        linestyles="solid" if filled else (0, (3, 2)), zorder=zorder,
+    )
+    ax.add_collection(coll, autolim=False)
+    return coll
+
+
 # --- figures ------------------------------------------------------------------
 
 
 def plot_trajectory(ds, ax=None, title: str | None = None):
     """Fig. 3a-style plot: paths of the robot centres [m], start poses (hollow) and end poses
-    (filled), failed robots crossed, and the target polygon fitted to the final look-ahead points.
+    (filled), failed robots crossed, and the target polygon fitted to the final look-ahead points;
+    with the run's scene, the body discs at the start (dashed) and end (filled), the obstacles
+    and the arena.
 
     ds: a run (Dataset, Result or result.nc path). Returns the matplotlib Figure.
     """
@@ -228,14 +303,44 @@ def plot_trajectory(ds, ax=None, title: str | None = None):
         ax.plot(ring[:, 0], ring[:, 1], "k--", lw=1.0, label="target shape (fitted)")
         if failed.any():
             ax.plot([], [], "x", color="crimson", mew=2, label="failed (stationary)")
+        extra = _draw_run_scene(ax, ds, x, y, failed)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_title(_title(ds, "paths (start hollow, end filled)", title))
-        if n <= MAX_ROBOT_LINES:
-            ax.legend(loc="best", fontsize=8)
+        if n <= MAX_ROBOT_LINES or extra:
+            handles, _ = ax.get_legend_handles_labels()
+            ax.legend(handles=handles + extra, loc="best", fontsize=8)
         _tight(fig)
         return fig
+
+
+def _draw_run_scene(ax, ds, x, y, failed) -> list:
+    """The scene of a run into its trajectory axes: obstacles, arena, body discs at the
+    first and last records; legend handles (empty without a scene)."""
+    from matplotlib.patches import Patch
+
+    scene = scene_of(ds)
+    if scene is None:
+        return []
+    handles = draw_scene(ax, scene)
+    n = x.shape[1]
+    rho = np.asarray(scene.radius, float)
+    if len(rho) == n and n:
+        cols = [robot_color(i) for i in range(n)]
+        end_cols = [FAILED_COLOR if f else c for f, c in zip(failed, cols, strict=True)]
+        start, end = np.c_[x[0], y[0]], np.c_[x[-1], y[-1]]
+        body_discs(ax, start, rho, cols, filled=False)
+        body_discs(ax, end, rho, end_cols, filled=True)
+        both = np.concatenate([start, end])
+        r2 = np.r_[rho, rho][:, None]
+        ax.update_datalim(np.concatenate([both - r2, both + r2]))
+        handles.append(Patch(facecolor=(0.5, 0.5, 0.5, 0.18), edgecolor="0.4",
+                             label="body (start dashed, end filled)"))
+    if scene.n_obstacles or scene.arena is not None:
+        ax.update_datalim(scene_points(scene))
+    ax.autoscale_view()
+    return handles
 
 
 def _mark_failures(ax, ds):
@@ -442,7 +547,8 @@ FIGURES = {
         (
             "Paths of the robot centres, start (hollow) and end (filled) "
             "poses, and the target polygon fitted to the final look-ahead points "
-            "(like Fig. 3a/4a/5a of the paper)."
+            "(like Fig. 3a/4a/5a of the paper); the bodies' discs at the start (dashed) and "
+            "end (filled), obstacles (grey) and the arena."
         ),
     ),
     "potential": (

@@ -1,7 +1,8 @@
 """HTML reports: one self-contained page per run (and one for ``phalanx reproduce``).
 
 A report holds the figures and the animation of a run (embedded as ``data:`` URIs, so
-the page is a single file that can be mailed or attached), the metrics table, the
+the page is a single file that can be mailed or attached), the metrics table, a line on
+the run's scene (body radii, obstacles, arena; drawn in the figures and the animation), the
 scenario as run (as TOML, with every default filled in, ready to be saved and rerun),
 the versions that made it, and, for the paper's examples, which figure of the paper the
 run reproduces and how its numbers compare with the paper's claims.
@@ -56,6 +57,16 @@ METRIC_INFO = {
     "diverged": ("diverged", "", "the run left the finite or bounded state space"),
     "wall_time_s": ("wall time", "s", "simulation including compilation"),
     "hinf_ratio": ("H∞ ratio", "", "left over right side of the H∞ criterion (46)"),
+    "collisions": ("contact events", "", "bodies, obstacles or walls starting to overlap "
+                   "(checked at the records only)"),
+    "min_clearance": ("smallest clearance", "m", "between body surfaces, obstacles and walls "
+                      "(negative: overlap)"),
+    "peak_wheel_speed_ratio": ("peak wheel speed / limit", "", "largest |wheel speed| over "
+                               "the preset's max_wheel_speed"),
+    "peak_wheel_torque_ratio": ("peak wheel torque / limit", "", "largest |wheel torque| over "
+                                "the preset's max_wheel_torque"),
+    "safety_infeasible_steps": ("safety filter infeasible", "steps", "steps in which the "
+                                "safety filter could not meet all its constraints"),
 }
 
 
@@ -426,6 +437,30 @@ def _metrics_html(metrics: dict, ds) -> str:
     return out
 
 
+def _scene_html(ds) -> str:
+    """One line on the run's scene (body radii, obstacles, arena); empty without one."""
+    from phalanx.io.plotting import scene_of
+
+    scene = scene_of(ds)
+    if scene is None:
+        return ""
+    rho = np.asarray(scene.radius, float)
+    if len(rho) and float(rho.min()) == float(rho.max()):
+        bodies = f"discs of radius {_fmt(float(rho[0]))} m"
+    elif len(rho):
+        bodies = f"discs of radius {_fmt(float(rho.min()))} to {_fmt(float(rho.max()))} m"
+    else:
+        bodies = "none"
+    parts = [f"bodies: {bodies} about the wheel-axle centres",
+             f"obstacles: {len(scene.circles)} discs, {len(scene.polygons)} polygons"]
+    if scene.arena is not None:
+        x0, x1, y0, y1 = (_fmt(float(v)) for v in scene.arena)
+        parts.append(f"arena: x in [{x0}, {x1}] m, y in [{y0}, {y1}] m")
+    else:
+        parts.append("no arena")
+    return f"<p class='muted'>Scene: {esc('; '.join(parts))}.</p>"
+
+
 def metrics_table(run) -> str:
     """The metrics of a run as the HTML table of its report (rounded numbers, units and
     meanings), e.g. for a notebook.
@@ -488,15 +523,16 @@ def _run_section(run, *, figures=None, animation=True, source=None, level: int =
     if scen.get("description"):
         parts.append(f"<p>{esc(scen['description'])}</p>")
     parts.append(_claim_html(compare_with_paper(run)))
-    parts.append(f"<{h}>Metrics</{h}>" + _metrics_html(metrics, ds))
+    parts.append(f"<{h}>Metrics</{h}>" + _metrics_html(metrics, ds) + _scene_html(ds))
     anim = _animation_bytes(run, animation)
     if anim:
         parts.append(
             f"<{h}>Animation</{h}><figure style='max-width:500px'>"
             + _image(anim, "image/gif", f"animation of {scen.get('name', 'the run')}", "anim")
             + "<figcaption>Robots as differential-drive bodies with their look-ahead points "
-            "(dots), fading trails, the target shape fitted to the current positions "
-            "(dashed), and the potential F(t) below. A preview (at most "
+            "(dots) and body discs, fading trails, the target shape fitted to the current "
+            "positions (dashed), obstacles (grey) and the arena, and the potential F(t) "
+            "below. A preview (at most "
             f"{REPORT_ANIMATION['max_frames']} frames, {REPORT_ANIMATION['size']} px); "
             "<code>phalanx animate result.nc</code> makes the full animation."
             "</figcaption></figure>"

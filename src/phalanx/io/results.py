@@ -11,7 +11,8 @@ Layout of ``result.nc`` (dimensions ``time``, ``robot`` numbered from 1, ``axis`
 - ``target_points`` (robot, axis), ``target_distance`` (robot, robot_j), ``fail_time`` (robot),
   ``L`` (robot);
 - attributes: ``scenario`` (JSON), ``phalanx_version``, ``format_version``, ``metrics`` (JSON),
-  ``status``, and the simulation settings.
+  ``status``, ``scene`` (JSON of :meth:`phalanx.model.scene.Scene.to_json`: body radii,
+  obstacles, arena [m]; absent from files of earlier versions), and the simulation settings.
 """
 
 from __future__ import annotations
@@ -101,6 +102,12 @@ class Result:
         return path
 
     @property
+    def scene(self):
+        """The run's :class:`~phalanx.model.scene.Scene` (the attribute ``scene``), or None
+        for a result file written without one."""
+        return scene_of(self.dataset)
+
+    @property
     def scenario(self) -> dict:
         """The scenario of the run, every default filled in (the attribute ``scenario``)."""
         return json.loads(self.dataset.attrs.get("scenario", "{}"))
@@ -175,6 +182,14 @@ def _variable(dims, data, attrs=None) -> xr.Variable:
     if data.dtype.kind in "OMm":  # objects, dates: let xarray convert them
         return xr.Variable(dims, data, attrs)
     return xr.Variable(dims, data, attrs, fastpath=True)
+
+
+def scene_of(ds: xr.Dataset):
+    """The :class:`~phalanx.model.scene.Scene` stored in a run's dataset (the attribute
+    ``scene``), or None when it has none (a file of an earlier version)."""
+    from phalanx.model.scene import scene_from_attrs
+
+    return scene_from_attrs(ds.attrs)
 
 
 def load_result(path: str | Path) -> Result:
@@ -311,6 +326,11 @@ def trajectory_to_dataset(
             "metrics": json.dumps(_clean(metrics)),
         }
     )
+    scene = getattr(built, "scene", None)
+    if scene is None and hasattr(s, "scene"):
+        scene = s.scene()
+    if scene is not None:
+        ds.attrs["scene"] = scene.to_json()
     if extra_attrs:
         ds.attrs.update(extra_attrs)
     return ds

@@ -25,12 +25,28 @@ motor's speed-torque envelope
 with ``tau_s`` the stall torque (``wheel_torque_limit``, also the drive's current limit):
 no torque is left to speed a wheel up at ``w = w_max``, so the wheel speeds stay within
 +-w_max; braking is always available, and never more than tau_s. The envelope is a
-property of the motor at its present speed: it is sound where it is evaluated along the
-plant's integration (the ``continuous`` loop). Evaluated once per control period and
-held, it is not, for robots whose wheels reach w_max within a period (a TurtleBot3
-Burger at stall torque does in about 3 ms). The envelope needs the plant state: it is
-applied when ``apply_actuators`` is given ``plant`` (N, 5); without it only the constant
-torque limits act.
+property of the motor at its present speed: the simulator evaluates it along the plant's
+integration, at every RK4 stage, in both loops (in the ``sampled`` loop the controller's
+held command is the demand, the envelope acts on it at the plant's current state). Held
+over a control period it would be unsound for robots whose wheels reach w_max within a
+period (a TurtleBot3 Burger at stall torque does in about 3 ms). The envelope needs the
+plant state: it is applied when ``apply_actuators`` is given ``plant`` (N, 5); without
+it only the constant torque limits act.
+
+The envelope bounds each wheel's own torque, but the body couples the wheels: with
+(8)-(9) a wheel accelerates at
+
+    w_R' = [tau_R (1/m + W^2/(4J)) + tau_L (1/m - W^2/(4J))] / R^2
+
+(and symmetrically), so braking one wheel can push the other beyond w_max when
+W^2 > 4 J / m (a Burger: W^2 m / (4 J) = 2.7). A speed-limited servo holds its speed
+regardless; :func:`hold_wheel_speeds` models that: after every RK4 sub-step of the
+``sampled`` loop each wheel speed is clipped to +-w_max and (v, omega) mapped back,
+
+    w_R,L <- clip(w_R,L, -w_max, w_max),   v = R (w_R + w_L) / 2,   omega = R (w_R - w_L) / W,
+
+the Euclidean projection of the wheel speeds onto the box |w_R|, |w_L| <= w_max (each
+motor on its own, as the torque saturation is).
 """
 
 from __future__ import annotations
@@ -38,7 +54,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
+
+from phalanx.arrays import const
 
 
 class Actuators(NamedTuple):
@@ -65,6 +84,40 @@ def ideal_actuators(n: int, dtype=jnp.float64) -> Actuators:
     inf = jnp.full((n,), jnp.inf, dtype)
     zero = jnp.zeros((n,), dtype)
     return Actuators(inf, inf, zero, zero, zero, zero, inf, None)
+
+
+def preset_actuators(preset, n: int, dtype=jnp.float64) -> Actuators:
+    """The wheel actuators of a robot preset for n robots, as ``[actuators] wheels = true``
+    makes them: wheel radius and track, the stall torque, the wheel speed limit (the
+    envelope); no limits on F, tau, no dead-zones.
+
+    Parameters
+    ----------
+    preset : RobotPreset
+        :data:`phalanx.model.robots.PRESETS` entry; one without wheel geometry gives
+        ideal actuators.
+    n : int
+        Number of robots N.
+    dtype : dtype
+        Float type of the arrays.
+
+    Returns
+    -------
+    Actuators
+        (N,) fields; ``max_wheel_speed`` None where the preset has no wheel speed limit.
+    """
+    wheels = bool(preset.wheel_radius and preset.track)
+
+    def full(x):
+        return const(np.full((n,), x, dtype=np.dtype(dtype)))
+
+    inf, zero = full(np.inf), full(0.0)
+    return Actuators(
+        inf, inf, zero, zero,
+        full(preset.wheel_radius if wheels else 0.0), full(preset.track if wheels else 0.0),
+        full(preset.max_wheel_torque if (wheels and preset.max_wheel_torque) else np.inf),
+        full(preset.max_wheel_speed) if (wheels and preset.max_wheel_speed) else None,
+    )
 
 
 def deadzone(c: Array, b: Array) -> Array:
@@ -125,3 +178,24 @@ def apply_actuators(u: Array, a: Actuators, plant: Array | None = None) -> Array
     tw = jnp.clip(tw, lo, hi)
     uw = body_input(tw, R, W)
     return jnp.where(has_wheels[:, None], uw, jnp.stack([F, tau], axis=1))
+
+
+def hold_wheel_speeds(plant: Array, a: Actuators) -> Array:
+    """plant (N, 5) with (v, omega) projected so that |w_R|, |w_L| <= max_wheel_speed.
+
+    Each wheel speed is clipped to +-w_max and the body velocities mapped back (see the
+    module docstring); robots without wheels, without a finite w_max or within it keep
+    their state exactly. ``a.max_wheel_speed`` None: plant unchanged.
+    """
+    if a.max_wheel_speed is None:
+        return plant
+    has_wheels = a.wheel_radius > 0
+    R = jnp.where(has_wheels, a.wheel_radius, 1.0)
+    W = jnp.where(has_wheels, a.track, 1.0)
+    limited = has_wheels & jnp.isfinite(a.max_wheel_speed)
+    w_max = jnp.where(limited, a.max_wheel_speed, 1.0)[:, None]
+    w = wheel_speeds(plant[:, 3], plant[:, 4], R, W)  # (N, 2)
+    wc = jnp.clip(w, -w_max, w_max)
+    vel = jnp.stack([0.5 * R * (wc[:, 0] + wc[:, 1]), R * (wc[:, 0] - wc[:, 1]) / W], axis=1)
+    over = limited & jnp.any(jnp.abs(w) > w_max, axis=1)
+    return plant.at[:, 3:].set(jnp.where(over[:, None], vel, plant[:, 3:]))

@@ -21,6 +21,20 @@ regular hexagon of side about 0.749 with F_min about 1.337 (see the design notes
 
 Any other potential is accepted as a plain function through
 :class:`PotentialFormation`; its gradient and rate come from ``jax.grad`` and ``jax.jvp``.
+
+Formation families (what the targets are, and what they leave free):
+
+- distance (the potentials above): edge lengths; shape up to translation and rotation;
+- displacement (:class:`DisplacementFormation`): relative positions p_j - p_i in a common
+  frame; shape up to translation; quadratic F = sum w_ij |(z_j - z_i) - (p_j - p_i)|^2;
+- bearing (:class:`BearingFormation`): unit bearings g*_ij and one edge's distance for
+  the scale; shape up to translation; quadratic F (the bearing Laplacian plus a scale term).
+
+Each gives ``potential(z)``, ``gradient_rate(z, zdot)`` in closed form and
+``shape_pairs()``: ``(i, j, target)`` with target distances (P,) [m] for distance
+targets, target displacements p_j - p_i (P, 2) [m] for the two families that leave only
+translation free (:func:`phalanx.analysis.metrics.shape_error_series` compares each with
+what its family fixes). Whether a graph holds a shape is :mod:`phalanx.model.rigidity`.
 """
 
 from __future__ import annotations
@@ -471,3 +485,238 @@ def knn_graph(points: np.ndarray, k: int) -> np.ndarray:
     a = np.zeros((n, n))
     a[np.repeat(np.arange(n), k), nn.ravel()] = 1.0
     return np.maximum(a, a.T)
+
+
+# --- formation families: displacement and bearing targets --------------------------------
+
+FAMILIES = ("distance", "displacement", "bearing")
+
+
+def edge_weights(n: int, edges, weight: float = 1.0) -> np.ndarray:
+    """Symmetric pair weights (N, N) with ``weight`` on each edge (E, 2), 0-based."""
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    w = np.zeros((n, n))
+    w[e[:, 0], e[:, 1]] = weight
+    w[e[:, 1], e[:, 0]] = weight
+    np.fill_diagonal(w, 0.0)
+    return w
+
+
+def weight_edges(w: np.ndarray) -> np.ndarray:
+    """The edges (E, 2), i < j, of the pairs with a positive weight in w (N, N)."""
+    i, j = np.nonzero(np.triu(np.asarray(w) > 0, k=1))
+    return np.stack([i, j], axis=1)
+
+
+def _complete(n: int) -> np.ndarray:
+    return np.ones((n, n)) - np.eye(n)
+
+
+def _translation_pairs(w, target_points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    e = weight_edges(np.asarray(w))
+    p = np.asarray(target_points, dtype=float)
+    return e[:, 0], e[:, 1], p[e[:, 1]] - p[e[:, 0]]
+
+
+@dataclasses.dataclass(frozen=True)
+class DisplacementFormation:
+    """Displacement targets: relative positions p_j - p_i in a common frame.
+
+    The shape is fixed up to translation (not rotation) on any connected graph:
+
+        F   = sum_{i<j} w_ij |(z_j - z_i) - (p_j - p_i)|^2 = sum_k ((z - p)^T Lap (z - p))_kk
+        f   = 2 Lap (z - p)
+        f'  = 2 Lap z'
+
+    with Lap = D - W the weighted graph Laplacian (D_ii = sum_j w_ij). F [m^2], f [m].
+    The gradient flow z' = -f is the consensus on z - p (e.g. Oh, Park & Ahn, "A survey of
+    multi-agent formation control", Automatica 53, 2015, Sec. 4): f_i = 2 sum_j w_ij
+    ((z_i - p_i) - (z_j - p_j)) uses the neighbours' relative positions only.
+
+    lap: (N, N) weighted Laplacian [1]; w: (N, N) the pair weights it was built from.
+    target_points: (N, 2) the target shape p [m].
+    """
+
+    lap: Array
+    w: Array
+    target_points: Array
+
+    @property
+    def n(self) -> int:
+        return self.lap.shape[0]
+
+    def potential(self, z: Array) -> Array:
+        """F(z) [m^2]. z: (N, 2) [m]. Returns a scalar."""
+        y = z - self.target_points
+        return jnp.sum(y * (self.lap @ y))
+
+    def gradient(self, z: Array) -> Array:
+        """f = dF/dz = 2 Lap (z - p), (N, 2) [m]."""
+        return 2.0 * (self.lap @ (z - self.target_points))
+
+    def gradient_rate(self, z: Array, zdot: Array) -> tuple[Array, Array]:
+        """(f, f') = (2 Lap (z - p), 2 Lap z'), (N, 2) each."""
+        return self.gradient(z), 2.0 * (self.lap @ zdot)
+
+    def shape_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pairs (i, j, p_j - p_i) of the graph's edges, i < j: the target displacements
+        (P, 2) [m], so that the shape error measures (z_j - z_i) - (p_j - p_i) (rotation
+        and scale included: only translation is free)."""
+        return _translation_pairs(self.w, self.target_points)
+
+    @property
+    def target_distance(self) -> np.ndarray:
+        """(N, N) target distances [m] of all pairs (for figures)."""
+        return distance_table(np.asarray(self.target_points))
+
+
+jax.tree_util.register_dataclass(
+    DisplacementFormation, data_fields=["lap", "w", "target_points"], meta_fields=[]
+)
+
+
+def displacement_formation(
+    target_points: np.ndarray, *, weights: np.ndarray | None = None, dtype=jnp.float64
+) -> DisplacementFormation:
+    """A :class:`DisplacementFormation` for ``target_points`` (N, 2) [m] on the graph of
+    ``weights`` (N, N) (default: the complete graph, all weights 1)."""
+    p = np.asarray(target_points, dtype=float)
+    n = p.shape[0]
+    w = _complete(n) if weights is None else np.asarray(weights, dtype=float)
+    lap = np.diag(w.sum(axis=1)) - w
+    return DisplacementFormation(lap=const(lap, dtype), w=const(w, dtype),
+                                 target_points=const(p, dtype))
+
+
+@dataclasses.dataclass(frozen=True)
+class BearingFormation:
+    """Bearing targets g*_ij = (p_j - p_i) / |p_j - p_i| and one distance for the scale.
+
+    Bearings fix a shape up to translation and scale (on an infinitesimally bearing rigid
+    graph, :mod:`phalanx.model.rigidity`); the target distance d_ab of one edge, the scale
+    edge (a, b), fixes the scale. With P*_ij = I - g*_ij g*_ij^T (the projection onto the
+    normal of the target bearing) and z flattened to 2N entries:
+
+        F  = sum_{i<j} w_ij |P*_ij (z_j - z_i)|^2 + k_s (g*_ab . (z_b - z_a) - d_ab)^2
+           = (z - p)^T A (z - p),   A = L_B + k_s c c^T
+        f  = 2 A (z - p),   f' = 2 A z'
+
+    L_B is the bearing Laplacian (2 x 2 blocks -w_ij P*_ij off the diagonal, sum_j w_ij P*_ij
+    on it), c has g*_ab at b and -g*_ab at a, and A p = k_s d_ab c; F [m^2], f [m]; k_s
+    is set by :func:`bearing_formation`.
+
+    Why this law: the first term is the bearing-Laplacian potential of Zhao & Zelazo
+    ("Translational and scaling formation maneuver control via a bearing-based approach",
+    IEEE TCNS 4(3), 2017; bearing rigidity from their IEEE TAC 61(5) 2016 paper), whose
+    gradient flow is z_i' = -sum_j P*_ij (z_i - z_j). The bearing-only law of the TAC
+    paper, z_i' = -sum_j P_{g_ij} g*_ij (measured bearings g_ij), is not the gradient of any
+    potential (its Jacobian is not symmetric) and leaves the scale where the robots start,
+    while this simulator's controllers need F, f and f' (feedback linearization (28) feeds
+    f' forward). Here F is quadratic and, on a bearing rigid graph, the kernel of L_B is the
+    translations and the scaling z = s p + t (TAC 2016), so with the scale term the
+    minimum F = 0 is z = p + t alone and the gradient flow converges to it globally and
+    exponentially. The scale term is signed, along g*_ab, rather than on the length
+    (|z_b - z_a|^2 - d_ab^2)^2: the projections do not see the sign of a bearing
+    (P_g = P_{-g}), so a length term would also vanish at the shape turned by 180 degrees
+    (s = -1), a second minimum.
+
+    a: (2N, 2N) the matrix A [1] (row and column 2i + k: coordinate k of robot i).
+    w: (N, N) the graph's pair weights. target_points: (N, 2) the target shape p [m].
+    scale_edge: the scale edge (a, b), 0-based (static).
+    """
+
+    a: Array
+    w: Array
+    target_points: Array
+    scale_edge: tuple[int, int] = (0, 1)
+
+    @property
+    def n(self) -> int:
+        return self.target_points.shape[0]
+
+    def _apply(self, y: Array) -> Array:
+        return (self.a @ y.reshape(-1)).reshape(y.shape)
+
+    def potential(self, z: Array) -> Array:
+        """F(z) [m^2]. z: (N, 2) [m]. Returns a scalar."""
+        y = z - self.target_points
+        return jnp.sum(y * self._apply(y))
+
+    def gradient(self, z: Array) -> Array:
+        """f = dF/dz = 2 A (z - p), (N, 2) [m]."""
+        return 2.0 * self._apply(z - self.target_points)
+
+    def gradient_rate(self, z: Array, zdot: Array) -> tuple[Array, Array]:
+        """(f, f') = (2 A (z - p), 2 A z'), (N, 2) each."""
+        return self.gradient(z), 2.0 * self._apply(zdot)
+
+    def shape_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pairs (i, j, p_j - p_i) of the graph's edges, i < j (P, 2) [m]: bearings and the
+        scale edge fix the shape up to translation, so the shape error measures
+        (z_j - z_i) - (p_j - p_i), as for displacement targets."""
+        return _translation_pairs(self.w, self.target_points)
+
+    @property
+    def target_distance(self) -> np.ndarray:
+        """(N, N) target distances [m] of all pairs (for figures)."""
+        return distance_table(np.asarray(self.target_points))
+
+
+jax.tree_util.register_dataclass(
+    BearingFormation, data_fields=["a", "w", "target_points"], meta_fields=["scale_edge"]
+)
+
+
+def bearing_laplacian(target_points: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """The bearing Laplacian L_B (2N, 2N) of ``target_points`` (N, 2) on ``weights`` (N, N):
+    blocks -w_ij P*_ij (i != j) and sum_j w_ij P*_ij on the diagonal, P* = I - g* g*^T."""
+    p = np.asarray(target_points, dtype=float)
+    w = np.asarray(weights, dtype=float)
+    n = p.shape[0]
+    d = p[None, :, :] - p[:, None, :]  # d[i, j] = p_j - p_i
+    norm = np.linalg.norm(d, axis=-1)
+    g = np.divide(d, norm[..., None], out=np.zeros_like(d), where=norm[..., None] > 0)
+    proj = np.eye(2) - g[..., :, None] * g[..., None, :]  # (N, N, 2, 2)
+    blocks = -w[..., None, None] * proj
+    idx = np.arange(n)
+    blocks[idx, idx] = 0.0
+    blocks[idx, idx] = -blocks.sum(axis=1)
+    return blocks.transpose(0, 2, 1, 3).reshape(2 * n, 2 * n)
+
+
+def bearing_formation(
+    target_points: np.ndarray,
+    *,
+    weights: np.ndarray | None = None,
+    scale_edge: tuple[int, int] = (0, 1),
+    scale_weight: float = 1.0,
+    dtype=jnp.float64,
+) -> BearingFormation:
+    """A :class:`BearingFormation` for ``target_points`` (N, 2) [m] on the graph of
+    ``weights`` (N, N) (default: complete), the scale held by ``scale_edge`` (a, b),
+    0-based, an edge of the graph.
+
+    The scale term's weight is k_s = scale_weight * max_i sum_j w_ij (the largest weighted
+    degree). Its one nonzero eigenvalue, 2 k_s, is then no larger than the bound 2 max_i
+    sum_j w_ij on those of the bearing Laplacian, so A's largest eigenvalue (the stiffness)
+    is at most twice that bound; and the scaling mode, the slowest (one edge sets the size
+    of the whole formation), gets 78 % of the rate it would have with k_s -> infinity
+    (regular 4- to 8-gons, complete graph, side as scale edge). With k_s = w_ab instead the
+    scale edge would be a displacement edge (w_ab |z_ab - p_ab|^2), and that mode would get
+    34 to 54 %.
+    """
+    p = np.asarray(target_points, dtype=float)
+    n = p.shape[0]
+    w = _complete(n) if weights is None else np.asarray(weights, dtype=float)
+    a_, b_ = (int(v) for v in scale_edge)
+    if not (0 <= a_ < n and 0 <= b_ < n) or a_ == b_ or w[a_, b_] <= 0:
+        raise ValueError(f"scale_edge={scale_edge} is not an edge of the graph")
+    g = p[b_] - p[a_]
+    dist = float(np.linalg.norm(g))
+    c = np.zeros((n, 2))
+    c[b_], c[a_] = g / dist, -g / dist
+    c = c.reshape(-1)
+    k_s = scale_weight * float(np.max(w.sum(axis=1)))
+    a = bearing_laplacian(p, w) + k_s * np.outer(c, c)
+    return BearingFormation(a=const(a, dtype), w=const(w, dtype), target_points=const(p, dtype),
+                            scale_edge=(a_, b_))

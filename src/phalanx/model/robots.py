@@ -73,6 +73,7 @@ class RobotPreset(NamedTuple):
     max_wheel_speed: float | None  # [rad/s]
     max_wheel_torque: float | None  # [N m]
     source: str
+    radius: float = 0.05  # [m] body radius about the wheel-axle centre (a disc that covers it)
 
 
 # Sources (checked for this table):
@@ -93,6 +94,8 @@ class RobotPreset(NamedTuple):
 #   [EPK]   GCtronic e-puck documentation: 70 mm diameter, wheel diameter 41 mm, axle 53 mm,
 #           stepper motors of 1000 steps/rev at up to 1000 steps/s (1 rev/s = 2 pi rad/s,
 #           0.129 m/s), about 150 g.
+#   [NAV2]  ROBOTIS-GIT/turtlebot3, turtlebot3_navigation2/param/{burger,waffle_pi}.yaml:
+#           robot_radius 0.105 m (Burger) and 0.220 m (Waffle Pi), the footprint Nav2 plans for.
 # J of a preset is the base link's Izz plus the two wheels as point masses at +-track/2
 # (2 m_w (W/2)^2); where no inertia is published it is a uniform disc of the body's radius.
 # Figures marked "estimated" are not published: replace them with measured values.
@@ -107,7 +110,9 @@ PRESETS: dict[str, RobotPreset] = {
     "paper": RobotPreset(
         "paper", 0.2, 1.0, 0.1, None, None, None, None, None, None,
         "Ranjbarsahraei et al. 2011, Sect. 5.1: m = 0.2 kg, J = 1 kg m^2; L = 0.1 m chosen here "
-        "(the paper gives no L). No actuator limits (the paper has none).",
+        "(the paper gives no L). No actuator limits (the paper has none). Body radius 0.05 m "
+        "chosen here (the paper's robots are points).",
+        radius=0.05,
     ),
     "turtlebot3_burger": RobotPreset(
         "turtlebot3_burger", 1.0, 2.0064271e-3 + _wheels_izz(0.160), 0.05, 0.033, 0.160,
@@ -115,7 +120,9 @@ PRESETS: dict[str, RobotPreset] = {
         "[TB3] 1 kg, 0.22 m/s, 2.84 rad/s; [URDF] wheel radius 0.033 m, track 0.160 m, "
         "Izz = base link 2.006e-3 + wheels 3.6e-4 kg m^2; wheel speed limit 0.22/0.033 = "
         "6.67 rad/s (the spec speed; [DXL] no-load 57 rev/min = 5.97 rad/s at 11.1 V); "
-        "[DXL] XL430-W250 stall torque 1.4 N m at 11.1 V. L = 0.05 m chosen here.",
+        "[DXL] XL430-W250 stall torque 1.4 N m at 11.1 V. L = 0.05 m chosen here. "
+        "[NAV2] body radius 0.105 m.",
+        radius=0.105,
     ),
     "turtlebot3_waffle_pi": RobotPreset(
         "turtlebot3_waffle_pi", 1.8, 1.4612727e-2 + _wheels_izz(0.288), 0.08, 0.033, 0.288,
@@ -124,7 +131,8 @@ PRESETS: dict[str, RobotPreset] = {
         "(wheels at +-0.144 m; the spec sheet rounds to 287 mm), Izz = base link 1.461e-2 + "
         "wheels 1.2e-3 kg m^2; wheel speed limit 0.26/0.033 = 7.88 rad/s ([DXL] no-load "
         "70 rev/min = 7.33 rad/s at 11.1 V); [DXL] XM430-W210 stall torque 2.7 N m at 11.1 V. "
-        "L = 0.08 m chosen here.",
+        "L = 0.08 m chosen here. [NAV2] body radius 0.22 m.",
+        radius=0.22,
     ),
     "epuck": RobotPreset(
         "epuck", 0.15, 0.5 * 0.15 * 0.035**2, 0.03, 0.0205, 0.053,
@@ -133,7 +141,8 @@ PRESETS: dict[str, RobotPreset] = {
         "[EPK] 0.15 kg, wheel radius 20.5 mm, axle 53 mm, wheel speed 2 pi rad/s (1000 steps/s "
         "of a 1000 steps/rev stepper): 0.129 m/s, 4.86 rad/s in place; Izz estimated (uniform "
         "disc of radius 35 mm); wheel torque limit 0.01 N m estimated (not published). "
-        "L = 0.03 m chosen here.",
+        "L = 0.03 m chosen here. [EPK] body radius 35 mm.",
+        radius=0.035,
     ),
     "gritsbot": RobotPreset(
         "gritsbot", 0.07, 0.5 * 0.07 * 0.055**2, 0.03, 0.016, 0.105,
@@ -141,6 +150,8 @@ PRESETS: dict[str, RobotPreset] = {
         "[RBT] Robotarium GRITSbot X: wheel radius 16 mm, track 105 mm, 0.2 m/s, wheel "
         "12.5 rad/s (3.81 rad/s in place); the Robotarium steps its robots at 0.033 s (30 Hz). "
         "Mass (70 g), Izz (uniform disc of the 110 mm diameter) and wheel torque limit "
-        "(0.01 N m) estimated: not published. L = 0.03 m chosen here.",
+        "(0.01 N m) estimated: not published. L = 0.03 m chosen here. [RBT] body radius "
+        "55 mm (robot_diameter 0.11 m).",
+        radius=0.055,
     ),
 }

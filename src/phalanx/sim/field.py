@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from phalanx.controllers.base import Signals
-from phalanx.model.actuators import apply_actuators
+from phalanx.model.actuators import apply_actuators, hold_wheel_speeds
 from phalanx.model.events import disturbance_at, failed_mask
 from phalanx.model.robots import unicycle_dynamics
 from phalanx.model.sensing import (
@@ -133,9 +133,17 @@ def _command(system: System, mode: Mode, t, plant, cstate, noise):
     return u_cmd, u, dcs, aux
 
 
-def _plant_rate(system: System, mode: Mode, t, plant, u, d):
-    """The plant's rate (N, 5) under input u + d, eq. (1); failed robots stand still."""
+def _plant_rate(system: System, mode: Mode, t, plant, u, d, motors: bool = False):
+    """The plant's rate (N, 5) under input u + d, eq. (1); failed robots stand still.
+
+    u: the input reaching the plant (N, 2); with ``motors`` it is the controller's demand,
+    and the actuators act on it here, at this plant state:
+    ``apply_actuators(u, system.actuators, plant)`` (the motors' speed-torque envelope at
+    the wheels' present speeds, :mod:`phalanx.model.actuators`).
+    """
     feats = mode.features
+    if motors:
+        u = apply_actuators(u, system.actuators, plant)
     u_total = u if d is None else u + d
     ds = jax.vmap(unicycle_dynamics)(plant, u_total, system.robots.m, system.robots.J)
     if feats.failures:
@@ -175,11 +183,23 @@ def first_stage(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
     if cfg.loop == "continuous":
         return _fast(_closed_loop, mode)(system, mode, t, (plant, cstate), noise, d)
     u_cmd, u, dcs, aux = _fast(_command, mode)(system, mode, t, plant, cstate, noise)
-    return (u, dcs), (u_cmd, u, aux)
+    return (u_cmd, u, dcs), (u_cmd, u, aux)
 
 
 def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, noise, d, first):
-    """Plant and controller state after one step of dt from (t, plant, cstate)."""
+    """Plant and controller state after one step of dt from (t, plant, cstate).
+
+    ``sampled`` loop: the command u_cmd computed at t is held over the period as the
+    controller's demand. Without a wheel speed limit (``actuators.max_wheel_speed`` None,
+    or no actuators in the run) the actuators' output at t is held. With one, the motors
+    act on the held demand at the plant's current state at every RK4 stage
+    (``apply_actuators(u_cmd, actuators, plant)``: the speed-torque envelope is a property
+    of the motor at its present speed), and after every RK4 sub-step the wheel speeds are
+    held within +-max_wheel_speed by projecting (v, omega)
+    (:func:`phalanx.model.actuators.hold_wheel_speeds`, as a speed-limited servo does).
+    With ``cfg.stages == "looped"`` the sub-steps are a loop over one copy of a sub-step
+    whose stages 2-4 are looped too (the same RK4, compiled once).
+    """
     feats = mode.features
     dt = jnp.asarray(cfg.dt, plant.dtype)
     h = dt / cfg.substeps
@@ -195,18 +215,31 @@ def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
             y, _ = rk4_step(field, t + i * h, y, h)
         plant_n, cstate_n = y
     else:
-        u, dcs = first
+        u_cmd, u, dcs = first
         if feats.failures:
             dcs = mask_failed(dcs, ~failed_mask(system.failures, t))
         cstate_n = tree_axpy(dt, dcs, cstate)
         rate = _fast(_plant_rate, mode)
+        motors = feats.actuators and system.actuators.max_wheel_speed is not None
+        held = u_cmd if motors else u
 
         def pfield(tt, p):
-            return rate(system, mode, tt, p, u, d), None
+            return rate(system, mode, tt, p, held, d, motors), None
 
-        plant_n = plant
-        for i in range(cfg.substeps):
-            plant_n, _ = rk4_step(pfield, t + i * h, plant_n, h)
+        def substep(i, p):
+            if cfg.stages == "looped":
+                k1, _ = pfield(t + i * h, p)
+                p = rk4_from_k1_looped(pfield, t + i * h, p, h, k1)
+            else:
+                p, _ = rk4_step(pfield, t + i * h, p, h)
+            return hold_wheel_speeds(p, system.actuators) if motors else p
+
+        if cfg.stages == "looped":  # one copy of the sub-step for XLA to compile
+            plant_n = jax.lax.fori_loop(0, cfg.substeps, substep, plant)
+        else:
+            plant_n = plant
+            for i in range(cfg.substeps):
+                plant_n = substep(i, plant_n)
     if feats.failures:
         plant_n = zero_failed_velocity(system, t + dt, plant_n)
     return plant_n, cstate_n

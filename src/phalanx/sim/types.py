@@ -85,7 +85,8 @@ class SimConfig(NamedTuple):
     stages: ``"unrolled"`` (the four RK4 stages written out: the fastest loop) or
         ``"looped"`` (stages 2-4 as a loop of three trips over one copy of the vector
         field: the same RK4 summed in another order, compiled in about 60 % of the time;
-        for a run compiled to run once).
+        for a run compiled to run once; in the ``sampled`` loop the sub-steps are a loop
+        too).
     features: what the loop includes (:class:`Features`); None: found from the System
         when it is concrete (:func:`phalanx.sim.system_features`), all on when traced.
     cpu_rewrites: on CPU, evaluate the vector field with sin/cos shared and small batched

@@ -19,8 +19,9 @@ Controllers are named. Built-in names (:data:`BUILTIN_CONTROLLERS`):
 =====================  =================================================================
 
 A controller starts from the scenario's own ``[controller]`` table when the kinds match
-(so Example I's gains carry over to ``fl_*``), and ``kinematic`` takes the velocity limits
-of the scenario's robot preset (``limits = preset``); a study file may add its own
+(so Example I's gains carry over to ``fl_*``), and every kind with a ``limits`` setting
+takes the limits of the scenario's robot preset (``limits = preset``) unless it names its
+own; a study file may add its own
 ``[controllers.NAME]`` tables. The *nominal model* is one guess of m and J shared by every
 model-based controller (its ``model`` table): the study's ``[nominal]`` table, else the
 scenario's ``[controller.model]`` table, else the scenario's robot parameters.
@@ -29,12 +30,11 @@ Variants change a case: ``set`` is deep-merged into the scenario (any key: sensi
 disturbances, simulation, ...), and ``plant_m_scale`` / ``plant_J_scale`` scale the
 PLANT's mass and inertia after the controllers were built from the nominal values (a
 "+50 % mass" variant: the robots are 1.5 times heavier than every controller believes;
-``fl_oracle`` is rebuilt with the scaled truth). With ``[actuators] wheels = true`` and the
-continuous loop the wheel torques are also held in the motors' speed-torque envelope with
-the preset's ``max_wheel_speed`` (:func:`phalanx.model.actuators.apply_actuators`), so no wheel
-outruns it; in the sampled loop the simulator evaluates actuators once per period, where
-the envelope would be unsound, so there the wheel speed limit is checked
-(``wheel_speed_ok``), not enforced.
+``fl_oracle`` is rebuilt with the scaled truth). With ``[actuators] wheels = true`` the
+wheel torques are held in the motors' speed-torque envelope with the preset's
+``max_wheel_speed`` (:func:`phalanx.model.actuators.apply_actuators`) at every RK4 stage, in
+both loops; the sampled loop also holds the wheel speeds within the limit after every
+sub-step (:func:`phalanx.sim.field.finish_step`); ``wheel_speed_ok`` checks it.
 
 Runs of one controller that share a simulation config and shapes are compiled once and
 run as one ``vmap`` batch (:func:`phalanx.sim.simulate_batch`).
@@ -119,6 +119,8 @@ TABLE_COLUMNS = (
     ("peak_torque", "peak abs tau [N m]"),
     ("control_effort", "int sum abs(u)^2 dt"),
     ("min_distance", "min distance [m]"),
+    ("collisions", "contact events"),
+    ("min_clearance", "min clearance [m]"),
     ("diverged", "diverged"),
 )
 WHEEL_COLUMNS = (
@@ -203,11 +205,11 @@ def _controller_table(spec: ControllerSpec, scenario_ctrl: dict, nominal: dict |
     table = deep_merge(table, spec.table)
     table["kind"] = kind
     cls = CONFIGS.get(kind)
-    if kind == "kinematic" and "limits" not in table and preset:
+    if cls is not None and "limits" in cls.model_fields and "limits" not in table and preset:
         from phalanx.model.robots import PRESETS
 
         if PRESETS[preset].max_speed is not None:
-            table["limits"] = preset  # velocity commands within the robot's own limits
+            table["limits"] = preset  # designed for the robot's own limits
     if cls is not None and "model" in cls.model_fields:
         if spec.oracle:
             table["model"] = {}
@@ -445,10 +447,9 @@ def run_comparison(
     if any(b.scenario.actuators.wheels and b.scenario.simulation.loop == "sampled"
            for _, _, b in jobs):
         comp.notes.append(
-            "wheels in the sampled loop: wheel torques are saturated at the stall torque; the "
-            "motors' speed-torque envelope is not applied (the simulator evaluates actuators "
-            "once per control period), so the wheel speed limit is checked "
-            "('within wheel speed limit'), not enforced")
+            "wheels in the sampled loop: the motors act on the held command at every RK4 "
+            "stage (stall torque, speed-torque envelope at the present wheel speeds) and the "
+            "wheel speeds are held within the limit after every sub-step")
     results: dict[int, tuple] = {}
     for (cname, _), idx in groups.items():
         say(f"running {cname} on {len(idx)} case(s) ...")
@@ -543,7 +544,8 @@ def markdown_tables(comp: Comparison) -> str:
         ("Metrics as in `phalanx run` (README, Metrics): shape error at the end [m], settling "
          "time (shape error below 2 % of the largest target distance for good), peak |F| and "
          "|tau| reaching the plant, int sum_i |u_i|^2 dt, smallest distance between robot "
-         "centres; wall time per run in its batch (compilation included)."),
+         "centres, contact events and smallest clearance of the bodies (with each other, "
+         "obstacles and walls); wall time per run in its batch (compilation included)."),
         "",
     ]
     for case in comp.cases:

@@ -23,7 +23,8 @@ from phalanx.errors import PhalanxError
 #: the metrics of every run, the values of ``sweep-report --metric`` (listed in its help)
 REPORT_METRICS = (
     "shape_error", "final_potential", "settling_time_s", "min_distance", "peak_force",
-    "peak_torque", "control_effort", "centroid_drift", "wall_time_s",
+    "peak_torque", "control_effort", "centroid_drift", "collisions", "min_clearance",
+    "peak_wheel_speed_ratio", "peak_wheel_torque_ratio", "safety_infeasible_steps", "wall_time_s",
 )
 HOOK_PAUSE = "PHALANX_SWEEP_TEST_PAUSE_AFTER_PARTS"
 HOOK_KILL = "PHALANX_SWEEP_TEST_KILL_WORKER_ONCE"

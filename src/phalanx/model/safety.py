@@ -1,0 +1,455 @@
+"""Control barrier functions for the look-ahead points, and the exact QP that applies them.
+
+Bodies and the look-ahead point. Robot i's body is a disc of radius rho_i about its axle
+centre r_i; its look-ahead point z_i = r_i + L_i (cos theta_i, sin theta_i) (10) is L_i from
+r_i, so the disc of radius rho_i + L_i about z_i covers the body. The barriers keep those
+discs apart (a conservative footprint, as the Robotarium's certificates do for their
+look-ahead points), with an extra ``margin`` [m]:
+
+    pair i, j:   h = |z_i - z_j|^2 - D_ij^2,     D_ij = rho_i + L_i + rho_j + L_j + margin
+    disc (c, R): h = |z_i - c|^2 - D_i^2,        D_i  = R + rho_i + L_i + margin
+    polygon P:   h = s |s| - D_i^2,              s the signed distance of z_i to P
+                                                 (D_i = rho_i + L_i + margin)
+    wall x_min:  h = z_i,x - x_min - D_i         (and x_max, y_min, y_max alike)
+
+Dynamic form (any controller). z'' = Gamma(theta) u + b(theta, v, omega) (12) is fully
+actuated, so each h has relative degree two in u; the exponential CBF condition with both
+roots at -gamma (Nguyen & Sreenath, "Exponential control barrier functions for enforcing
+high relative-degree safety-critical constraints", ACC 2016)
+
+    h'' + 2 gamma h' + gamma^2 h >= 0                                                   (C)
+
+keeps h >= 0 for all time when it holds and h(0) >= 0, h'(0) + gamma h(0) >= 0. With a
+z-space acceleration a_i = z_i'', (C) is linear in a: for a pair,
+h'' = 2 |z'_ij|^2 + 2 z_ij . (a_i - a_j), and each robot takes half of it (the
+decentralised split of the Robotarium's certificates: both halves together give (C)):
+
+    z_ij . a_i >= -(2 |z'_ij|^2 + 2 gamma h' + gamma^2 h) / 4.
+
+Obstacles and walls are a robot's alone (no split). The actuator limits are half-planes in
+a too (u = Gamma^{-1} (a - b) is affine in a): |F| <= F_max, |tau| <= tau_max and each
+wheel torque inside the motor's speed-torque envelope at the measured wheel speed
+(:mod:`phalanx.model.actuators`).
+
+Kinematic form (the kinematic baseline, whose command is a look-ahead velocity z'): the
+first-order condition h' >= -gamma h, per pair z_ij . z'_i >= -gamma h / 4 (half), as the
+Robotarium's single-integrator barrier certificates (which use gamma h^3).
+
+The minimally invasive input minimises |a - a_nom|^2 (dynamic) or |z' - z'_nom|^2
+(kinematic) over each robot's half-planes: a QP in two variables, solved exactly by
+enumerating its possible active sets (none, one constraint, two constraints: the optimum of
+a strictly convex QP in the plane is one of them) and keeping the feasible candidate of
+least cost. When no candidate is feasible the one of least worst violation is used and the
+robot's step is marked infeasible.
+
+Shapes: N robots, K constraints per robot; z, z' (N, 2) [m, m/s]; rows g (K, 2), bounds
+b (K,) for g . x >= b. Only measured data enter (the filter sees what the controller sees).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from phalanx.model.actuators import motor_torque_bounds, wheel_speeds
+
+FORMS = ("dynamic", "kinematic")
+
+
+def solve_qp2(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
+    """argmin |x - x0|^2 subject to g x >= b, in the plane, exactly.
+
+    Parameters
+    ----------
+    x0 : Array, shape (2,)
+        The nominal point.
+    g : Array, shape (K, 2)
+        Constraint rows (zero rows are inactive).
+    b : Array, shape (K,)
+        Bounds (-inf for an inactive row).
+
+    Returns
+    -------
+    x : Array, shape (2,)
+        The optimum; when the constraints have no common point, the candidate of least
+        worst violation.
+    feasible : Array, shape () bool
+    """
+    k = g.shape[0]
+    dtype = x0.dtype
+    eps = jnp.asarray(1e3 * np.finfo(dtype).eps, dtype)
+    nrm = jnp.sqrt(jnp.sum(g * g, axis=1))
+    on = (nrm > 0) & jnp.isfinite(b)
+    inv = jnp.where(on, 1.0 / jnp.where(on, nrm, 1.0), 0.0)
+    gn = g * inv[:, None]
+    bn = jnp.where(on, b * inv, -1.0)  # an inactive row: 0 . x >= -1
+    # candidates: x0, its projection on each line, the intersection of each pair of lines
+    proj = x0 + (bn - gn @ x0)[:, None] * gn  # (K, 2)
+    i, j = np.triu_indices(k, 1)
+    gi, gj = gn[i], gn[j]
+    det = gi[:, 0] * gj[:, 1] - gi[:, 1] * gj[:, 0]
+    ok2 = on[i] & on[j] & (jnp.abs(det) > 1e-9)
+    sdet = jnp.where(ok2, det, 1.0)
+    xi = jnp.stack([(bn[i] * gj[:, 1] - bn[j] * gi[:, 1]) / sdet,
+                    (gi[:, 0] * bn[j] - gj[:, 0] * bn[i]) / sdet], axis=1)
+    cand = jnp.concatenate([x0[None], proj, xi], axis=0)
+    valid = jnp.concatenate([jnp.ones((1,), bool), on, ok2])
+    slack = cand @ gn.T - bn  # (C, K)
+    tol = eps * (1.0 + jnp.abs(bn))
+    worst = jnp.max(-slack - tol, axis=1)
+    feasible = valid & (worst <= 0)
+    cost = jnp.sum((cand - x0) ** 2, axis=1)
+    best = jnp.argmin(jnp.where(feasible, cost, jnp.inf))
+    fallback = jnp.argmin(jnp.where(valid, worst, jnp.inf))
+    any_ok = jnp.any(feasible)
+    return cand[jnp.where(any_ok, best, fallback)], any_ok
+
+
+def solve_all(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
+    """:func:`solve_qp2` for every robot: x0 (N, 2), g (N, K, 2), b (N, K) -> x (N, 2),
+    feasible (N,). When every nominal point already satisfies its rows (the usual case) the
+    QPs are skipped (a branch: under ``jax.vmap`` both sides run)."""
+    if g.shape[1] == 0:
+        return x0, jnp.ones(x0.shape[:1], bool)
+    tol = 1e3 * np.finfo(x0.dtype).eps * (1.0 + jnp.abs(b))
+    safe = jnp.all(jnp.where(jnp.isfinite(b), jnp.sum(g * x0[:, None, :], -1) >= b - tol, True))
+    return jax.lax.cond(safe, lambda: (x0, jnp.ones(x0.shape[:1], bool)),
+                        lambda: jax.vmap(solve_qp2)(x0, g, b))
+
+
+def pad_polygons(polygons, dtype) -> Array:
+    """Convex polygons (counter-clockwise vertices) as one (P, M, 2) array, each padded by
+    repeating its last vertex (a zero-length edge changes no distance)."""
+    if not polygons:
+        return jnp.zeros((0, 3, 2), dtype)
+    m = max(len(p) for p in polygons)
+    out = np.stack([np.concatenate([p, np.repeat(p[-1:], m - len(p), 0)]) for p in polygons])
+    return jnp.asarray(out, dtype)
+
+
+def polygon_nearest(z: Array, verts: Array) -> tuple[Array, Array, Array]:
+    """Signed distance s, outward unit normal n and edge flag of point z (2,) to a convex
+    polygon verts (M, 2) (counter-clockwise): s > 0 outside; n = (z - p) / |z - p| outside
+    (p the nearest boundary point), pointing out of the polygon inside; edge: the nearest
+    point is inside an edge (not a vertex)."""
+    a = verts
+    bb = jnp.roll(verts, -1, axis=0)
+    ab = bb - a
+    l2 = jnp.sum(ab * ab, axis=1)
+    s = jnp.clip(jnp.sum((z - a) * ab, axis=1) / jnp.where(l2 > 0, l2, 1.0), 0.0, 1.0)
+    near = a + s[:, None] * ab
+    d = jnp.sqrt(jnp.sum((z - near) ** 2, axis=1))
+    d = jnp.where(l2 > 0, d, jnp.inf)  # the padding's zero-length edges
+    k = jnp.argmin(d)
+    cross = ab[:, 0] * (z - a)[:, 1] - ab[:, 1] * (z - a)[:, 0]
+    inside = jnp.all(jnp.where(l2 > 0, cross > 0, True))
+    dist = d[k]
+    diff = z - near[k]
+    safe = jnp.where(dist > 0, dist, 1.0)
+    # the edge's outward normal (counter-clockwise: right of the edge direction)
+    e = ab[k] / jnp.sqrt(jnp.where(l2[k] > 0, l2[k], 1.0))
+    edge_normal = jnp.stack([e[1], -e[0]])
+    n = jnp.where(inside | (dist == 0), edge_normal, diff / safe)
+    edge = (s[k] > 0) & (s[k] < 1)
+    return jnp.where(inside, -dist, dist), n, edge
+
+
+@dataclasses.dataclass(frozen=True)
+class CBFFilter:
+    """The safety filter's data (a pytree; arrays per robot (N,), obstacles, arena).
+
+    gamma [1/s], margin [m], range_m [m]: see the module docstring; radius, L, m, J: (N,)
+    body radii [m], look-ahead distances [m], the filter's model mass [kg] and inertia
+    [kg m^2]; circles (K, 3) ``(cx, cy, R)`` [m]; polygons (P, M, 2) counter-clockwise
+    vertices [m]; arena (4,) ``(xmin, xmax, ymin, ymax)`` [m] (+-inf: none); force_limit,
+    torque_limit, wheel_radius, track, wheel_torque_limit, max_wheel_speed: (N,) the actuator
+    limits (:class:`~phalanx.model.actuators.Actuators`; inf: none, wheel_radius 0: no
+    wheels). Static: form, ``dynamic`` or ``kinematic``; neighbors, the robots constrained
+    per robot (the nearest; all others when N - 1 <= neighbors); walls, box_limits,
+    wheel_limits: whether the arena, the F/tau limits and the wheel limits give rows at all
+    (the QP's cost grows as the cube of its rows, so rows that can never act are left out).
+    """
+
+    gamma: Array
+    margin: Array
+    range_m: Array
+    radius: Array
+    L: Array
+    m: Array
+    J: Array
+    circles: Array
+    polygons: Array
+    arena: Array
+    force_limit: Array
+    torque_limit: Array
+    wheel_radius: Array
+    track: Array
+    wheel_torque_limit: Array
+    max_wheel_speed: Array
+    form: str = "dynamic"
+    neighbors: int = 6
+    walls: bool = True
+    box_limits: bool = True
+    wheel_limits: bool = True
+
+    @property
+    def n(self) -> int:
+        return self.radius.shape[0]
+
+    # --- barrier rows shared by both forms -----------------------------------------
+
+    def _pairs(self, z: Array, zdot: Array):
+        """Nearest neighbours of each robot: (idx (N, k), in range (N, k), n_ij (N, k, 2),
+        z'_ij (N, k, 2), h (N, k))."""
+        n = self.n
+        reach = self.radius + self.L
+        if n - 1 <= self.neighbors:  # every other robot: (N, N) with the diagonal off
+            nij = z[:, None, :] - z[None, :, :]
+            vij = zdot[:, None, :] - zdot[None, :, :]
+            d2 = jnp.sum(nij * nij, axis=-1)
+            dij = reach[:, None] + reach[None, :] + self.margin
+            near = (d2 <= self.range_m**2) & ~jnp.eye(n, dtype=bool)
+            return None, near, nij, vij, d2 - dij**2
+        diff = z[:, None, :] - z[None, :, :]
+        d2 = jnp.sum(diff * diff, axis=-1)
+        d2 = jnp.where(jnp.eye(n, dtype=bool), jnp.inf, d2)
+        neg, idx = jax.lax.top_k(-d2, self.neighbors)
+        nij = z[:, None, :] - z[idx]
+        vij = zdot[:, None, :] - zdot[idx]
+        dij = reach[:, None] + reach[idx] + self.margin
+        h = -neg - dij**2
+        near = -neg <= self.range_m**2
+        return idx, near, nij, vij, h
+
+    def _disc_rows(self, z, zdot, dynamic: bool):
+        """Rows for the disc obstacles: g (N, K, 2), b (N, K)."""
+        c, rr = self.circles[:, :2], self.circles[:, 2]
+        nvec = z[:, None, :] - c[None]
+        dd = rr[None, :] + (self.radius + self.L + self.margin)[:, None]
+        h = jnp.sum(nvec * nvec, -1) - dd**2
+        hd = 2.0 * jnp.sum(nvec * zdot[:, None, :], -1)
+        g = 2.0 * nvec
+        if dynamic:
+            b = -(2.0 * jnp.sum(zdot * zdot, -1)[:, None] + 2 * self.gamma * hd
+                  + self.gamma**2 * h)
+        else:
+            b = -self.gamma * h
+        return g, b
+
+    def _polygon_rows(self, z, zdot, dynamic: bool):
+        """Rows for the polygon obstacles: g (N, P, 2), b (N, P)."""
+        s, nrm, edge = jax.vmap(lambda zi: jax.vmap(lambda v: polygon_nearest(zi, v))(
+            self.polygons))(z)
+        dd = (self.radius + self.L + self.margin)[:, None]
+        h = s * jnp.abs(s) - dd**2
+        # grad h = 2 |s| n;  h'' = 2 |s| n . a + 2 (n . z')^2 (edge) or 2 |z'|^2 (vertex)
+        g = 2.0 * jnp.abs(s)[..., None] * nrm
+        hd = jnp.sum(g * zdot[:, None, :], -1)
+        if dynamic:
+            nz = jnp.sum(nrm * zdot[:, None, :], -1)
+            # inside (overlapping): h = -s^2 along the nearest edge, h'' = -2 (n . z')^2 + ...
+            q = jnp.where(s < 0, -2.0 * nz**2,
+                          jnp.where(edge, 2.0 * nz**2, 2.0 * jnp.sum(zdot * zdot, -1)[:, None]))
+            b = -(q + 2 * self.gamma * hd + self.gamma**2 * h)
+        else:
+            b = -self.gamma * h
+        return g, b
+
+    def _wall_rows(self, z, zdot, dynamic: bool):
+        """Rows for the four walls: g (N, 4, 2), b (N, 4); +-inf walls are inactive."""
+        x0, x1, y0, y1 = self.arena
+        dd = self.radius + self.L + self.margin
+        one = jnp.ones_like(dd)
+        zero = jnp.zeros_like(dd)
+        g = jnp.stack([jnp.stack([one, zero], -1), jnp.stack([-one, zero], -1),
+                       jnp.stack([zero, one], -1), jnp.stack([zero, -one], -1)], 1)
+        h = jnp.stack([z[:, 0] - x0 - dd, x1 - z[:, 0] - dd, z[:, 1] - y0 - dd,
+                       y1 - z[:, 1] - dd], 1)
+        hd = jnp.sum(g * zdot[:, None, :], -1)
+        finite = jnp.isfinite(jnp.stack([x0, x1, y0, y1]))[None, :]
+        b = -(2 * self.gamma * hd + self.gamma**2 * h) if dynamic else -self.gamma * h
+        return jnp.where(finite[..., None], g, 0.0), jnp.where(finite, b, -jnp.inf)
+
+    def _barrier_rows(self, z, zdot, dynamic: bool):
+        """All barrier rows of every robot: g (N, K, 2), b (N, K)."""
+        rows_g, rows_b = [], []
+        if self.n > 1:
+            _, near, nij, vij, h = self._pairs(z, zdot)
+            hd = 2.0 * jnp.sum(nij * vij, -1)
+            if dynamic:
+                c = 2.0 * jnp.sum(vij * vij, -1) + 2 * self.gamma * hd + self.gamma**2 * h
+            else:
+                c = self.gamma * h
+            rows_g.append(jnp.where(near[..., None], nij, 0.0))
+            rows_b.append(jnp.where(near, -c / 4.0, -jnp.inf))
+        if self.circles.shape[0]:
+            g, b = self._disc_rows(z, zdot, dynamic)
+            rows_g.append(g)
+            rows_b.append(b)
+        if self.polygons.shape[0]:
+            g, b = self._polygon_rows(z, zdot, dynamic)
+            rows_g.append(g)
+            rows_b.append(b)
+        if self.walls:
+            g, b = self._wall_rows(z, zdot, dynamic)
+            rows_g.append(g)
+            rows_b.append(b)
+        if not rows_g:
+            return jnp.zeros((self.n, 0, 2), z.dtype), jnp.zeros((self.n, 0), z.dtype)
+        return jnp.concatenate(rows_g, 1), jnp.concatenate(rows_b, 1)
+
+    # --- the two forms ------------------------------------------------------------------
+
+    def _actuator_rows(self, theta, v, omega, drift):
+        """Half-planes in a of the actuator limits: g (N, 8, 2), b (N, 8)."""
+        c, s = jnp.cos(theta), jnp.sin(theta)
+        # u = Minv (a - drift): F = m (c, s) . (a - drift), tau = (J / L) (-s, c) . (a - drift)
+        rf = self.m[:, None] * jnp.stack([c, s], -1)
+        rt = (self.J / self.L)[:, None] * jnp.stack([-s, c], -1)
+        uf = jnp.sum(rf * drift, -1)
+        ut = jnp.sum(rt * drift, -1)
+        has = self.wheel_radius > 0
+        R = jnp.where(has, self.wheel_radius, 1.0)
+        W = jnp.where(has, self.track, 1.0)
+        # wheel torques (tau_R, tau_L) = (R F / 2 +- R tau / W)
+        rr = 0.5 * R[:, None] * rf + (R / W)[:, None] * rt
+        rl = 0.5 * R[:, None] * rf - (R / W)[:, None] * rt
+        ur = jnp.sum(rr * drift, -1)
+        ul = jnp.sum(rl * drift, -1)
+        w = wheel_speeds(v, omega, R, W)
+        lo, hi = motor_torque_bounds(w, self.wheel_torque_limit[:, None],
+                                     self.max_wheel_speed[:, None])
+        lo = jnp.where(has[:, None], lo, -jnp.inf)
+        hi = jnp.where(has[:, None], hi, jnp.inf)
+        fl, tl = self.force_limit, self.torque_limit
+        g, b = [], []
+        if self.box_limits:
+            g += [-rf, rf, -rt, rt]
+            b += [-fl - uf, -fl + uf, -tl - ut, -tl + ut]
+        if self.wheel_limits:
+            g += [-rr, rr, -rl, rl]
+            b += [-hi[:, 0] - ur, lo[:, 0] + ur, -hi[:, 1] - ul, lo[:, 1] + ul]
+        if not g:
+            return jnp.zeros((self.n, 0, 2), theta.dtype), jnp.zeros((self.n, 0), theta.dtype)
+        return jnp.stack(g, 1), jnp.stack(b, 1)
+
+    def filter_input(self, z, zdot, theta, v, omega, u_nom):
+        """The safe input of the dynamic form.
+
+        Parameters
+        ----------
+        z, zdot : Array, shape (N, 2)
+            Measured look-ahead positions [m] and velocities [m/s].
+        theta, v, omega : Array, shape (N,)
+            Measured headings [rad], speeds [m/s], turn rates [rad/s].
+        u_nom : Array, shape (N, 2)
+            The controller's (F, tau).
+
+        Returns
+        -------
+        u : Array, shape (N, 2)
+            The filtered (F, tau).
+        feasible : Array, shape (N,) bool
+        """
+        c, s = jnp.cos(theta), jnp.sin(theta)
+        drift = omega[:, None] * jnp.stack([-zdot[:, 1], zdot[:, 0]], -1)
+        # a = Gamma u + drift, Gamma = [[c/m, -L s/J], [s/m, L c/J]]
+        ax = c * u_nom[:, 0] / self.m - self.L * s * u_nom[:, 1] / self.J
+        ay = s * u_nom[:, 0] / self.m + self.L * c * u_nom[:, 1] / self.J
+        a_nom = jnp.stack([ax, ay], -1) + drift
+        g, b = self._barrier_rows(z, zdot, True)
+        ga, ba = self._actuator_rows(theta, v, omega, drift)
+        a, ok = solve_all(a_nom, jnp.concatenate([g, ga], 1), jnp.concatenate([b, ba], 1))
+        da = a - drift
+        uf = self.m * (c * da[:, 0] + s * da[:, 1])
+        ut = (self.J / self.L) * (-s * da[:, 0] + c * da[:, 1])
+        return jnp.stack([uf, ut], -1), ok
+
+    def filter_velocity(self, z, zdot_nom):
+        """The safe look-ahead velocity of the kinematic form: (zdot (N, 2), feasible (N,)).
+
+        z: (N, 2) measured look-ahead positions [m]; zdot_nom: (N, 2) the commanded
+        look-ahead velocities [m/s].
+        """
+        g, b = self._barrier_rows(z, jnp.zeros_like(z), False)
+        return solve_all(zdot_nom, g, b)
+
+    def barriers(self, z: Array) -> Array:
+        """h of every constrained pair (the nearest ``neighbors`` within range), obstacle and
+        finite wall at look-ahead points z (N, 2): one (N, K) array, +inf where a row is
+        inactive; for tests and diagnostics."""
+        out = []
+        if self.n > 1:
+            _, near, _, _, h = self._pairs(z, jnp.zeros_like(z))
+            out.append(jnp.where(near, h, jnp.inf))
+        if self.circles.shape[0]:
+            c, rr = self.circles[:, :2], self.circles[:, 2]
+            dd = rr[None, :] + (self.radius + self.L + self.margin)[:, None]
+            out.append(jnp.sum((z[:, None, :] - c[None]) ** 2, -1) - dd**2)
+        if self.polygons.shape[0]:
+            s = jax.vmap(lambda zi: jax.vmap(lambda v: polygon_nearest(zi, v)[0])(
+                self.polygons))(z)
+            out.append(s * jnp.abs(s) - ((self.radius + self.L + self.margin) ** 2)[:, None])
+        x0, x1, y0, y1 = self.arena
+        dd = self.radius + self.L + self.margin
+        walls = jnp.stack([z[:, 0] - x0 - dd, x1 - z[:, 0] - dd, z[:, 1] - y0 - dd,
+                           y1 - z[:, 1] - dd], 1)
+        out.append(jnp.where(jnp.isfinite(walls), walls, jnp.inf))
+        return jnp.concatenate(out, 1)
+
+
+jax.tree_util.register_dataclass(
+    CBFFilter,
+    data_fields=["gamma", "margin", "range_m", "radius", "L", "m", "J", "circles", "polygons",
+                 "arena", "force_limit", "torque_limit", "wheel_radius", "track",
+                 "wheel_torque_limit", "max_wheel_speed"],
+    meta_fields=["form", "neighbors", "walls", "box_limits", "wheel_limits"],
+)
+
+
+def cbf_filter(*, radius, L, m, J, circles=(), polygons=(), arena=None, gamma=3.0, margin=0.02,
+               range_m=1.5, neighbors=6, form="dynamic", actuators=None,
+               dtype=jnp.float64) -> CBFFilter:
+    """A :class:`CBFFilter` from NumPy data.
+
+    radius, L, m, J: (N,) [m, m, kg, kg m^2]; circles: (K, 3); polygons: sequence of (M, 2)
+    counter-clockwise vertices; arena: (4,) or None; actuators: an
+    :class:`~phalanx.model.actuators.Actuators` whose limits the filter keeps (None: no
+    limits).
+    """
+    if form not in FORMS:
+        raise ValueError(f"form={form!r}: use one of {FORMS}")
+    n = len(np.atleast_1d(radius))
+
+    def per(x):
+        return jnp.asarray(np.broadcast_to(np.asarray(x, float), (n,)), dtype)
+
+    inf = np.full(n, np.inf)
+    if actuators is None:
+        lim = dict(force_limit=inf, torque_limit=inf, wheel_radius=np.zeros(n), track=np.zeros(n),
+                   wheel_torque_limit=inf, max_wheel_speed=inf)
+    else:
+        lim = dict(
+            force_limit=np.asarray(actuators.force_limit), torque_limit=np.asarray(
+                actuators.torque_limit), wheel_radius=np.asarray(actuators.wheel_radius),
+            track=np.asarray(actuators.track),
+            wheel_torque_limit=np.asarray(actuators.wheel_torque_limit),
+            max_wheel_speed=(inf if actuators.max_wheel_speed is None
+                             else np.asarray(actuators.max_wheel_speed)))
+    box = np.array([-np.inf, np.inf, -np.inf, np.inf]) if arena is None else np.asarray(arena)
+    return CBFFilter(
+        gamma=jnp.asarray(gamma, dtype), margin=jnp.asarray(margin, dtype),
+        range_m=jnp.asarray(range_m, dtype), radius=per(radius), L=per(L), m=per(m), J=per(J),
+        circles=jnp.asarray(np.asarray(circles, float).reshape(-1, 3), dtype),
+        polygons=pad_polygons([np.asarray(p, float) for p in polygons], dtype),
+        arena=jnp.asarray(box, dtype), **{k: per(v) for k, v in lim.items()},
+        form=form, neighbors=int(neighbors), walls=bool(np.any(np.isfinite(box))),
+        box_limits=bool(np.any(np.isfinite(lim["force_limit"]))
+                        or np.any(np.isfinite(lim["torque_limit"]))),
+        wheel_limits=bool(np.any(np.asarray(lim["wheel_radius"]) > 0)
+                          and np.any(np.isfinite(lim["wheel_torque_limit"]))),
+    )

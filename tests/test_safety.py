@@ -1,0 +1,268 @@
+"""The safety filter: the exact 2-D QP, the barrier conditions it imposes, and runs it keeps
+safe; the scene's bad input."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from phalanx.config.scenario import build, scenario_from_dict
+from phalanx.errors import ScenarioError
+from phalanx.model.safety import cbf_filter, polygon_nearest, solve_qp2
+from phalanx.model.scene import obstacle_clearances, pair_clearances, wall_clearances
+from phalanx.runner import metrics_of, simulate_built
+
+
+def _lookahead(plant, L):
+    th = plant[..., 2]
+    return plant[..., :2] + L[:, None] * jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
+
+
+# --- the QP ---------------------------------------------------------------------------------
+
+
+_QP = jax.jit(solve_qp2)
+
+
+def test_qp2_matches_a_general_solver_on_random_problems():
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        k = int(rng.integers(1, 7))
+        g = rng.normal(size=(k, 2))
+        x_feas = rng.normal(size=2)
+        b = g @ x_feas - rng.uniform(0, 1, k)  # x_feas is feasible
+        x0 = rng.normal(size=2) * 3
+        x, ok = _QP(jnp.asarray(x0), jnp.asarray(np.pad(g, ((0, 6 - k), (0, 0)))),
+                    jnp.asarray(np.pad(b, (0, 6 - k), constant_values=-np.inf)))
+        assert bool(ok)
+        ref = minimize(lambda x, x0=x0: np.sum((x - x0) ** 2), x_feas,
+                       jac=lambda x, x0=x0: 2 * (x - x0),
+                       constraints=[{"type": "ineq", "fun": lambda x, g=g, b=b: g @ x - b,
+                                     "jac": lambda x, g=g: g}], method="SLSQP",
+                       options={"ftol": 1e-14, "maxiter": 500})
+        assert np.all(g @ np.asarray(x) - b >= -1e-9)
+        assert np.sum((np.asarray(x) - x0) ** 2) <= ref.fun + 1e-7
+        np.testing.assert_allclose(np.asarray(x), ref.x, atol=1e-5)
+
+
+def test_qp2_reports_infeasible_and_ignores_inactive_rows():
+    g = jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]])
+    b = jnp.array([1.0, 1.0, -jnp.inf])  # x >= 1 and x <= -1: no solution
+    _, ok = solve_qp2(jnp.array([0.0, 0.0]), g, b)
+    assert not bool(ok)
+    x, ok = solve_qp2(jnp.array([2.0, 5.0]), g[:1], b[:1])  # already feasible: unchanged
+    assert bool(ok) and np.array_equal(np.asarray(x), [2.0, 5.0])
+
+
+# --- the barrier conditions ------------------------------------------------------------------
+
+
+def _filter(n, **kw):
+    args = dict(radius=np.full(n, 0.05), L=np.full(n, 0.1), m=np.full(n, 0.2), J=np.full(n, 1.0),
+                gamma=2.0, margin=0.02, range_m=5.0)
+    args.update(kw)
+    return cbf_filter(**args)
+
+
+def _cond(hfun):
+    """z, z', z'', gamma -> h'' + 2 gamma h' + gamma^2 h of h(z(t)) along
+    z(t) = z + t z' + t^2 z'' / 2 at t = 0, by autodiff (compiled)."""
+    def c(z, zd, a, gam):
+        def along(t):
+            return hfun(z + t * zd + 0.5 * t**2 * a)
+
+        h1 = jax.grad(along)
+        return jax.grad(h1)(0.0) + 2 * gam * h1(0.0) + gam**2 * along(0.0)
+
+    return jax.jit(c)
+
+
+_PAIR = _cond(lambda zz: jnp.sum((zz[0, :2] - zz[1, :2]) ** 2) - zz[0, 2] ** 2)
+_DISC = _cond(lambda zz: jnp.sum((zz[:2] - jnp.array([-0.8, 0.0])) ** 2) - (0.2 + zz[2]) ** 2)
+_WALL = _cond(lambda zz: zz[0] + 2.0 - zz[2])
+_SQUARE = jnp.array([[0.6, 0.6], [1.0, 0.6], [1.0, 1.0], [0.6, 1.0]])
+_POLY = _cond(lambda zz: (lambda s: s * jnp.abs(s))(polygon_nearest(zz[:2], _SQUARE)[0])
+              - zz[2] ** 2)
+
+
+def test_filtered_input_satisfies_the_exponential_cbf_condition():
+    """h'' + 2 gamma h' + gamma^2 h >= 0 for every pair (both halves), disc, polygon (edge and
+    vertex regions, and inside) and wall, with h'' from autodiff of h along the plant's
+    z'' = Gamma u + b."""
+    rng = np.random.default_rng(0)
+    n = 5
+    filt = _filter(n, circles=[[-0.8, 0.0, 0.2]], polygons=[np.asarray(_SQUARE)],
+                   arena=[-2, 2, -2, 2])
+    gam = filt.gamma
+    run = jax.jit(filt.filter_input)
+    checked = 0
+    for _ in range(8):
+        plant = np.concatenate([rng.uniform(-1.2, 1.2, (n, 2)), rng.uniform(-3, 3, (n, 1)),
+                                rng.normal(0, 0.8, (n, 2))], 1)
+        pl = jnp.asarray(plant)
+        L, m, J = filt.L, filt.m, filt.J
+        z = _lookahead(pl, L)
+        th, v, om = pl[:, 2], pl[:, 3], pl[:, 4]
+        zd = jnp.stack([v * jnp.cos(th) - L * om * jnp.sin(th),
+                        v * jnp.sin(th) + L * om * jnp.cos(th)], -1)
+        u, ok = run(z, zd, th, v, om, jnp.asarray(rng.normal(0, 5, (n, 2))))
+        a = (jnp.stack([jnp.cos(th) * u[:, 0] / m - L * jnp.sin(th) * u[:, 1] / J,
+                        jnp.sin(th) * u[:, 0] / m + L * jnp.cos(th) * u[:, 1] / J], -1)
+             + om[:, None] * jnp.stack([-zd[:, 1], zd[:, 0]], -1))
+        d = filt.radius + filt.L + filt.margin
+        zz = jnp.concatenate([z, d[:, None]], 1)  # the point and its reach
+        zdd = jnp.concatenate([zd, jnp.zeros((n, 1))], 1)
+        aa = jnp.concatenate([a, jnp.zeros((n, 1))], 1)
+        for i in range(n):
+            if not bool(ok[i]):
+                continue
+            checked += 1
+            for j in range(i + 1, n):
+                if bool(ok[j]):
+                    pair = jnp.stack([zz[i], zz[j]]).at[0, 2].set(d[i] + d[j] - filt.margin)
+                    c = float(_PAIR(pair, jnp.stack([zdd[i], zdd[j]]), jnp.stack([aa[i], aa[j]]),
+                                    gam))
+                    assert c >= -1e-8, (i, j, c)
+            for fn in (_DISC, _WALL, _POLY):
+                c = float(fn(zz[i], zdd[i], aa[i], gam))
+                assert c >= -1e-8 * (1 + float(jnp.sum(a[i] ** 2))), (fn, i, c)
+    assert checked >= 8 * n - 4  # almost every robot's QP is feasible here
+
+
+def test_filter_leaves_a_safe_input_unchanged():
+    n = 3
+    filt = _filter(n, range_m=1.0)
+    z = jnp.array([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]])
+    zd = jnp.zeros((n, 2))
+    th = jnp.array([0.1, 2.0, -1.0])
+    u_nom = jnp.array([[0.3, -0.01], [0.1, 0.02], [-0.2, 0.0]])
+    u, ok = jax.jit(filt.filter_input)(z, zd, th, jnp.zeros(n), jnp.zeros(n), u_nom)
+    assert bool(jnp.all(ok))
+    np.testing.assert_allclose(np.asarray(u), np.asarray(u_nom), rtol=1e-12, atol=1e-14)
+
+
+def test_filter_keeps_the_actuator_limits():
+    from phalanx.model.actuators import Actuators
+
+    n = 2
+    act = Actuators(*(jnp.full((n,), x) for x in (0.5, 0.05, 0.0, 0.0, 0.0, 0.0, np.inf)), None)
+    filt = _filter(n, actuators=act)
+    z = jnp.array([[0.0, 0.0], [4.0, 0.0]])
+    zero = jnp.zeros(n)
+    u, ok = jax.jit(filt.filter_input)(z, jnp.zeros((n, 2)), zero, zero, zero,
+                                       jnp.array([[3.0, 1.0], [-0.2, 0.01]]))
+    assert bool(jnp.all(ok))
+    assert np.all(np.abs(np.asarray(u)[:, 0]) <= 0.5 + 1e-12)
+    assert np.all(np.abs(np.asarray(u)[:, 1]) <= 0.05 + 1e-12)
+    np.testing.assert_allclose(np.asarray(u)[1], [-0.2, 0.01], atol=1e-12)
+
+
+# --- runs ---------------------------------------------------------------------------------
+
+
+def _crossing(safety: dict, controller="feedback_linearization", extra=None):
+    """Six robots whose unfiltered paths pass within centimetres (Example I's start), an
+    obstacle beside the hexagon and an arena."""
+    d = {
+        "name": "crossing",
+        "robots": {"count": 6, "m": 0.2, "J": 1.0, "L": 0.1, "radius": 0.08, "poses": [
+            [0.6, -0.8, 0.3], [0.9, 0.4, 2.0], [-1.0, 1.0, -0.8], [-0.5, -0.2, 1.2],
+            [0.1, 0.9, -2.5], [-0.7, -0.9, 0.5]]},
+        "formation": {"shape": "hexagon", "radius": 0.8},
+        "controller": {"kind": controller},
+        "obstacles": [{"kind": "circle", "center": [2.0, 0.0], "radius": 0.3},
+                      {"kind": "polygon", "vertices": [[-2.0, -2.5], [-1.4, -2.5], [-1.4, -1.9]]}],
+        "arena": {"x": [-3.0, 3.0], "y": [-3.0, 3.0]},
+        "safety": safety,
+        "simulation": {"dt": 0.01, "duration": 10.0},
+    }
+    d.update(extra or {})
+    return scenario_from_dict(d)
+
+
+@pytest.fixture(scope="module")
+def crossing_runs():
+    out = {}
+    for kind in ("none", "cbf"):
+        b = build(_crossing({"kind": kind}))
+        traj, _ = simulate_built(b)
+        out[kind] = (b, traj)
+    return out
+
+
+def test_unfiltered_crossing_comes_close_and_the_filter_keeps_every_barrier(crossing_runs):
+    b0, t0 = crossing_runs["none"]
+    b1, t1 = crossing_runs["cbf"]
+    rho = b1.scene.radius
+    raw = pair_clearances(np.asarray(t0.plant)[..., :2], rho).min()
+    assert raw < 0  # without the filter two bodies touch
+    pl = jnp.asarray(t1.plant)
+    safety, L = b1.system.controller.safety, b1.system.robots.L
+    h = jax.jit(jax.vmap(lambda p: safety.barriers(_lookahead(p, L))))(pl)
+    assert float(jnp.min(h)) >= -1e-6  # h(x(t)) >= 0: every pair, obstacle and wall
+    p = np.asarray(t1.plant)[..., :2]
+    clear = min(pair_clearances(p, rho).min(), obstacle_clearances(p, b1.scene).min(),
+                wall_clearances(p, b1.scene).min())
+    assert clear >= float(b1.system.controller.safety.margin) - 1e-6
+    m = metrics_of(b1, t1)
+    assert m["shape_error"] < 0.02 and m["settling_time_s"] is not None
+    assert float(np.sum(t1.cstate.infeasible)) == 0.0
+
+
+def test_kinematic_form_filters_the_velocity_command():
+    s = _crossing({"kind": "cbf", "form": "kinematic", "gamma": 2.0}, controller="kinematic",
+                  extra={"simulation": {"dt": 0.02, "duration": 8.0, "loop": "sampled",
+                                        "substeps": 2}})
+    b = build(s)
+    traj, _ = simulate_built(b)
+    p = np.asarray(traj.plant)[..., :2]
+    assert pair_clearances(p, b.scene.radius).min() > 0
+    assert np.max(np.asarray(traj.aux["safety_correction"])) > 0  # it acted
+
+
+@pytest.mark.parametrize("patch, words", [
+    ({"robots": {"count": 2, "poses": [[0, 0, 0], [0.05, 0, 0]]}}, "overlap at the start"),
+    ({"robots": {"count": 2, "radius": -0.1, "poses": [[0, 0, 0], [1, 0, 0]]}}, "radius"),
+    ({"obstacles": [{"kind": "circle", "center": [0.0, 0.0], "radius": 0.5}]}, "covers robot 1"),
+    ({"obstacles": [{"kind": "circle", "center": [1.0, 0.0], "radius": 0.1}]},
+     "covers the formation's target point"),
+    ({"obstacles": [{"kind": "polygon", "vertices": [[0, 5], [2, 5], [1, 6], [1, 5.5]]}]},
+     "convex"),
+    ({"arena": {"x": [0.5, 3.0], "y": [-3.0, 3.0]}}, "not inside the arena"),
+    ({"safety": {"kind": "cbf", "form": "kinematic"}}, "needs controller.kind = 'kinematic'"),
+])
+def test_bad_scenes_are_refused_in_one_line(patch, words):
+    d = {"robots": {"count": 2, "poses": [[0, 0, 0], [1.5, 0, 0]]},
+         "formation": {"shape": "points", "points": [[-1.0, 0.0], [1.0, 0.0]]}}
+    d.update(patch)
+    with pytest.raises(ScenarioError) as e:
+        scenario_from_dict(d)
+    msg = str(e.value)
+    assert words in msg and "\n" not in msg
+
+
+def test_obstacle_terms_gradient_and_rate_match_finite_differences():
+    s = _crossing({"kind": "none"}, extra={"obstacles": [
+        {"kind": "circle", "center": [2.0, 0.0], "radius": 0.3, "weight": 5.0,
+         "influence_m": 1.5},
+        {"kind": "polygon", "vertices": [[-2.0, -2.5], [-1.4, -2.5], [-1.4, -1.9]],
+         "weight": 3.0, "influence_m": 2.0}]})
+    form = build(s).system.formation
+    rng = np.random.default_rng(1)
+    z = jnp.asarray(rng.uniform(-1.5, 1.5, (6, 2)))
+    zd = jnp.asarray(rng.normal(size=(6, 2)))
+    assert float(form.obstacle_potential(z)) > 0  # some robot is inside an influence zone
+    f, fdot = jax.jit(form.gradient_rate)(z, zd)
+    eps = 1e-6
+    pot, grad = jax.jit(form.potential), jax.jit(form.gradient)
+    fd = np.zeros((6, 2))
+    for i in range(6):
+        for k in range(2):
+            e = jnp.zeros((6, 2)).at[i, k].set(eps)
+            fd[i, k] = (pot(z + e) - pot(z - e)) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(f), fd, rtol=1e-6, atol=1e-6)
+    rate = (grad(z + eps * zd) - grad(z - eps * zd)) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(fdot), np.asarray(rate), rtol=1e-5, atol=1e-5)
