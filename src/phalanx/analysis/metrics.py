@@ -101,7 +101,7 @@ def min_robot_distance(plant: np.ndarray) -> float:
 
 #: up to this many robots all pairs of a block of records are compared at once; above, a
 #: k-d tree per record finds the close pairs (no N x N array)
-_DENSE_MAX_N = 128
+_DENSE_MAX_N = 256
 #: elements per block of records in the pair and obstacle arrays (bounds their memory)
 _BLOCK = 1 << 20
 

@@ -455,7 +455,7 @@ class Formation(_Strict):
                 "length to first order); all pairwise distances hold it: use graph = "
                 "'complete', or kind = 'displacement'"
             )
-        r = rigidity.rigidity(kind, pts, edges, limit=6)
+        r = rigidity.rigidity(kind, pts, edges, limit=6 if self.graph == "edges" else 0)
         if r.rigid:
             return
         what = {
@@ -470,7 +470,7 @@ class Formation(_Strict):
             from phalanx.model.formations import knn_graph, weight_edges
 
             k = rigidity.smallest_rigid_knn(
-                kind, pts, lambda p, k: weight_edges(knn_graph(p, k)))
+                kind, pts, lambda p, k: weight_edges(knn_graph(p, k)), start=self.neighbors + 1)
             fix = f"use neighbors = {k} (or more)" if k is not None else "use more neighbors"
             raise ValueError(
                 f"formation.graph = 'knn' with neighbors = {self.neighbors} does not hold the "

@@ -51,8 +51,9 @@ import numpy as np
 Kind = Literal["distance", "bearing", "displacement"]
 KINDS = ("distance", "bearing", "displacement")
 
-#: largest swarm whose rigidity is checked before a run (an SVD of an (E, 2N) matrix)
-MAX_CHECKED_ROBOTS = 1000
+#: largest swarm whose rigidity is checked before a run (an SVD of an (E, 2N) matrix: about
+#: a second at 500 robots with 6 neighbours each on a loaded 2-core machine)
+MAX_CHECKED_ROBOTS = 500
 #: a singular value counts when above this times the largest (see the module docstring)
 RELATIVE_TOLERANCE = float(np.sqrt(np.finfo(float).eps))
 #: above this many robots the edges suggested are sought among each point's nearest targets
@@ -179,8 +180,15 @@ def numerical_rank(matrix) -> int:
     m = np.asarray(matrix, dtype=float)
     if m.size == 0:
         return 0
-    s = np.linalg.svd(m, compute_uv=False)
+    s = _svdvals(m)
     return int(np.sum(s > rank_tolerance(s))) if s.max() > 0 else 0
+
+
+def _svdvals(m: np.ndarray) -> np.ndarray:
+    # SciPy's divide-and-conquer SVD: several times faster than NumPy's on tall matrices
+    from scipy.linalg import svdvals
+
+    return svdvals(m, check_finite=False)
 
 
 def _incidence(e: np.ndarray, n: int) -> np.ndarray:
@@ -302,15 +310,16 @@ def rigidity(kind: Kind, points, edges, limit: int | None = None) -> Rigidity:
     rows = _rows(kind, p, e)
     scale = _scale(kind)
     needed = required_rank(kind, n)
-    if rows.size:
-        _, s, vt = np.linalg.svd(rows, full_matrices=False)
-        r = int(np.sum(s > rank_tolerance(s))) if s.max() > 0 else 0
-        basis = vt[:r]
-    else:
-        r, basis = 0, np.zeros((0, rows.shape[1]))
+    r = numerical_rank(rows)
     missing = (needed - scale * r) // scale
     suggested = []
     if missing > 0 and (limit is None or limit > 0):
+        if r:
+            from scipy.linalg import svd
+
+            basis = svd(rows, full_matrices=False, check_finite=False)[2][:r]
+        else:
+            basis = np.zeros((0, rows.shape[1]))
         want = missing if limit is None else min(missing, limit)
         cand = _candidates(p, e)
         chunk = 512
@@ -339,15 +348,22 @@ def missing_edges(kind: Kind, points, edges, limit: int | None = None) -> np.nda
     return rigidity(kind, points, edges, limit=limit).suggested
 
 
-def smallest_rigid_knn(kind: Kind, points, knn_edges) -> int | None:
-    """The smallest k for which ``knn_edges(points, k)`` is rigid for family ``kind``, or None
-    when no k < N is. ``knn_edges(points, k)`` gives the (E, 2) edges of the k-nearest graph;
-    its edges for k are among those for k + 1, so rigidity is monotone in k (bisection)."""
+def smallest_rigid_knn(kind: Kind, points, knn_edges, start: int = 1) -> int | None:
+    """The smallest k >= ``start`` for which ``knn_edges(points, k)`` is rigid for family
+    ``kind``, or None when no k < N is. ``knn_edges(points, k)`` gives the (E, 2) edges of
+    the k-nearest graph; its edges for k are among those for k + 1, so rigidity is monotone
+    in k: k = start, 2 start, 4 start, ... until one is rigid, then bisection (the small k,
+    the cheap ones, are tried first)."""
     p = np.asarray(points, dtype=float)
-    lo, hi = 1, p.shape[0] - 1
-    if hi < 1 or not is_rigid(kind, p, knn_edges(p, hi)):
+    n = p.shape[0]
+    lo = hi = max(int(start), 1)  # every k < lo is flexible; hi is the next k to try
+    if hi > n - 1:
         return None
-    while lo < hi:
+    while not is_rigid(kind, p, knn_edges(p, hi)):
+        if hi >= n - 1:
+            return None
+        lo, hi = hi + 1, min(2 * hi, n - 1)
+    while lo < hi:  # hi is rigid
         mid = (lo + hi) // 2
         if is_rigid(kind, p, knn_edges(p, mid)):
             hi = mid
