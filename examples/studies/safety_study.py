@@ -1,0 +1,134 @@
+"""The safety study: random starts x controllers x with and without the CBF filter, for
+TurtleBot3 Burger and GRITSbot swarms of 6 and 20 among obstacles.
+
+For every (robot, swarm size, controller, filter) group, ``--starts`` random starts (seeded
+0, 1, ...; bodies never overlap at the start) run as one batch, and the table reports:
+runs with a collision and the total contact events, the 5th percentile and the median of the
+minimum clearance [m], the settle rate, the median settling time of the settled runs [s],
+and the filter's infeasible steps (summed over runs and robots).
+
+Run (about 15 min on 2 cores with 200 starts)::
+
+    python examples/studies/safety_study.py --starts 200 --out out/safety_study
+
+It writes ``safety_study.md`` (the table) and ``safety_study.json`` (every group's figures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROBOTS = {
+    # preset: (scale of the scene [m], control period [s], RK4 plant sub-steps, duration [s])
+    "turtlebot3_burger": (1.0, 0.05, 5, 40.0),
+    "gritsbot": (0.4, 0.03333333333333333, 4, 30.0),
+}
+CONTROLLERS = ("kinematic", "pd_gradient", "fl_nominal", "fuzzy_smc", "adaptive_fuzzy_hinf")
+
+
+def scenario(preset: str, n: int, controller: str, safety: bool, seed: int) -> dict:
+    """The scenario table of one run."""
+    from phalanx.studies.compare import BUILTIN_CONTROLLERS
+
+    scale, dt, substeps, duration = ROBOTS[preset]
+    radius = scale * (1.0 if n <= 6 else 3.0)  # the polygon's circumradius: sides about 1 m x scale
+    box = scale * (2.0 if n <= 6 else 4.0)
+    ctrl = {k: v for k, v in BUILTIN_CONTROLLERS[controller].items() if not k.startswith("_")}
+    if controller == "kinematic":
+        ctrl["limits"] = preset
+    form = "kinematic" if controller == "kinematic" else "dynamic"
+    return {
+        "name": f"{preset}_{n}_{controller}_{'cbf' if safety else 'none'}_{seed}",
+        "robots": {"count": n, "preset": preset,
+                   "random": {"seed": seed, "x": [-box, box], "y": [-box, box]}},
+        "formation": {"shape": "polygon", "radius": radius},
+        "controller": ctrl,
+        "actuators": {"wheels": True},
+        "obstacles": [
+            {"kind": "circle", "center": [0.0, 0.0], "radius": 0.3 * scale},
+            {"kind": "polygon", "vertices": [[box * a, box * b] for a, b in
+                                             ((0.55, -0.85), (0.8, -0.85), (0.8, -0.6))]},
+        ],
+        "arena": {"x": [-box - 1.5 * scale, box + 1.5 * scale],
+                  "y": [-box - 1.5 * scale, box + 1.5 * scale]},
+        "safety": {"kind": "cbf", "form": form} if safety else {"kind": "none"},
+        "simulation": {"loop": "sampled", "dt": dt, "substeps": substeps,
+                       "duration": duration, "record_every": 2},
+        "outputs": {"plots": False, "report": False},
+    }
+
+
+def group(preset, n, controller, safety, starts) -> dict:
+    from phalanx.config.scenario import build, scenario_from_dict
+    from phalanx.studies.batch import run_batch
+
+    builts = [build(scenario_from_dict(scenario(preset, n, controller, safety, s)))
+              for s in range(starts)]
+    t0 = time.perf_counter()
+    res = run_batch(builts)
+    ms = res.metrics
+    clear = np.array([m["min_clearance"] for m in ms], float)
+    settled = [m["settling_time_s"] for m in ms if m["settling_time_s"] is not None
+               and not m.get("diverged")]
+    return {
+        "robot": preset, "n": n, "controller": controller, "filter": "cbf" if safety else "none",
+        "runs": len(ms),
+        "runs_with_collision": int(sum(m["collisions"] > 0 for m in ms)),
+        "collisions": int(sum(m["collisions"] for m in ms)),
+        "min_clearance_p5": float(np.nanpercentile(clear, 5)),
+        "min_clearance_median": float(np.nanmedian(clear)),
+        "settle_rate": len(settled) / len(ms),
+        "settling_time_median_s": float(np.median(settled)) if settled else None,
+        "diverged": int(sum(bool(m.get("diverged")) for m in ms)),
+        "infeasible_steps": float(sum(m.get("safety_infeasible_steps") or 0 for m in ms)),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def table(rows) -> str:
+    head = ("| robot | N | controller | filter | runs with a collision | contacts | "
+            "min clearance p5 / median [m] | settled | median settling [s] | infeasible steps |")
+    out = [head, "|" + "---|" * 10]
+    for r in rows:
+        ts = "–" if r["settling_time_median_s"] is None else f"{r['settling_time_median_s']:.1f}"
+        out.append(
+            f"| {r['robot']} | {r['n']} | {r['controller']} | {r['filter']} | "
+            f"{r['runs_with_collision']}/{r['runs']} | {r['collisions']} | "
+            f"{r['min_clearance_p5']:.3f} / {r['min_clearance_median']:.3f} | "
+            f"{100 * r['settle_rate']:.0f} % | {ts} | {r['infeasible_steps']:.0f} |")
+    return "\n".join(out) + "\n"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--starts", type=int, default=200, help="random starts per group")
+    ap.add_argument("--out", default="out/safety_study", help="output folder")
+    ap.add_argument("--robots", default=",".join(ROBOTS), help="presets, comma-separated")
+    ap.add_argument("--sizes", default="6,20", help="swarm sizes, comma-separated")
+    ap.add_argument("--controllers", default=",".join(CONTROLLERS))
+    args = ap.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for preset in args.robots.split(","):
+        for n in (int(x) for x in args.sizes.split(",")):
+            for controller in args.controllers.split(","):
+                for safety in (False, True):
+                    r = group(preset, n, controller, safety, args.starts)
+                    rows.append(r)
+                    print(table([r]).splitlines()[-1], flush=True)
+                    (out / "safety_study.json").write_text(json.dumps(rows, indent=1))
+    (out / "safety_study.md").write_text(table(rows))
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()
