@@ -3,6 +3,8 @@ safe; the scene's bad input."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -266,3 +268,18 @@ def test_obstacle_terms_gradient_and_rate_match_finite_differences():
     np.testing.assert_allclose(np.asarray(f), fd, rtol=1e-6, atol=1e-6)
     rate = (grad(z + eps * zd) - grad(z - eps * zd)) / (2 * eps)
     np.testing.assert_allclose(np.asarray(fdot), np.asarray(rate), rtol=1e-5, atol=1e-5)
+
+
+def test_a_run_with_weighted_obstacles_writes_its_results(tmp_path, capsys):
+    from conftest import cli
+
+    text = (Path(__file__).resolve().parents[1] / "examples" / "safety"
+            / "crossing_cbf.toml").read_text()
+    text = text.replace("radius = 0.3\n", "radius = 0.3\nweight = 2.0\ninfluence_m = 0.6\n")
+    text = text.replace("duration = 12.0", "duration = 1.0") + "\n[outputs]\nplots = false\n"
+    text += "report = false\n"
+    f = tmp_path / "w.toml"
+    f.write_text(text)
+    code, out, err = cli(capsys, "run", f, "-o", tmp_path / "out", "--quiet")
+    assert code == 0, err
+    assert (tmp_path / "out" / "result.nc").exists()

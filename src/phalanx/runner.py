@@ -36,14 +36,19 @@ def metrics_of(built: BuiltRun, traj, *, extra: bool = True) -> dict:
     Returns
     -------
     dict
-        Metric name -> value, as in ``metrics.json`` (see :mod:`phalanx.analysis.metrics`).
+        Metric name -> value, as in ``metrics.json`` (see :mod:`phalanx.analysis.metrics`):
+        the wheel ratios against each robot's own preset, and for a formation whose target
+        changes in time (``segment_pairs``, ``start_times``) the ``segments`` entries.
     """
     from phalanx.analysis.metrics import compute_metrics, extra_metrics
-    from phalanx.model.robots import PRESETS
 
     nv = max(int(traj.n_valid), 1)
     cfg = built.cfg
     scene = getattr(built, "scene", None)
+    formation = built.system.formation
+    schedule = None
+    if hasattr(formation, "segment_pairs"):  # a target that changes in time: per segment
+        schedule = list(zip(formation.start_times(), formation.segment_pairs(), strict=True))
     m = compute_metrics(
         np.asarray(traj.t)[:nv],
         np.asarray(traj.plant)[:nv],
@@ -60,8 +65,10 @@ def metrics_of(built: BuiltRun, traj, *, extra: bool = True) -> dict:
         system=built.system,
         target_points=built.target_points,
         scene=scene if scene is not None else built.scenario.scene(),
-        preset=PRESETS[built.scenario.robots.preset or "paper"],
+        preset=built.scenario.robots.presets(),
         cstate=traj.cstate,
+        schedule=schedule,
+        end_s=built.scenario.simulation.duration,
     )
     if extra:
         m.update(extra_metrics(built.scenario.controller_config().kind, built, traj))

@@ -8,6 +8,16 @@ Keys written to ``metrics.json`` (all SI units):
   which fix the shape up to translation only; :func:`shape_error_series`).
 - ``settling_time_s``: the first time after which the shape error stays below 2 % of
   the formation's largest target distance (``None`` when it never does) [s].
+- ``segments`` (only for a formation whose target changes in time,
+  :class:`phalanx.model.schedule.ScheduledFormation`): one entry per segment, in time
+  order, with ``start_s``, ``end_s`` [s] (the next segment's start, or the end of the
+  records), ``settling_threshold_m`` (2 % of the segment's largest target length),
+  ``settling_time_s`` (from the segment's start until its shape error, measured with the
+  segment's own pairs over its records, stays below the threshold; ``None`` when it does
+  not by the segment's end) and ``shape_error`` (at the segment's last record) [m]; both
+  ``None`` for a segment without records. ``shape_error``, ``settling_threshold_m`` and
+  ``settling_time_s`` of the run are then the last segment's (its settling time counted
+  from t = 0: its ``start_s`` plus its own).
 - ``min_distance``: the smallest distance between two robot centres over the run [m].
 - ``peak_force``, ``peak_torque``: largest |F| [N] and |tau| [N m] reaching the plant.
 - ``control_effort``: int |u|^2 dt summed over robots (trapezoid on the record grid).
@@ -28,9 +38,11 @@ the look-ahead point; clearances as in :mod:`phalanx.model.scene`):
   walls together; negative: an overlap that deep; ``null`` when there is nothing to hit
   (one robot, no obstacle, no arena).
 - ``peak_wheel_speed_ratio``: the largest |w_R|, |w_L| over ``max_wheel_speed`` of the
-  robot preset [1] (wheel speeds of the plant's v, omega); ``peak_wheel_torque_ratio``:
-  the largest |tau_R|, |tau_L| of the input reaching the plant over ``max_wheel_torque``
-  [1]. Above 1: past the limit. ``null`` for a preset without wheels or that limit.
+  robot's preset [1] (wheel speeds of the plant's v, omega, with each robot's own wheel
+  geometry); ``peak_wheel_torque_ratio``: the largest |tau_R|, |tau_L| of the input
+  reaching the plant over ``max_wheel_torque`` [1]; the largest over the robots, each
+  against its own preset's limits (a team may mix presets). Above 1: past the limit.
+  ``null`` when no robot's preset has wheels or that limit.
 - ``safety_infeasible_steps``: steps in which the safety filter could not meet all its
   constraints [count] (its controller state's ``infeasible`` counter; 0 without a filter).
 
@@ -90,6 +102,56 @@ def settling_time(t: np.ndarray, err: np.ndarray, threshold: float) -> float | N
         return float(t[0])
     k = above[-1] + 1
     return None if k >= len(t) else float(t[k])
+
+
+def segment_metrics(t: np.ndarray, z: np.ndarray, schedule, end_s: float) -> list[dict]:
+    """The ``segments`` entries (module docstring) of a run whose target changes in time.
+
+    Parameters
+    ----------
+    t : ndarray
+        Record times (R,) [s].
+    z : ndarray
+        Look-ahead points (R, N, 2) [m].
+    schedule : sequence
+        ``(start [s], pairs)`` of every segment in time order, the first starting at 0;
+        ``pairs`` as :func:`shape_error_series` takes them.
+    end_s : float
+        The end of the last segment [s].
+
+    Returns
+    -------
+    list of dict
+        ``start_s``, ``end_s``, ``settling_threshold_m``, ``settling_time_s`` (from the
+        segment's start) and ``shape_error`` per segment. A record within round-off of a
+        start belongs to the segment that starts there, as in the simulation
+        (:data:`phalanx.model.schedule.SWITCH_RTOL`).
+    """
+    from phalanx.model.schedule import SWITCH_RTOL
+
+    t = np.asarray(t)
+    eps = np.finfo(t.dtype if np.issubdtype(t.dtype, np.floating) else float).eps
+    starts = [float(s) for s, _ in schedule]
+    out = []
+    for k, (start, pairs) in enumerate(schedule):
+        end = starts[k + 1] if k + 1 < len(starts) else float(end_s)
+
+        def reached(x):
+            return t + SWITCH_RTOL * eps * np.maximum(1.0, np.abs(t)) >= x
+
+        sel = reached(start) & (~reached(end) if k + 1 < len(starts) else True)
+        largest = float(np.max(target_lengths(pairs))) if len(pairs[2]) else 1.0
+        threshold = SETTLING_FRACTION * largest
+        entry = {"start_s": float(start), "end_s": end, "settling_threshold_m": threshold,
+                 "settling_time_s": None, "shape_error": None}
+        if np.any(sel):
+            ts = t[sel].astype(float)
+            err = shape_error_series(z[sel], pairs)
+            settled = settling_time(ts - start, err, threshold)
+            entry["settling_time_s"] = None if settled is None else max(0.0, settled)
+            entry["shape_error"] = float(err[-1])
+        out.append(entry)
+    return out
 
 
 def min_robot_distance(plant: np.ndarray) -> float:
@@ -225,14 +287,26 @@ def scene_contacts(xy: np.ndarray, scene) -> tuple[int, float]:
     return events, float(c_min)
 
 
-def wheel_limit_ratios(plant: np.ndarray, u: np.ndarray, preset) -> tuple[float | None,
-                                                                         float | None]:
-    """The largest |wheel speed| over the speed limit and |wheel torque| over the torque
-    limit, over every robot, wheel and record.
+def _robot_presets(preset, n: int) -> list:
+    """(N,) presets from one preset (or None) for all or a sequence of one per robot."""
+    if preset is None or not isinstance(preset, (list, tuple)) or hasattr(preset, "_fields"):
+        return [preset] * n
+    if len(preset) != n:
+        raise ValueError(f"{len(preset)} presets for {n} robots: give one or one per robot")
+    return list(preset)
 
-    Wheel speeds ``w_R,L = (v +- omega W / 2) / R`` of the plant's (v, omega), wheel torques
-    ``tau_R,L = (F R +- 2 tau R / W) / 2`` of the input (F, tau) reaching the plant
-    (:func:`phalanx.model.actuators.wheel_speeds`, :func:`~phalanx.model.actuators.wheel_torques`).
+
+def wheel_limit_ratios_by_robot(plant: np.ndarray, u: np.ndarray, preset
+                                ) -> tuple[np.ndarray, np.ndarray]:
+    """Each robot's largest |wheel speed| over its speed limit and |wheel torque| over its
+    torque limit, over its two wheels and every record, (N,) each (NaN for a robot whose
+    preset has no wheel geometry or that limit).
+
+    Wheel speeds ``w_R,L = (v +- omega W_i / 2) / R_i`` of the plant's (v, omega), wheel
+    torques ``tau_R,L = (F R_i +- 2 tau R_i / W_i) / 2`` of the input (F, tau) reaching the
+    plant (:func:`phalanx.model.actuators.wheel_speeds`,
+    :func:`~phalanx.model.actuators.wheel_torques`), with robot i's own wheel radius R_i,
+    track W_i and limits.
 
     Parameters
     ----------
@@ -240,29 +314,64 @@ def wheel_limit_ratios(plant: np.ndarray, u: np.ndarray, preset) -> tuple[float 
         Plant states (R, N, 5).
     u : ndarray
         Inputs reaching the plant (R, N, 2): F [N], tau [N m].
-    preset : phalanx.model.robots.RobotPreset or None
-        The robots' preset: ``wheel_radius`` R [m], ``track`` W [m], ``max_wheel_speed``
-        [rad/s], ``max_wheel_torque`` [N m].
+    preset : RobotPreset, sequence of RobotPreset or None
+        One preset for every robot, or one per robot (a heterogeneous team):
+        ``wheel_radius`` R [m], ``track`` W [m], ``max_wheel_speed`` [rad/s],
+        ``max_wheel_torque`` [N m]; None: no wheels.
 
     Returns
     -------
     tuple
-        ``(speed ratio, torque ratio)``, each None without wheel geometry or that limit.
+        ``(speed ratios (N,), torque ratios (N,))`` [1].
     """
-    if preset is None or not preset.wheel_radius or not preset.track:
-        return None, None
     from phalanx.model.actuators import wheel_speeds, wheel_torques
 
-    R, W = float(preset.wheel_radius), float(preset.track)
     plant, u = np.asarray(plant, float), np.asarray(u, float)
-    speed = torque = None
-    if preset.max_wheel_speed and plant.size:
-        w = np.asarray(wheel_speeds(plant[..., 3], plant[..., 4], R, W))
-        speed = float(np.max(np.abs(w))) / float(preset.max_wheel_speed)
-    if preset.max_wheel_torque and u.size:
-        tw = np.asarray(wheel_torques(u, R, W))
-        torque = float(np.max(np.abs(tw))) / float(preset.max_wheel_torque)
+    n = plant.shape[1]
+    presets = _robot_presets(preset, n)
+    speed, torque = np.full(n, np.nan), np.full(n, np.nan)
+    for i, p in enumerate(presets):
+        if p is None or not p.wheel_radius or not p.track:
+            continue
+        R, W = float(p.wheel_radius), float(p.track)
+        if p.max_wheel_speed and plant.shape[0]:
+            w = np.asarray(wheel_speeds(plant[:, i, 3], plant[:, i, 4], R, W))
+            speed[i] = float(np.max(np.abs(w))) / float(p.max_wheel_speed)
+        if p.max_wheel_torque and u.shape[0]:
+            tw = np.asarray(wheel_torques(u[:, i], R, W))
+            torque[i] = float(np.max(np.abs(tw))) / float(p.max_wheel_torque)
     return speed, torque
+
+
+def wheel_limit_ratios(plant: np.ndarray, u: np.ndarray, preset) -> tuple[float | None,
+                                                                         float | None]:
+    """The largest |wheel speed| over the speed limit and |wheel torque| over the torque
+    limit, over every robot (each against its own preset's limits), wheel and record.
+
+    Parameters
+    ----------
+    plant : ndarray
+        Plant states (R, N, 5).
+    u : ndarray
+        Inputs reaching the plant (R, N, 2): F [N], tau [N m].
+    preset : RobotPreset, sequence of RobotPreset or None
+        The robots' preset, or one per robot (:func:`wheel_limit_ratios_by_robot`).
+
+    Returns
+    -------
+    tuple
+        ``(speed ratio, torque ratio)``, each None where no robot has wheel geometry and
+        that limit.
+    """
+    plant = np.asarray(plant, float)
+    if plant.ndim != 3 or plant.shape[1] == 0:
+        return None, None
+    speed, torque = wheel_limit_ratios_by_robot(plant, u, preset)
+
+    def peak(r):
+        return None if np.all(np.isnan(r)) else float(np.nanmax(r))
+
+    return peak(speed), peak(torque)
 
 
 def infeasible_steps(cstate) -> float:
@@ -286,8 +395,9 @@ def safety_metrics(plant: np.ndarray, u: np.ndarray, scene, preset=None, cstate=
         Inputs reaching the plant (R, N, 2).
     scene : phalanx.model.scene.Scene
         Body radii (N,) [m], obstacles, arena.
-    preset : phalanx.model.robots.RobotPreset or None
-        For the wheel ratios (:func:`wheel_limit_ratios`); None: no wheels.
+    preset : phalanx.model.robots.RobotPreset, sequence of them, or None
+        For the wheel ratios (:func:`wheel_limit_ratios`): one for all or one per robot;
+        None: no wheels.
     cstate : object or None
         The controller state at the end of the run (:func:`infeasible_steps`).
 
@@ -603,6 +713,8 @@ def compute_metrics(
     scene=None,
     preset=None,
     cstate=None,
+    schedule=None,
+    end_s: float | None = None,
 ) -> dict:
     """The metrics dictionary of one run (valid records only; keys in the module docstring).
 
@@ -636,10 +748,18 @@ def compute_metrics(
     scene : phalanx.model.scene.Scene or None
         The run's bodies, obstacles and arena: with it the safety keys are added
         (:func:`safety_metrics`); None: they are left out.
-    preset : phalanx.model.robots.RobotPreset or None
-        The robots' preset, for the wheel ratios (with ``scene``).
+    preset : phalanx.model.robots.RobotPreset, sequence of them, or None
+        The robots' preset, or one per robot, for the wheel ratios (with ``scene``).
     cstate : object or None
         The controller state at the end, for ``safety_infeasible_steps`` (with ``scene``).
+    schedule : sequence or None
+        For a formation whose target changes in time: ``(start [s], pairs)`` of every
+        segment in time order (``start_times()`` and ``segment_pairs()`` of a
+        :class:`~phalanx.model.schedule.ScheduledFormation`); adds ``segments`` and makes
+        the run's shape keys the last segment's (module docstring). None: one target.
+    end_s : float or None
+        The end of the run [s], the last segment's ``end_s`` (default: the last record's
+        time).
 
     Returns
     -------
@@ -664,6 +784,14 @@ def compute_metrics(
         "control_effort": effort,
         "centroid_drift": float(np.linalg.norm(z[-1].mean(0) - z[0].mean(0))),
     }
+    if schedule is not None and len(schedule) > 1:
+        segs = segment_metrics(t, z, schedule, float(t[-1]) if end_s is None else end_s)
+        last = segs[-1]
+        m["segments"] = segs
+        m["shape_error"] = float("nan") if last["shape_error"] is None else last["shape_error"]
+        m["settling_threshold_m"] = last["settling_threshold_m"]
+        m["settling_time_s"] = (None if last["settling_time_s"] is None
+                                else last["start_s"] + last["settling_time_s"])
     if scene is not None:
         m.update(safety_metrics(plant, u, scene, preset, cstate))
     else:

@@ -24,7 +24,6 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
-    field_validator,
     model_validator,
 )
 
@@ -69,6 +68,15 @@ def _per_robot(value, n: int, name: str) -> np.ndarray:  # checked by validation
     return a
 
 
+def _shown(v) -> str:
+    """A setting as a scenario file writes it: 'text', [1, 2], 0.5."""
+    if isinstance(v, str):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_shown(x) for x in v) + "]"
+    return "none" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
+
+
 class RandomStart(_Strict):
     """Seeded uniform draw of initial positions (robot centres) and headings."""
 
@@ -89,27 +97,32 @@ class RandomStart(_Strict):
         return self
 
 
+def _preset_name(v: str) -> str:
+    from phalanx.model.robots import PRESETS
+
+    if v not in PRESETS:
+        raise ValueError(f"unknown robot preset: use one of {', '.join(PRESETS)}")
+    return v
+
+
+PresetName = Annotated[str, Field(strict=True), AfterValidator(_preset_name)]
+"""A robot preset's name (:data:`phalanx.model.robots.PRESETS`)."""
+
+
 class Robots(_Strict):
-    """The swarm. m [kg], J [kg m^2], L [m], radius [m] (the body, a disc about the wheel-axle
-    centre; default the preset's): one value for all or one per robot."""
+    """The swarm. preset: one robot preset for all or one per robot (a heterogeneous
+    team, e.g. three ``turtlebot3_burger`` and three ``epuck``); m [kg], J [kg m^2], L [m],
+    radius [m] (the body, a disc about the wheel-axle centre): one value for all or one per
+    robot, by default each robot's preset's."""
 
     count: Annotated[int, Field(ge=1, le=1_000_000, strict=True)]
-    preset: str | None = None
+    preset: PresetName | list[PresetName] | None = None
     m: PositiveFloat | list[PositiveFloat] | None = None
     J: PositiveFloat | list[PositiveFloat] | None = None
     L: PositiveFloat | list[PositiveFloat] | None = None
     radius: PositiveFloat | list[PositiveFloat] | None = None
     poses: list[tuple[FiniteFloat, FiniteFloat, FiniteFloat]] | None = None
     random: RandomStart | None = None
-
-    @field_validator("preset")
-    @classmethod
-    def _preset(cls, v):
-        from phalanx.model.robots import PRESETS
-
-        if v is not None and v not in PRESETS:
-            raise ValueError(f"unknown robot preset: use one of {', '.join(PRESETS)}")
-        return v
 
     @model_validator(mode="after")
     def _start(self):
@@ -124,6 +137,11 @@ class Robots(_Strict):
                 f"robots.poses has {len(self.poses)} poses for robots.count = {self.count}: "
                 "give one pose per robot"
             )
+        if isinstance(self.preset, list) and len(self.preset) != self.count:
+            raise ValueError(
+                f"robots.preset has {len(self.preset)} names for robots.count = {self.count}: "
+                f"give one preset for all or {self.count}, one per robot"
+            )
         for name in ("m", "J", "L", "radius"):
             v = getattr(self, name)
             if isinstance(v, list) and len(v) != self.count:
@@ -133,23 +151,36 @@ class Robots(_Strict):
                 )
         return self
 
-    def parameters(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def preset_names(self) -> list[str]:
+        """(N,) each robot's preset name (``paper`` where none is given)."""
+        if isinstance(self.preset, list):
+            return list(self.preset)
+        return [self.preset or "paper"] * self.count
+
+    def presets(self) -> list:
+        """(N,) each robot's :class:`~phalanx.model.robots.RobotPreset`."""
         from phalanx.model.robots import PRESETS
 
-        p = PRESETS[self.preset or "paper"]
-        n = self.count
-        m = _per_robot(self.m if self.m is not None else p.m, n, "robots.m")
-        J = _per_robot(self.J if self.J is not None else p.J, n, "robots.J")
-        L = _per_robot(self.L if self.L is not None else p.L, n, "robots.L")
-        return m, J, L
+        if not isinstance(self.preset, list):  # one preset: one lookup
+            return [PRESETS[self.preset or "paper"]] * self.count
+        return [PRESETS[name] for name in self.preset]
+
+    def _from_presets(self, name: str) -> np.ndarray:
+        """(N,) robots.<name> as given, else each robot's preset's value."""
+        given = getattr(self, name)
+        if given is not None:
+            return _per_robot(given, self.count, f"robots.{name}")
+        if not isinstance(self.preset, list):
+            return _per_robot(getattr(self.presets()[0], name), self.count, f"robots.{name}")
+        return np.asarray([getattr(p, name) for p in self.presets()], dtype=float)
+
+    def parameters(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(m, J, L), each (N,): mass [kg], inertia [kg m^2], look-ahead distance [m]."""
+        return self._from_presets("m"), self._from_presets("J"), self._from_presets("L")
 
     def radii(self) -> np.ndarray:
         """(N,) body radii [m]."""
-        from phalanx.model.robots import PRESETS
-
-        p = PRESETS[self.preset or "paper"]
-        return _per_robot(self.radius if self.radius is not None else p.radius, self.count,
-                          "robots.radius")
+        return self._from_presets("radius")
 
     def initial_poses(self, scene=None) -> np.ndarray:
         """(N, 3) start poses (x, y, theta) [m, m, rad]. A random draw is redrawn where bodies
@@ -189,6 +220,44 @@ class Robots(_Strict):
 
 
 SHAPES = ("hexagon", "polygon", "line", "points", "distances")
+ShapeName = Literal["hexagon", "polygon", "line", "points", "distances"]
+FamilyName = Literal["distance", "displacement", "bearing"]
+GraphName = Literal["complete", "knn", "edges"]
+EdgeList = list[list[Annotated[int, Field(strict=True)]]]
+
+#: keys of a schedule entry that must be the base formation's (one structure for all)
+_STRUCTURE_KEYS = ("kind", "graph", "edges", "scale_edge")
+
+
+def _segment_time(v: float) -> float:
+    if not v > 0:
+        raise ValueError(
+            "a schedule entry starts after t = 0 (the base [formation] is the target from "
+            "t = 0): give a time > 0"
+        )
+    return v
+
+
+class FormationSegment(_Strict):
+    """One entry of ``[[formation.schedule]]``: from ``time`` [s] on (0 < time < the
+    run's duration, after the entry before), the target is the base ``[formation]`` with
+    this entry's keys in place of its own (any key of ``[formation]``; ``kind``, ``graph``,
+    ``edges`` and ``scale_edge`` as the base's: every segment has one structure)."""
+
+    time: Annotated[float, Field(allow_inf_nan=False, strict=True), AfterValidator(_segment_time)]
+    shape: ShapeName | None = None
+    radius: PositiveFloat | None = None
+    spacing: PositiveFloat | None = None
+    points: list[tuple[FiniteFloat, FiniteFloat]] | None = None
+    distances: list[list[NonNegFloat]] | None = None
+    distance_mode: Literal["squared", "literal"] | None = None
+    graph: GraphName | None = None
+    neighbors: Count | None = None
+    edges: EdgeList | None = None
+    global_weight: NonNegFloat | None = None
+    global_targets: NonNegFloat | list[NonNegFloat] | None = None
+    kind: FamilyName | None = None
+    scale_edge: list[Annotated[int, Field(strict=True)]] | None = None
 
 
 class Formation(_Strict):
@@ -214,9 +283,14 @@ class Formation(_Strict):
     targets are refused, as none is infinitesimally rigid), bearing rigidity (rank 2N - 3,
     every graph; collinear targets are refused) and connectivity for displacement targets.
     Swarms of more than :data:`phalanx.model.rigidity.MAX_CHECKED_ROBOTS` are not checked.
+
+    schedule: shape switching (:class:`FormationSegment`, ``[[formation.schedule]]``): the
+    base formation is the target from t = 0, each entry from its ``time`` on; every segment
+    is checked as a formation of its own and built with the base's structure
+    (:class:`phalanx.model.schedule.ScheduledFormation`).
     """
 
-    shape: Literal["hexagon", "polygon", "line", "points", "distances"] = "hexagon"
+    shape: ShapeName = "hexagon"
     radius: PositiveFloat = 1.0
     spacing: PositiveFloat = 1.0
     points: list[tuple[FiniteFloat, FiniteFloat]] | None = None
@@ -227,8 +301,9 @@ class Formation(_Strict):
     edges: list[list[Annotated[int, Field(strict=True)]]] | None = None
     global_weight: NonNegFloat = 0.0
     global_targets: NonNegFloat | list[NonNegFloat] = 0.0
-    kind: Literal["distance", "displacement", "bearing"] = "distance"
+    kind: FamilyName = "distance"
     scale_edge: list[Annotated[int, Field(strict=True)]] | None = None
+    schedule: list[FormationSegment] | None = None
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -287,7 +362,41 @@ class Formation(_Strict):
                 "graph = 'complete' or give formation.points"
             )
         self._family_keys()
+        self.segments()  # every schedule entry is a formation of its own
         return self
+
+    def segments(self) -> list[tuple[float, Formation]]:
+        """(start time [s], formation) of every segment in time order: (0, this formation
+        without its schedule), then each schedule entry's, the base's keys with the entry's
+        in their place. ValueError (one line naming the entry) where an entry is out of
+        order, changes the structure or is no valid formation."""
+        base = {k: getattr(self, k) for k in self.model_fields_set if k != "schedule"}
+        out = [(0.0, self if not self.schedule else Formation.model_validate(base))]
+        for k, seg in enumerate(self.schedule or []):
+            where = f"formation.schedule[{k}]"
+            if k and seg.time <= self.schedule[k - 1].time:
+                raise ValueError(
+                    f"{where}.time = {seg.time:g} is not after formation.schedule[{k - 1}].time "
+                    f"= {self.schedule[k - 1].time:g}: list the entries in time order, each "
+                    "after the one before"
+                )
+            keys = {f: getattr(seg, f) for f in seg.model_fields_set if f != "time"}
+            for f in _STRUCTURE_KEYS:
+                if f in keys and keys[f] != getattr(self, f):
+                    raise ValueError(
+                        f"{where}.{f} = {_shown(keys[f])} but formation.{f} = "
+                        f"{_shown(getattr(self, f))}: every segment has the base formation's "
+                        f"kind, graph, edges and scale_edge (one structure): remove {where}.{f}"
+                    )
+            try:
+                merged = Formation.model_validate({**base, **keys})
+            except ValidationError as e:
+                raise ValueError(
+                    f"{where} (from t = {seg.time:g} s, the base [formation] with its keys): "
+                    f"{pydantic_one_line(e)}"
+                ) from None
+            out.append((float(seg.time), merged))
+        return out
 
     def _family_keys(self) -> None:
         """The checks of ``kind``, ``graph``, ``edges`` and ``scale_edge`` that need no robot
@@ -522,6 +631,15 @@ class Formation(_Strict):
             )
         if graph:
             self._check_graph(n)
+        if self.schedule:
+            for k, (t, seg) in enumerate(self.segments()[1:]):
+                try:
+                    seg.check(n, graph=graph)
+                except ValueError as e:
+                    raise ValueError(
+                        f"formation.schedule[{k}] (from t = {t:g} s, the base [formation] with "
+                        f"its keys): {e}"
+                    ) from None
 
     def target_points(self, n: int) -> np.ndarray | None:
         from phalanx.model.formations import regular_polygon
@@ -542,6 +660,43 @@ class Formation(_Strict):
         return None
 
     def build(self, n: int, dtype):
+        """(formation, target points (N, 2) [m] or None) for n robots: the base formation's
+        pytree, or with a schedule a :class:`~phalanx.model.schedule.ScheduledFormation` of
+        every segment (:meth:`build_segments`); the points are the base's."""
+        segments, pts = self.build_segments(n, dtype)
+        return self.stack_segments(segments, dtype), pts
+
+    def start_times(self) -> list[float]:
+        """(S,) the segments' start times [s]: 0, then each schedule entry's time."""
+        return [t for t, _ in self.segments()]
+
+    def segment_target_points(self, n: int) -> list[np.ndarray | None]:
+        """(S,) each segment's target points (N, 2) [m] (None for a distances table)."""
+        return [f.target_points(n) for _, f in self.segments()]
+
+    def build_segments(self, n: int, dtype) -> tuple[list, np.ndarray | None]:
+        """(every segment's formation pytree in time order, the base's target points)."""
+        if not self.schedule:
+            return [self._build_one(n, dtype)[0]], self.target_points(n)
+        built = [f._build_one(n, dtype) for _, f in self.segments()]
+        return [b[0] for b in built], built[0][1]
+
+    def stack_segments(self, segments: list, dtype):
+        """The one formation, or a :class:`~phalanx.model.schedule.ScheduledFormation` of
+        the segments (same structure, checked: ScenarioError, one line, otherwise)."""
+        if len(segments) == 1:
+            return segments[0]
+        from phalanx.model.schedule import ScheduleStructureError, scheduled_formation
+
+        try:
+            return scheduled_formation(segments, self.start_times(), dtype)
+        except ScheduleStructureError as e:
+            raise ScenarioError(
+                f"formation.schedule[{e.segment - 1}] cannot share the base formation's "
+                f"structure ({e}): give every segment the same robot count, kind and graph"
+            ) from None
+
+    def _build_one(self, n: int, dtype):
         from phalanx.model.formations import (
             bearing_formation,
             displacement_formation,
@@ -710,15 +865,27 @@ class Scenario(_Strict):
                         f"disturbances[{i}].robots[{k}] = {r} but there are {n} robots: "
                         f"use 1 ... {n}"
                     )
-        if self.actuators.wheels:
-            from phalanx.model.robots import PRESETS
-
-            p = PRESETS[self.robots.preset or "paper"]
-            if p.wheel_radius is None:
+        duration = self.simulation.duration
+        for k, seg in enumerate(self.formation.schedule or []):
+            if seg.time >= duration:
                 raise ValueError(
-                    "actuators.wheels = true needs a robot preset with wheel geometry, "
-                    f"not '{p.name}'"
+                    f"formation.schedule[{k}].time = {seg.time:g} is not before the end of the "
+                    f"run (simulation.duration = {duration:g} s): give a time below {duration:g} "
+                    "or a longer simulation.duration"
                 )
+        if self.actuators.wheels:
+            for i, p in enumerate(self.robots.presets()):
+                if p.wheel_radius is None:
+                    if not isinstance(self.robots.preset, list):
+                        raise ValueError(
+                            "actuators.wheels = true needs a robot preset with wheel geometry, "
+                            f"not '{p.name}'"
+                        )
+                    raise ValueError(
+                        f"actuators.wheels = true needs wheel geometry for every robot: robot "
+                        f"{i + 1} (robots.preset[{i}] = '{p.name}') has none: give it a preset "
+                        "with wheels or set wheels = false"
+                    )
         if self.safety.kind == "cbf" and self.safety.form == "kinematic":
             kind = self.controller.get("kind") if isinstance(self.controller, dict) else None
             if kind != "kinematic":
@@ -742,11 +909,18 @@ class Scenario(_Strict):
         """Refuse overlapping starts, covered starts or targets, starts outside the arena:
         ScenarioError, one line."""
         try:
-            targets = self.formation.target_points(self.robots.count)
-        except ScenarioError:
-            targets = None
+            targets = self.formation.segment_target_points(self.robots.count)
+        except (ScenarioError, ValueError):
+            targets = [None]
+        scene, starts = self.scene(), self.initial_poses()[:, :2]
         try:
-            check_scene(self.scene(), self.obstacles, self.initial_poses()[:, :2], targets)
+            for k, pts in enumerate(targets):
+                try:
+                    check_scene(scene, self.obstacles, starts, pts)
+                except ValueError as e:
+                    if k == 0 or "target point" not in str(e):
+                        raise
+                    raise ValueError(f"formation.schedule[{k - 1}]: {e}") from None
         except ValueError as e:
             msg = str(e)
             if self.robots.random is not None and "overlap at the start" in msg:
@@ -810,11 +984,11 @@ def estimate(s: Scenario, controller=None, record_every: int | None = None,
     Returns
     -------
     dict
-        ``memory_bytes`` (the simulation: the N x N formation arrays and RK4 copies of the
-        state; the records on the device and their host copies; the pairwise distances of
-        every record that the metrics compute, N (N - 1) / 2 per record), ``seconds`` (a low
-        estimate of the run's time), ``records`` and the parts ``simulation_bytes`` and
-        ``records_bytes`` (records and metrics).
+        ``memory_bytes`` (the simulation: the N x N formation arrays of every segment and
+        RK4 copies of the state; the records on the device and their host copies; the
+        pairwise distances of every record that the metrics compute, N (N - 1) / 2 per
+        record), ``seconds`` (a low estimate of the run's time), ``records`` and the parts
+        ``simulation_bytes`` and ``records_bytes`` (records and metrics).
     """
     if controller is None:
         controller = s.controller_config()
@@ -826,7 +1000,9 @@ def estimate(s: Scenario, controller=None, record_every: int | None = None,
     item = 8 if sim.dtype == "float64" else 4
     per_robot, per_pair = _controller_size(controller)
     copies = 8  # RK4: state, four stages, temporaries
-    simulation = item * (copies * (n * (5 + per_robot) + per_pair * n * n) + 9 * n * n)
+    segments = 1 + len(s.formation.schedule or [])  # each with its N x N formation arrays
+    simulation = item * (copies * (n * (5 + per_robot) + per_pair * n * n)
+                         + (6 + 3 * segments) * n * n)
     pairs = n * (n - 1) // 2
     recorded = records * n * _RECORD_FLOATS * (item + 3 * 8) + 48 * records * pairs
     stages = 4 * (sim.substeps if sim.loop == "sampled" else 1)
@@ -1034,7 +1210,7 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
     from phalanx.arrays import const, full, prng_key
     from phalanx.model.actuators import Actuators as ActuatorModel
     from phalanx.model.events import Disturbance, Failures
-    from phalanx.model.robots import PRESETS, RobotParams
+    from phalanx.model.robots import RobotParams
     from phalanx.model.sensing import sensing_from_snr
     from phalanx.sim.types import SimConfig, System
 
@@ -1045,12 +1221,19 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
     n = s.robots.count
     m, J, L = s.robots.parameters()
     robots = RobotParams(const(m, dtype), const(J, dtype), const(L, dtype))
+    obstacle_terms = any(o.weight > 0 for o in s.obstacles)
     if formation is None:
-        formation, pts = s.formation.build(n, dtype)
+        # every segment of a schedule gets the obstacle terms before the segments are stacked
+        segments, pts = s.formation.build_segments(n, dtype)
+        if obstacle_terms:
+            segments = [_with_obstacles(s, f, L, dtype) for f in segments]
+        formation = s.formation.stack_segments(segments, dtype)
     else:
         from phalanx.config.plugins import check_formation
 
         formation, pts = check_formation(formation, n, dtype), None
+        if obstacle_terms:
+            formation = _with_obstacles(s, formation, L, dtype)
     try:
         controller = s.controller_config().build(m_true=m, J_true=J, L=L, n=n, dtype=dtype)
     except ScenarioError:
@@ -1074,26 +1257,27 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
         else:
             dist["std"][idx] = vec
     a = s.actuators
-    p = PRESETS[s.robots.preset or "paper"]
+    presets = s.robots.presets()  # each robot's: wheel geometry and limits per robot
     inf = np.full(n, np.inf)
+
+    def wheel(field, off):
+        """(N,) each robot's preset value of field with wheels, else ``off``."""
+        return np.asarray([getattr(p, field) if (a.wheels and getattr(p, field)) else off
+                           for p in presets], dtype=float)
+
+    speed = wheel("max_wheel_speed", np.inf)
     act = ActuatorModel(
         force_limit=const(inf if a.force_limit is None else np.full(n, a.force_limit), dtype),
         torque_limit=const(inf if a.torque_limit is None else np.full(n, a.torque_limit), dtype),
         force_deadzone=full((n,), a.force_deadzone, dtype),
         torque_deadzone=full((n,), a.torque_deadzone, dtype),
-        wheel_radius=full((n,), p.wheel_radius if a.wheels else 0.0, dtype),
-        track=full((n,), p.track if a.wheels else 0.0, dtype),
-        wheel_torque_limit=full(
-            (n,), p.max_wheel_torque if (a.wheels and p.max_wheel_torque) else np.inf, dtype
-        ),
-        max_wheel_speed=(
-            full((n,), p.max_wheel_speed, dtype) if (a.wheels and p.max_wheel_speed) else None
-        ),
+        wheel_radius=const(wheel("wheel_radius", 0.0), dtype),
+        track=const(wheel("track", 0.0), dtype),
+        wheel_torque_limit=const(wheel("max_wheel_torque", np.inf), dtype),
+        max_wheel_speed=const(speed, dtype) if np.any(np.isfinite(speed)) else None,
     )
     if s.safety.kind == "cbf":
         controller = _safe(s, controller, act, m, J, L, dtype)
-    if any(o.weight > 0 for o in s.obstacles):
-        formation = _with_obstacles(s, formation, L, dtype)
     system = System(
         robots=robots,
         formation=formation,

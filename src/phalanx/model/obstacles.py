@@ -75,6 +75,11 @@ class WithObstacles:
     def shape_pairs(self):
         return self.base.shape_pairs()
 
+    @property
+    def target_distance(self):
+        """The base formation's target distances (N, N) [m]."""
+        return self.base.target_distance
+
 
 jax.tree_util.register_dataclass(
     WithObstacles, data_fields=["base", "reach", "circles", "polygons", "weights", "influence"],

@@ -28,6 +28,7 @@ from phalanx.model.sensing import (
     measure_with_draws,
     true_measurement,
 )
+from phalanx.sim._fast.lanes import NotLaneable
 from phalanx.sim._fast.rewrite import rewritten
 from phalanx.sim.rk4 import rk4_from_k1, rk4_from_k1_looped, rk4_step, tree_axpy
 from phalanx.sim.types import Features, SimConfig, System
@@ -112,12 +113,19 @@ def _measure(system: System, plant: Array, noise) -> Measurement:
     return measure(plant, system.robots.L, system.sensing, noise)
 
 
-def formation_terms(formation, z: Array, zdot: Array, layout: str = "single"):
+def formation_terms(formation, z: Array, zdot: Array, layout: str = "single", t=None):
     """(f, f'): the formation gradient and its rate at the measured z, zdot (N, 2) each.
 
-    In the lanes layout a formation's ``gradient_rate_pairwise`` (a form that vectorises
-    across a trailing batch axis) is used where it has one.
+    A formation whose target changes in time (``gradient_rate_at(t, z, zdot)``, e.g.
+    :class:`phalanx.model.schedule.ScheduledFormation`) is evaluated at time t [s]. In the
+    lanes layout a formation's ``gradient_rate_pairwise`` (a form that vectorises across a
+    trailing batch axis) is used where it has one; a time-dependent formation does not run
+    on lanes (:class:`~phalanx.sim._fast.lanes.NotLaneable`: the batch runs with vmap).
     """
+    if t is not None and hasattr(formation, "gradient_rate_at"):
+        if layout == "lanes":
+            raise NotLaneable("a time-dependent formation (gradient_rate_at) runs with vmap")
+        return formation.gradient_rate_at(t, z, zdot)
     if layout == "lanes" and hasattr(formation, "gradient_rate_pairwise"):
         return formation.gradient_rate_pairwise(z, zdot)
     return formation.gradient_rate(z, zdot)
@@ -127,7 +135,7 @@ def _command(system: System, mode: Mode, t, plant, cstate, noise):
     """Measure and compute the command: (u_cmd, u after the actuators, dcstate, aux)."""
     feats = mode.features
     meas = _measure(system, plant, noise)
-    f, fdot = formation_terms(system.formation, meas.z, meas.zdot, mode.layout)
+    f, fdot = formation_terms(system.formation, meas.z, meas.zdot, mode.layout, t)
     u_cmd, dcs, aux = system.controller.step(t, cstate, meas, Signals(f, fdot))
     u = apply_actuators(u_cmd, system.actuators, plant) if feats.actuators else u_cmd
     return u_cmd, u, dcs, aux
@@ -258,9 +266,13 @@ def advance(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, noise,
     return plant_n, cstate_n, rec
 
 
-def true_potential(system: System, plant):
-    """F(z) of the true look-ahead points of plant (N, 5)."""
-    return system.formation.potential(true_measurement(plant, system.robots.L).z)
+def true_potential(system: System, plant, t=None):
+    """F(z) of the true look-ahead points of plant (N, 5); at time t [s] (a scalar) for a
+    formation whose target changes in time (``potential_at(t, z)``)."""
+    z = true_measurement(plant, system.robots.L).z
+    if t is not None and hasattr(system.formation, "potential_at"):
+        return system.formation.potential_at(t, z)
+    return system.formation.potential(z)
 
 
 def initial_cstate(system: System, plant0: Array):

@@ -317,7 +317,8 @@ def _run(system: System, mode: Mode, cfg: SimConfig, carry: Carry, n_rec: int, l
     if random:  # the final state's record
         _, rec = step_recorded(carry, None)
         bufs = jax.tree.map(lambda b, r: b.at[n_rec].set(r), bufs, rec)
-    return carry, trajectory(bufs, carry, feats, record_potentials(system, bufs[1], mode))
+    return carry, trajectory(bufs, carry, feats,
+                             record_potentials(system, bufs[1], mode, bufs[0]))
 
 
 def trajectory(bufs, carry: Carry, feats: Features, potential: Array) -> Trajectory:
@@ -351,8 +352,13 @@ _POTENTIAL_LANES = 512
 _POTENTIAL_LANES_MAX_N = 64
 
 
-def record_potentials(system: System, plants: Array, mode: Mode) -> Array:
+def record_potentials(system: System, plants: Array, mode: Mode, times: Array | None = None
+                      ) -> Array:
     """F of every recorded state (R, N, 5) -> (R,), vectorised over chunks of records.
+
+    times: (R,) the records' times [s], for a formation whose target changes in time
+    (``potential_at``: each record's F is that of the target in force at its time); None:
+    the formation's ``potential``.
 
     Under vmap (batches): the records of all members at once. A single run on CPU, for
     small swarms, puts the records on lanes (:mod:`phalanx.sim._fast.lanes`), otherwise
@@ -360,45 +366,60 @@ def record_potentials(system: System, plants: Array, mode: Mode) -> Array:
     which XLA:CPU splits a kernel over threads).
     """
     R, n = plants.shape[0], plants.shape[1]
+    if times is None or not hasattr(system.formation, "potential_at"):
+        times = None
+        xs = plants
+    else:
+        xs = (plants, times)
+
+    def one(fn):
+        return (lambda p: fn(system, p)) if times is None else (lambda x: fn(system, *x))
+
     if mode.layout != "single":
         batch = int(max(1, min(R, (1 << 22) // max(1, n * n))))
         if batch >= R:
-            return jax.vmap(lambda p: field.true_potential(system, p))(plants)
-        return jax.lax.map(lambda p: field.true_potential(system, p), plants, batch_size=batch)
+            return jax.vmap(one(field.true_potential))(xs)
+        return jax.lax.map(one(field.true_potential), xs, batch_size=batch)
     fast = (rewritten(field.true_potential, "lanes", mode.fast_trig) if mode.rewrites
             else field.true_potential)
     if n <= _POTENTIAL_LANES_MAX_N and mode.lanes:
         try:
-            return _record_potentials_lanes(system, plants, fast)
+            return _record_potentials_lanes(system, xs, fast)
         except lanes.NotLaneable:  # a user potential with a primitive lanes have no rule for
             pass
     single = (rewritten(field.true_potential, "single", mode.fast_trig) if mode.rewrites
               else field.true_potential)
     batch = int(max(1, min(R, (1 << 15) // max(1, n * max(n, 8)))))
-    return _chunked(jax.vmap(lambda p: single(system, p)), plants, batch, plants.dtype)
+    return _chunked(jax.vmap(one(single)), xs, batch, plants.dtype)
 
 
-def _chunked(fn, xs: Array, batch: int, dtype) -> Array:
-    """fn over xs (R, ...) -> (R,), in a loop over chunks of ``batch`` along the first axis
-    (the last chunk shifted back to end at R)."""
-    R = xs.shape[0]
+def _chunked(fn, xs, batch: int, dtype) -> Array:
+    """fn over xs (R, ...) (an array or a tuple of arrays with leading axis R) -> (R,), in
+    a loop over chunks of ``batch`` along the first axis (the last chunk shifted back to
+    end at R)."""
+    R = jax.tree.leaves(xs)[0].shape[0]
     if batch >= R:
         return fn(xs)
 
     def chunk(i, out):
         start = jnp.minimum(i * batch, R - batch)
-        part = jax.lax.dynamic_slice_in_dim(xs, start, batch, 0)
+        part = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, batch, 0), xs)
         return jax.lax.dynamic_update_slice_in_dim(out, fn(part), start, 0)
 
     return jax.lax.fori_loop(0, -(-R // batch), chunk, jnp.zeros((R,), dtype))
 
 
-def _record_potentials_lanes(system: System, plants: Array, potential) -> Array:
+def _record_potentials_lanes(system: System, xs, potential) -> Array:
+    """xs: the records (R, N, 5), or (records, times (R,)) for ``potential(system, p, t)``."""
+    timed = isinstance(xs, tuple)
+    plants = xs[0] if timed else xs
     R = plants.shape[0]
     b = min(R, _POTENTIAL_LANES)
     leaves, tree = jax.tree.flatten(system)
-    member = (leaves, jax.ShapeDtypeStruct(plants.shape[1:], plants.dtype))
-    fn = lanes.lane_function(lambda lv, p: potential(jax.tree.unflatten(tree, lv), p), member,
-                             ([False] * len(leaves), True), b)
-    return _chunked(lambda part: fn((leaves, jnp.moveaxis(part, 0, -1))), plants, b,
-                    plants.dtype)
+    args = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), xs)
+    fn = lanes.lane_function(lambda lv, x: potential(jax.tree.unflatten(tree, lv),
+                                                     *(x if timed else (x,))),
+                             (leaves, args), ([False] * len(leaves),
+                                              jax.tree.map(lambda _: True, args)), b)
+    return _chunked(lambda part: fn((leaves, jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1),
+                                                          part))), xs, b, plants.dtype)

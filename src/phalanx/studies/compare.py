@@ -130,6 +130,21 @@ WHEEL_COLUMNS = (
 )
 
 
+def _one_preset(preset):
+    """The robot preset of a team of one kind (a name, or a list of one name repeated);
+    a mixed team is refused (CompareError): the comparison's limits and wheel figures are
+    per preset."""
+    if preset is None or isinstance(preset, str):
+        return preset
+    names = sorted(set(preset))
+    if len(names) == 1:
+        return names[0]
+    raise CompareError(
+        f"robots.preset = {preset}: phalanx compare takes teams of one preset (its controller "
+        "limits and wheel columns are per preset); compare a mixed team with phalanx run"
+    )
+
+
 def available_controllers() -> list[str]:
     """Built-in controller names whose kind is registered (the adaptive one once it exists)."""
     from phalanx.config.controllers import CONFIGS
@@ -244,7 +259,8 @@ def build_run(case: Case, spec: ControllerSpec, nominal: dict):
 
     data = copy.deepcopy(case.data)
     data["controller"] = _controller_table(spec, case.data.get("controller") or {}, nominal,
-                                           (case.data.get("robots") or {}).get("preset"))
+                                           _one_preset((case.data.get("robots") or {})
+                                                       .get("preset")))
     s = scenario_from_dict(data, f"{case.name} / {spec.name}")
     built = build(s)
     act = built.system.actuators
@@ -254,7 +270,7 @@ def build_run(case: Case, spec: ControllerSpec, nominal: dict):
         # only where it is evaluated along the plant's integration (see actuators.py)
         from phalanx.model.robots import PRESETS
 
-        w_max = PRESETS[s.robots.preset or "paper"].max_wheel_speed
+        w_max = PRESETS[_one_preset(s.robots.preset) or "paper"].max_wheel_speed
         if w_max:
             act = act._replace(max_wheel_speed=act.wheel_radius * 0 + w_max)
             built.system = built.system._replace(actuators=act)
@@ -283,7 +299,7 @@ def _wheel_metrics(built, traj_u, plant) -> dict:
     from phalanx.model.actuators import wheel_speeds, wheel_torques
     from phalanx.model.robots import PRESETS
 
-    p = PRESETS[built.scenario.robots.preset or "paper"]
+    p = PRESETS[_one_preset(built.scenario.robots.preset) or "paper"]
     if not p.wheel_radius:
         return {}
     tw = np.asarray(wheel_torques(np.asarray(traj_u), p.wheel_radius, p.track))
