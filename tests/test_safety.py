@@ -283,3 +283,13 @@ def test_a_run_with_weighted_obstacles_writes_its_results(tmp_path, capsys):
     code, out, err = cli(capsys, "run", f, "-o", tmp_path / "out", "--quiet")
     assert code == 0, err
     assert (tmp_path / "out" / "result.nc").exists()
+
+
+def test_nearest_neighbours_match_top_k():
+    from phalanx.model.safety import nearest
+
+    d = jnp.asarray(np.random.default_rng(5).uniform(size=(40, 40)))
+    vals, idx = jax.jit(lambda d: nearest(d, 6))(d)
+    ref_vals, ref_idx = jax.lax.top_k(-d, 6)
+    np.testing.assert_array_equal(np.asarray(idx), np.asarray(ref_idx))
+    np.testing.assert_array_equal(np.asarray(vals), np.asarray(ref_vals))

@@ -109,6 +109,20 @@ def solve_qp2(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
     return cand[jnp.where(any_ok, best, fallback)], any_ok
 
 
+def nearest(d2: Array, k: int) -> tuple[Array, Array]:
+    """The k smallest entries of each row of d2 (N, M): (-values, indices), (N, k) each, as
+    ``jax.lax.top_k(-d2, k)`` gives them; k passes of a row minimum (XLA:CPU's top_k sorts,
+    hundreds of times slower for the few neighbours a robot needs)."""
+    cols = jnp.arange(d2.shape[1])
+    vals, idxs = [], []
+    for _ in range(k):
+        i = jnp.argmin(d2, axis=1)
+        vals.append(jnp.min(d2, axis=1))
+        idxs.append(i)
+        d2 = jnp.where(cols[None, :] == i[:, None], jnp.inf, d2)
+    return -jnp.stack(vals, 1), jnp.stack(idxs, 1)
+
+
 def solve_all(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
     """:func:`solve_qp2` for every robot: x0 (N, 2), g (N, K, 2), b (N, K) -> x (N, 2),
     feasible (N,). When every nominal point already satisfies its rows (the usual case) the
@@ -217,7 +231,7 @@ class CBFFilter:
         diff = z[:, None, :] - z[None, :, :]
         d2 = jnp.sum(diff * diff, axis=-1)
         d2 = jnp.where(jnp.eye(n, dtype=bool), jnp.inf, d2)
-        neg, idx = jax.lax.top_k(-d2, self.neighbors)
+        neg, idx = nearest(d2, self.neighbors)
         nij = z[:, None, :] - z[idx]
         vij = zdot[:, None, :] - zdot[idx]
         dij = reach[:, None] + reach[idx] + self.margin
