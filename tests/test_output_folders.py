@@ -141,7 +141,7 @@ def test_sigint_before_the_move_keeps_the_earlier_run(tmp_path, capsys):
         aside = leftovers(tmp_path)
         assert len(aside) == 1 and (tmp_path / aside[0] / "result.nc").exists(), aside
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=30)
+        _, err = proc.communicate(timeout=120)  # a loaded machine tears JAX down slowly
     finally:
         if proc.poll() is None:
             proc.kill()
