@@ -67,7 +67,7 @@ class Settings:
         (:func:`phalanx.sim.configure_xla_cpu`); off with ``PHALANX_XLA_FLAGS=0``.
     pause_before_move : Path or None
         A test hook (``PHALANX_TEST_PAUSE_BEFORE_MOVE=FILE``): ``run`` and ``reproduce``
-        create FILE when their outputs are written aside, then wait (at most 60 s, until
+        create FILE when their outputs are written aside, then wait (at most 300 s, until
         FILE is removed) before moving them into place, so that a test can interrupt them
         there.
     """
@@ -169,7 +169,7 @@ def _pause_before_move(ctx: typer.Context) -> None:
         return
     flag.write_text("written aside\n")
     t0 = time.monotonic()
-    while flag.exists() and time.monotonic() - t0 < 60:
+    while flag.exists() and time.monotonic() - t0 < 300:
         time.sleep(0.02)
 
 
