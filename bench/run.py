@@ -7,7 +7,8 @@ spread (quartiles, min, max, repeats) is under ``spread``. Timings that are comp
 measured alternately in the same process (phalanx and the C loop take turns), so that the
 load of a shared machine hits both alike. See bench/README.md.
 
-Benchmarks (``--only``): example1, cold, example2, batch, scaling, numpy, float32, safety.
+Benchmarks (``--only``): example1, cold, example2, sweep, batch, scaling, numpy, float32,
+safety, live, env.
 """
 
 from __future__ import annotations
@@ -338,7 +339,8 @@ def bench_cold(args):
 
 
 def bench_example2(args):
-    """Example II (adaptive fuzzy H-infinity), 30 s at 0.01 s, continuous loop."""
+    """Example II (adaptive fuzzy H-infinity), 30 s at 0.01 s, continuous loop, and Example I
+    alternately (their ratio in the same run)."""
     ex = example2_or_skip()
     if ex is None:
         return
@@ -346,11 +348,40 @@ def bench_example2(args):
     t0 = time.perf_counter()
     tr = block(sim.simulate_jit(system, plant0, key, cfg))
     put("example2_first_call_s", time.perf_counter() - t0, "s", "compilation and one run")
+    system1, plant1 = build_example1()
+    cfg1 = sim.SimConfig(dt=DT, n_records=STEPS)
+    key1 = jax.random.PRNGKey(0)
+
+    def run2():
+        return block(sim.simulate_jit(system, plant0, key, cfg))
+
+    def run1():
+        return block(sim.simulate_jit(system1, plant1, key1, cfg1))
+
+    for _ in range(2):
+        run2()
+        run1()
     reps = 5 if args.quick else 15
-    ts = timed(lambda: block(sim.simulate_jit(system, plant0, key, cfg)), reps, warmup=2)
-    put("example2_steady_s", ts, "s", "one 30 s run after compilation")
+    t2, t1, c2, c1 = [], [], [], []
+    for _ in range(reps):  # alternately, so that the machine's load hits both alike
+        w0, p0 = time.perf_counter(), time.process_time()
+        run2()
+        w1, p1 = time.perf_counter(), time.process_time()
+        run1()
+        w2, p2 = time.perf_counter(), time.process_time()
+        t2.append(w1 - w0)
+        t1.append(w2 - w1)
+        c2.append(p1 - p0)
+        c1.append(p2 - p1)
+    put("example2_steady_s", t2, "s", "one 30 s run after compilation, wall clock")
+    put("example2_example1_steady_s", t1, "s",
+        "Example I (30 s, simulate_jit) measured alternately with Example II, wall clock")
+    put("example2_vs_example1_ratio", [a / b for a, b in zip(t2, t1, strict=True)], "x",
+        "Example II / Example I per alternate pair, wall clock (goal <= 3)")
+    put("example2_vs_example1_ratio_cpu", [a / b for a, b in zip(c2, c1, strict=True)], "x",
+        "the same in CPU time of the process")
     put("example2_final_potential", float(tr.potential[-1]))
-    put("example2_robot_steps_per_s", 6 * STEPS / float(np.median(ts)), "robot-steps/s")
+    put("example2_robot_steps_per_s", 6 * STEPS / float(np.median(t2)), "robot-steps/s")
 
 
 def _stack(system, b):
@@ -732,15 +763,203 @@ def bench_safety(args):
             f"{np.median(ours) * 1e3:.3f} ms per call")
 
 
+def _live_scenario(n: int):
+    """A TurtleBot3 Burger swarm of n robots on a regular polygon, kinematic baseline at 20 Hz."""
+    from phalanx.config.scenario import scenario_from_dict
+
+    side = 0.6 * np.sqrt(n)
+    return scenario_from_dict({
+        "name": f"live_n{n}",
+        "robots": {"count": n, "preset": "turtlebot3_burger",
+                   "random": {"seed": 1, "x": [-side, side], "y": [-side, side]}},
+        "formation": {"shape": "polygon", "radius": 0.25 * n / np.pi,
+                      "graph": "complete" if n <= 6 else "knn", "neighbors": 4},
+        "controller": {"kind": "kinematic", "limits": "turtlebot3_burger"},
+        "simulation": {"loop": "sampled", "dt": 0.05, "substeps": 5, "duration": 1.0},
+    })
+
+
+def bench_live(args):
+    """Live controller: cost of one tick from Python (phalanx.live), N = 6 and 50."""
+    from phalanx import live
+    from phalanx.config.scenario import build
+
+    reps = 5 if args.quick else 15
+    ticks = 100 if args.quick else 400
+    for n in (6, 50):
+        built = build(_live_scenario(n))
+        ctl = live.Controller(built, output="twist")
+        p0 = np.asarray(built.plant0)[:, :3]
+        ctl.reset(p0, 0.0)
+        rng = np.random.default_rng(0)
+        poses = [p0 + 0.001 * rng.standard_normal(p0.shape) for _ in range(ticks)]
+        # the baseline: the bare compiled controller (measurement, formation terms, step)
+        # called from Python on the same poses, without the live layer's filter, prediction
+        # and bookkeeping
+        from phalanx.controllers.base import Signals
+        from phalanx.model.sensing import true_measurement
+        from phalanx.sim.field import formation_terms
+
+        system = built.system
+        cstate = ctl.state.cstate
+
+        @jax.jit
+        def bare(p, cs, system=system):
+            plant = jnp.concatenate([p, jnp.zeros((p.shape[0], 2), p.dtype)], axis=1)
+            meas = true_measurement(plant, system.robots.L)
+            f, fdot = formation_terms(system.formation, meas.z, meas.zdot)
+            return system.controller.step(0.0, cs, meas, Signals(f, fdot))[0]
+
+        block(bare(poses[0], cstate))
+        live_s, bare_s = [], []
+        t = [0.0]
+        for _ in range(reps):  # alternately, so that the machine's load hits both alike
+            t0 = time.perf_counter()
+            for p in poses:
+                t[0] += 0.05
+                ctl(t[0], p)
+            live_s.append((time.perf_counter() - t0) / ticks)
+            t0 = time.perf_counter()
+            for p in poses:
+                np.asarray(bare(p, cstate))
+            bare_s.append((time.perf_counter() - t0) / ticks)
+        put(f"live_tick_s_n{n}", live_s, "s",
+            f"phalanx.live.Controller tick, N = {n} (budget {'1' if n == 6 else '5'} ms)")
+        put(f"live_bare_step_s_n{n}", bare_s, "s",
+            "baseline: the compiled controller step alone, called from Python")
+        put(f"live_n{n}_tick_over_bare", [a / b for a, b in zip(live_s, bare_s, strict=True)],
+            "x")
+        log(f"  N = {n}: tick {np.median(live_s) * 1e3:.3f} ms, bare step "
+            f"{np.median(bare_s) * 1e3:.3f} ms")
+    FIGURES["live_tick_s"] = FIGURES["live_tick_s_n6"]
+    UNITS["live_tick_s"] = "s"
+    NOTES["live_tick_s"] = "the issue's figure: one live tick, N = 6 (see live_tick_s_n50)"
+
+
+def bench_env(args):
+    """phalanx.env beside VMAS: agent-steps/s of a single and a batched environment."""
+    import env_vmas as ev
+
+    try:
+        import torch  # noqa: F401
+        import vmas  # noqa: F401
+    except ImportError:
+        NOTES["env"] = ("skipped: pip install vmas torch (the bench extra; torch's CPU wheel: "
+                        "--index-url https://download.pytorch.org/whl/cpu)")
+        return
+    n, reps = 6, 2 if args.quick else 3
+    env = ev.phalanx_env(n, "float32")
+    cases = [("single", 1, 100 if args.quick else 300),
+             ("batched", 256 if args.quick else 1024, 30 if args.quick else 100)]
+    for label, b, steps in cases:
+        acts = ev.actions(n, b, steps)
+        venv = ev.vmas_env(n, b)
+        ours, theirs = [], []
+        for _ in range(reps):  # alternately, so that the machine's load hits both alike
+            ours.append(n * b * steps / ev.time_phalanx(env, acts))
+            theirs.append(n * b * steps / ev.time_vmas(venv, acts))
+        scan = n * b * steps / ev.time_phalanx_scan(env, acts)
+        what = f"N = {n}, batch {b}, {steps} steps, float32, CPU"
+        put(f"env_agent_steps_per_s_{label}", ours, "1/s",
+            f"phalanx.env, one compiled step per call from Python; {what}")
+        put(f"vmas_agent_steps_per_s_{label}", theirs, "1/s",
+            f"VMAS DiffDrive agents, torch CPU, one step per call; {what}")
+        put(f"env_over_vmas_{label}", [o / t for o, t in zip(ours, theirs, strict=True)], "x",
+            "goal >= 100" if b == 1 else "goal >= 10")
+        put(f"env_scan_agent_steps_per_s_{label}", scan, "1/s",
+            f"phalanx.env, the rollout compiled (lax.scan); {what}")
+        put(f"env_scan_over_vmas_{label}", scan / float(np.median(theirs)), "x",
+            "compiled rollout / VMAS per-call steps")
+        log(f"  {label} (batch {b}): phalanx {np.median(ours):.3g}, scan {scan:.3g}, "
+            f"VMAS {np.median(theirs):.3g} agent-steps/s")
+
+
+def _sweep_file(tmp: Path, seeds: int | None) -> Path:
+    """examples/studies/example3_snr_failures.toml in tmp, its base made absolute (and its
+    seeds cut to ``seeds`` for --quick)."""
+    import re
+
+    src = ROOT / "examples" / "studies" / "example3_snr_failures.toml"
+    text = src.read_text().replace('base = "../paper/example3.toml"',
+                                   f'base = "{(src.parent / "../paper/example3.toml").resolve()}"')
+    if seeds is not None:
+        text = re.sub(r"(?m)^seeds = \d+", f"seeds = {seeds}", text)
+    out = tmp / src.name
+    out.write_text(text)
+    return out
+
+
+def bench_sweep(args):
+    """The Example III study (examples/studies/example3_snr_failures.toml) as a sweep, cold, on
+    a local cluster of two workers, against the batch engine on the same runs."""
+    from phalanx.config.scenario import build, scenario_from_dict
+    from phalanx.studies.batch import run_batch
+    from phalanx.studies.sweep.engine import run_sweep, sweep_config
+    from phalanx.studies.sweep.plan import load_sweep_file, make_tasks
+
+    seeds = 2 if args.quick else None
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        path = _sweep_file(tmp, seeds)
+        # the sweep, end to end and cold: planning, a new local cluster, an empty
+        # compilation cache, the parts and trajectories written (no report)
+        t0 = time.perf_counter()
+        plan = load_sweep_file(path)
+        t_plan = time.perf_counter() - t0
+        outcome = run_sweep(plan, tmp / "out", workers=2, quiet=True, report=False,
+                            cache_dir=str(tmp / "jax-cache"))
+        wall = time.perf_counter() - t0
+        n = plan.size
+        put("sweep_runs", n, "", f"runs of {path.name}" + (" (--quick: 2 seeds)" if seeds else ""))
+        put("sweep_wall_s", wall, "s", "phalanx sweep end to end: plan, cluster, compile, runs, "
+            "parts written; 2 workers, cold compilation cache")
+        put("sweep_plan_s", t_plan, "s", "of which planning (validating every variant)")
+        put("sweep_runs_per_s", n / wall, "1/s", "goal >= 8 on two cores")
+        put("sweep_failed_tasks", len(outcome.failed_tasks))
+        # the batch engine on the same runs and tasks, in this process, compiled before the
+        # clock starts
+        bs = plan.auto_batch_size(2)
+        tasks = make_tasks(plan, bs)
+        outputs = plan.sweep.outputs
+        keep = bool(outputs.trajectories)
+
+        def run_task(task):
+            builts = [build(scenario_from_dict(r["scenario"], r["run_id"])) for r in task["runs"]]
+            for b in builts:  # the sweep's settings (its RK4 stages looped)
+                b.cfg = sweep_config(b.cfg)
+            return run_batch(builts, pad_to=task["pad_to"], keep_trajectories=keep,
+                             features_hint=task["features"], extra_metrics=outputs.extra_metrics)
+
+        t0 = time.perf_counter()
+        first = run_task(tasks[0])
+        put("sweep_batch_first_task_s", time.perf_counter() - t0, "s",
+            f"the batch engine's first task of {len(tasks[0]['runs'])} runs, compilation "
+            f"included ({first.compile_s:.1f} s)")
+        t0 = time.perf_counter()
+        for task in tasks:
+            run_task(task)
+        batch_wall = time.perf_counter() - t0
+    put("sweep_batch_runs_per_s", n / batch_wall, "1/s",
+        f"the same runs with studies.batch.run_batch in tasks of {bs} (build, simulate, "
+        "metrics), compiled, one process")
+    put("sweep_vs_batch_ratio", (n / wall) / (n / batch_wall), "x",
+        "sweep runs/s (cold, 2 workers) / batch engine runs/s (warm, this process); goal >= 0.5")
+    log(f"  sweep {n / wall:.2f} runs/s ({wall:.1f} s, plan {t_plan:.1f} s), batch engine "
+        f"{n / batch_wall:.2f} runs/s")
+
+
 BENCHES = {
     "example1": bench_example1,
     "cold": bench_cold,
     "example2": bench_example2,
+    "sweep": bench_sweep,
     "batch": bench_batch,
     "scaling": bench_scaling,
     "numpy": bench_numpy,
     "float32": bench_float32,
     "safety": bench_safety,
+    "live": bench_live,
+    "env": bench_env,
 }
 
 

@@ -21,7 +21,7 @@ LAYERS = [
     ("config", ("phalanx.config",)),
     ("io", ("phalanx.io",)),
     ("runner", ("phalanx.runner",)),
-    ("studies", ("phalanx.studies", "phalanx.env", "phalanx.live")),
+    ("studies", ("phalanx.studies", "phalanx.env", "phalanx.live", "phalanx.tune")),
     ("cli", ("phalanx.cli",)),
 ]
 

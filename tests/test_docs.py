@@ -58,3 +58,18 @@ def test_gpu_doc_and_readme_links():
     for name in ("quickstart.ipynb", "differentiability.md", "gpu.md"):
         assert f"(docs/{name})" in api
         assert (DOCS / name).is_file()
+
+
+def test_readme_images_exist():
+    """The README shows a figure of each kind and the animation of Example I: every image
+    it links is in docs/img."""
+    readme = (ROOT / "README.md").read_text()
+    images = set(re.findall(r"\]\((docs/img/[^)]+)\)", readme))
+    images |= set(re.findall(r'<img src="(docs/img/[^"]+)"', readme))
+    assert "docs/img/example1.gif" in images
+    from phalanx.io.plotting import FIGURES
+
+    for name in FIGURES:
+        assert any(name in i for i in images), name
+    for i in images:
+        assert (ROOT / i).is_file(), i

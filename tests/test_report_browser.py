@@ -307,7 +307,8 @@ def test_paper_claims_of_the_three_examples():
          "fail_time": (("robot",), np.array([np.inf, np.inf, 0.0, np.inf, np.inf, np.inf]))},
         coords={"time": t, "robot": np.arange(1, n + 1)},
         attrs={"scenario": json.dumps({"name": "example3", "sensing": {"snr_db": 20.0}}),
-               "metrics": json.dumps({"diverged": False, "settling_threshold_m": 0.04})},
+               "metrics": json.dumps({"diverged": False, "settling_threshold_m": 0.04,
+                                      "settling_time_s": 20.0})},
     )
     c = compare_with_paper(ds)
     assert c["figure"] == "Fig. 5" and c["reproduced"] is True, c
@@ -315,4 +316,5 @@ def test_paper_claims_of_the_three_examples():
     c = compare_with_paper(ds)
     assert c["figure"] == "Fig. 4" and c["reproduced"] is True and "13.9 s" in c["measured"]
     ds["potential"] = ("time", 50 * np.exp(-t / 10))  # settles at about 46 s: too slow
-    assert compare_with_paper(ds)["reproduced"] is False
+    c = compare_with_paper(ds)
+    assert c["reproduced"] is False and c["verdict"] == "not reproduced"

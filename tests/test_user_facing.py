@@ -124,6 +124,24 @@ def test_gitignore_covers_what_the_readme_writes():
     assert sorted(p.stdout.split()) == sorted(names)
 
 
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_gitignore_covers_every_out_of_the_readme():
+    """Every ``--out PATH`` of the README's and docs' commands (and the default folders of
+    the commands that have one) is ignored by git, wherever it is written in them."""
+    text = (ROOT / "README.md").read_text() + "".join(
+        p.read_text() for p in (ROOT / "docs").glob("*.md"))
+    outs = set(re.findall(r"--out ([A-Za-z0-9_./-]+)", text)) - {"DIR", "OUT"}
+    outs |= {"reproduce", "adaptation", "compare", "complexity", "runs/tiny"}  # defaults
+    assert {"reproduce", "out/ex1", "ex1.gif", "runs/ex3"} <= outs
+    # a name with a suffix is a file (ex1.gif, my_robot.toml), the others folders
+    names = [o if Path(o).suffix else f"{o}/x.png" for o in sorted(outs)]
+    p = subprocess.run(["git", "check-ignore", *names], cwd=ROOT, capture_output=True,
+                       text=True)
+    if p.returncode == 128:
+        pytest.skip("not a git checkout")
+    assert sorted(p.stdout.split()) == sorted(names)
+
+
 # --- notebooks -------------------------------------------------------------------------
 
 

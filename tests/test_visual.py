@@ -108,7 +108,7 @@ def _pixel(renderer, x, y):
 
 def test_frames_show_robots_target_and_failures(failed_result):
     from phalanx.io.animation import FrameRenderer
-    from phalanx.io.plotting import FAILED_COLOR, fitted_target_ring, robot_color
+    from phalanx.io.plotting import fitted_target_ring, robot_color
 
     ds = failed_result.dataset
     r = FrameRenderer(ds, size=480)
@@ -116,16 +116,19 @@ def test_frames_show_robots_target_and_failures(failed_result):
         k = len(ds["time"]) - 1
         img = r.render(k).astype(float) / 255
         assert img.shape == (480, 480, 3)
-        t = float(ds["time"][k])
         for i in range(6):
             x, y, th = (float(ds[v][k, i]) for v in ("x", "y", "theta"))
-            # a point inside the body, a little behind the axle centre
-            row, col = _pixel(r, x - 0.3 * r.rsize * np.cos(th), y - 0.3 * r.rsize * np.sin(th))
-            failed = float(ds["fail_time"][i]) <= t
-            want = np.array(matplotlib_rgb(FAILED_COLOR if failed else robot_color(i)))
-            patch = img[row - 1:row + 2, col - 1:col + 2].reshape(-1, 3)
-            assert np.min(np.abs(patch - want).sum(1)) < 0.15, (
-                f"robot {i + 1} not drawn at its pose")
+            # failed robots keep their colour (and get a cross on top, checked below): points
+            # inside the body in its frame, some of them clear of the cross's diagonals
+            want = np.array(matplotlib_rgb(robot_color(i)))
+            best = np.inf
+            c, s_ = np.cos(th), np.sin(th)
+            for a, b in ((-0.3, 0), (0.5, 0), (0.4, 0.3), (0.4, -0.3), (-0.4, 0.3), (-0.4, -0.3),
+                         (0, 0.4), (0, -0.4)):
+                row, col = _pixel(r, x + r.rsize * (a * c - b * s_), y + r.rsize * (a * s_ + b * c))
+                patch = img[row - 1:row + 2, col - 1:col + 2].reshape(-1, 3)
+                best = min(best, float(np.min(np.abs(patch - want).sum(1))))
+            assert best < 0.15, f"robot {i + 1} not drawn at its pose"
         # the dashed target outline: dark pixels along the fitted polygon
         ring = fitted_target_ring(ds, ds["z"].values[k])
         pts = np.concatenate([np.linspace(a, b, 40, endpoint=False)
@@ -216,7 +219,8 @@ def test_figures_have_units_legends_and_paper_labels(result, failed_result):
         for ax in fig.axes:
             if ax.get_xlabel():
                 assert "[" in ax.get_xlabel(), (name, ax.get_xlabel())
-            assert "[" in ax.get_ylabel() or name == "controller", (name, ax.get_ylabel())
+            if ax.get_ylabel():  # (the zoomed time axes share the y label of their row)
+                assert "[" in ax.get_ylabel(), (name, ax.get_ylabel())
         assert any(ax.get_legend() is not None for ax in fig.axes), name
         assert caption
         plt.close(fig)

@@ -37,11 +37,19 @@ _LAZY = {
 }
 
 
+# subpackages and modules reached as attributes (``phalanx.live.Controller``), imported on use
+_SUBMODULES = ("live",)
+
+
 def __getattr__(name):
     if name in _LAZY:
         import importlib
 
         return getattr(importlib.import_module(_LAZY[name]), name)
+    if name in _SUBMODULES:
+        import importlib
+
+        return importlib.import_module(f"phalanx.{name}")
     raise AttributeError(f"module 'phalanx' has no attribute {name!r}")
 
 

@@ -70,9 +70,32 @@ def metrics_of(built: BuiltRun, traj, *, extra: bool = True) -> dict:
         schedule=schedule,
         end_s=built.scenario.simulation.duration,
     )
+    m.update(task_metrics(built, traj, m))
     if extra:
         m.update(extra_metrics(built.scenario.controller_config().kind, built, traj))
     return m
+
+
+def task_metrics(built: BuiltRun, traj, m: dict) -> dict:
+    """``tracking_error`` of a moving formation and the message counts of a run with
+    ``[communication]`` (:mod:`phalanx.analysis.metrics`); empty for a run with neither.
+    m: the run's other metrics (for ``settling_time_s``)."""
+    import jax
+
+    from phalanx.analysis.metrics import lookahead_points, message_counts, tracking_metrics
+
+    out = message_counts(traj.cstate)
+    formation = built.system.formation
+    if hasattr(formation, "reference"):
+        nv = max(int(traj.n_valid), 1)
+        t = np.asarray(traj.t)[:nv]
+        z = lookahead_points(np.asarray(traj.plant)[:nv], np.asarray(built.system.robots.L))
+        tt = jax.numpy.asarray(t, formation.gain.dtype)
+        c = np.asarray(jax.vmap(lambda s: formation.motion.at(s)[0])(tt))
+        p = np.asarray(jax.vmap(lambda s: formation.reference(s)[0])(tt))
+        out.update(tracking_metrics(t, z, c, p, m.get("settling_time_s"),
+                                    m["settling_threshold_m"]))
+    return out
 
 
 def once(cfg):

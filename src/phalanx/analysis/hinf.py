@@ -37,6 +37,28 @@ def _trapz(y: np.ndarray, t: np.ndarray) -> float:
     return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t))) if len(t) > 1 else 0.0
 
 
+@jax.jit
+def _record_terms(formation, m, J, L, h_basis, g_basis, plant, u, d):
+    """Per record (R,) and robot (N,): the true z, z' (R, N, 2), f, f' of the formation,
+    the plant's z'' = Gamma (u + d) + drift (R, N, 2) and the bases zeta_H (R, N, n_H),
+    zeta_G (R, N, n_G) at the true state; one compiled call."""
+    from phalanx.model.fuzzy import basis_vector, h_inputs
+    from phalanx.model.lookahead import drift, input_matrix
+    from phalanx.model.sensing import true_measurement
+
+    meas = jax.vmap(lambda p: true_measurement(p, L))(plant)
+    f, fdot = jax.vmap(formation.gradient_rate)(meas.z, meas.zdot)
+    shape = plant.shape[:2]
+    Gam = jax.vmap(jax.vmap(input_matrix))(
+        plant[..., 2], *(jnp.broadcast_to(a, shape) for a in (m, J, L)))
+    drift_ = jax.vmap(jax.vmap(drift))(plant, jnp.broadcast_to(L, shape))
+    zdd = jnp.einsum("tnab,tnb->tna", Gam, u + d) + drift_
+    zeta_H = jax.vmap(jax.vmap(lambda a, b, c: basis_vector(h_basis, h_inputs(a, b, c))))(
+        meas.z, meas.zdot, meas.theta)
+    zeta_G = jax.vmap(jax.vmap(lambda th: basis_vector(g_basis, th[None])))(meas.theta)
+    return meas.z, meas.zdot, f, fdot, zdd, zeta_H, zeta_G
+
+
 def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     """Left and right side of (46) and their ratio, for a run of the adaptive controller.
 
@@ -57,10 +79,7 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
         ``hinf_w_rms`` and ``hinf_robots`` (the robots counted, 1-based)."""
     from phalanx.controllers.adaptive_fuzzy import optimal_parameters
     from phalanx.controllers.base import innermost
-    from phalanx.model.fuzzy import basis_vector, h_inputs
-    from phalanx.model.lookahead import drift, input_matrix
     from phalanx.model.riccati import error_matrices
-    from phalanx.model.sensing import true_measurement
 
     cfg = built.scenario.controller_config()
     ctrl = innermost(built.system.controller)
@@ -75,19 +94,12 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     m, J, L = (np.asarray(a) for a in (rob.m, rob.J, rob.L))
     n = m.shape[0]
 
-    meas = jax.vmap(lambda p: true_measurement(p, rob.L))(plant)
-    f, fdot = jax.vmap(built.system.formation.gradient_rate)(meas.z, meas.zdot)
-    z, zd = np.asarray(meas.z), np.asarray(meas.zdot)
+    z, zd, f, fdot, zdd, zeta_H, zeta_G = (np.asarray(a) for a in _record_terms(
+        built.system.formation, rob.m, rob.J, rob.L, ctrl.h_basis, ctrl.g_basis, plant, u, d))
     z_ref = np.zeros_like(z[0]) if ctrl.error_start == "paper" else z[0]
     e = z - z_ref + aux["integral"]
-    ed = zd + np.asarray(f)
-    # plant acceleration of the look-ahead points
-    Gam = jax.vmap(jax.vmap(input_matrix))(
-        plant[..., 2], *(jnp.broadcast_to(a, plant.shape[:2]) for a in (rob.m, rob.J, rob.L))
-    )
-    drift_ = jax.vmap(jax.vmap(drift))(plant, jnp.broadcast_to(rob.L, plant.shape[:2]))
-    zdd = np.asarray(jnp.einsum("tnab,tnb->tna", Gam, u + d) + drift_)
-    edd = zdd + np.asarray(fdot)
+    ed = zd + f
+    edd = zdd + fdot
 
     E = np.stack([e[..., 0], ed[..., 0], e[..., 1], ed[..., 1]], axis=-1)  # (R, N, 4)
     Q = cfg.Q_matrix()
@@ -97,14 +109,6 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     u_a = -s / cfg.r
 
     phi_H_star, phi_G_star = optimal_parameters(m, J, L, h_basis=ctrl.h_basis, g_basis=ctrl.g_basis)
-    zeta_H = np.asarray(
-        jax.vmap(jax.vmap(lambda a, b, c: basis_vector(ctrl.h_basis, h_inputs(a, b, c))))(
-            meas.z, meas.zdot, meas.theta
-        )
-    )
-    zeta_G = np.asarray(
-        jax.vmap(jax.vmap(lambda th: basis_vector(ctrl.g_basis, th[None])))(meas.theta)
-    )
     H_star = np.einsum("tnk,nka->tna", zeta_H, phi_H_star)
     G_star = np.einsum("tnk,nkab->tnab", zeta_G, phi_G_star)
     w = (

@@ -46,6 +46,22 @@ the look-ahead point; clearances as in :mod:`phalanx.model.scene`):
 - ``safety_infeasible_steps``: steps in which the safety filter could not meet all its
   constraints [count] (its controller state's ``infeasible`` counter; 0 without a filter).
 
+Formation tasks (only where the run has them):
+
+- ``tracking_error``: a moving formation's (``[formation.motion]``, or leaders) error of
+  the centroid and of the orientation against the reference (M1) of
+  :mod:`phalanx.model.motion`, sqrt(|zbar - c|^2 + (rho dphi)^2) [m] per record, with zbar
+  the look-ahead points' centroid, dphi the rotation that best fits the reference shape to
+  the robots' (2-D Procrustes) and rho the RMS distance of the target points from their
+  centroid (an orientation error as an arc length at the shape's size); its RMS over the
+  records after the shape and the tracking have both settled (the last half of the run
+  when either never does). ``tracking_settling_time_s``: the first time after which that
+  error stays below the settling threshold (``settling_threshold_m``) [s], ``null`` if it
+  does not.
+- ``messages_sent``, ``messages_lost``: with ``[communication]``, the messages sent on all
+  links (pairs within range at a broadcast) and, of those, the ones the channel lost
+  [count] (:mod:`phalanx.model.communication`).
+
 The pairs are compared with a k-d tree per record above :data:`_DENSE_MAX_N` robots and
 the records are taken in blocks, so memory stays bounded for large swarms.
 
@@ -372,6 +388,62 @@ def wheel_limit_ratios(plant: np.ndarray, u: np.ndarray, preset) -> tuple[float 
         return None if np.all(np.isnan(r)) else float(np.nanmax(r))
 
     return peak(speed), peak(torque)
+
+
+def tracking_series(z: np.ndarray, centroid: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The tracking error of each record (R,) [m]: sqrt(|zbar - c|^2 + (rho dphi)^2)
+    (module docstring); z, points (R, N, 2), centroid (R, 2)."""
+    zc = z - z.mean(axis=1, keepdims=True)
+    pc = points - points.mean(axis=1, keepdims=True)
+    cross = np.sum(pc[..., 0] * zc[..., 1] - pc[..., 1] * zc[..., 0], axis=1)
+    dot = np.sum(pc[..., 0] * zc[..., 0] + pc[..., 1] * zc[..., 1], axis=1)
+    dphi = np.arctan2(cross, dot)
+    rho = np.sqrt(np.mean(np.sum(pc**2, axis=-1), axis=1))
+    dc = z.mean(axis=1) - centroid
+    return np.sqrt(np.sum(dc**2, axis=1) + (rho * dphi) ** 2)
+
+
+def tracking_metrics(t: np.ndarray, z: np.ndarray, centroid: np.ndarray, points: np.ndarray,
+                     settled_s: float | None, threshold: float) -> dict:
+    """``tracking_error`` and ``tracking_settling_time_s`` (module docstring) [m], [s].
+
+    Parameters
+    ----------
+    t : ndarray
+        Record times (R,) [s].
+    z : ndarray
+        Look-ahead points (R, N, 2) [m].
+    centroid : ndarray
+        The reference centroid c(t) (R, 2) [m].
+    points : ndarray
+        The reference points p*(t) (R, N, 2) [m].
+    settled_s : float or None
+        The shape's settling time [s] (None: it never settles).
+    threshold : float
+        The settling threshold [m] (that of the shape error).
+
+    Returns
+    -------
+    dict
+    """
+    t = np.asarray(t, float)
+    err = tracking_series(np.asarray(z, float), np.asarray(centroid, float),
+                          np.asarray(points, float))
+    tracked = settling_time(t, err, threshold)
+    start = t[-1] / 2 if settled_s is None or tracked is None else max(settled_s, tracked)
+    keep = t >= start
+    return {"tracking_error": float(np.sqrt(np.mean(err[keep] ** 2))),
+            "tracking_settling_time_s": tracked}
+
+
+def message_counts(cstate) -> dict:
+    """``messages_sent`` and ``messages_lost`` from a controller state that carries the
+    communication state (``messages``); empty when it has none."""
+    msg = getattr(cstate, "messages", None)
+    if msg is None:
+        return {}
+    return {"messages_sent": int(round(float(np.sum(np.asarray(msg.sent))))),
+            "messages_lost": int(round(float(np.sum(np.asarray(msg.lost)))))}
 
 
 def infeasible_steps(cstate) -> float:

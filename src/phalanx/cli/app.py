@@ -44,6 +44,50 @@ class UsageError(PhalanxError):
     """A command line the user can fix (bad option, unusable folder): one line, exit code 2."""
 
 
+#: top-level module -> the extra of pyproject.toml that installs it (a missing one is a
+#: one-line error naming the pip command)
+EXTRA_OF_MODULE = {"distributed": "sweep", "dask": "sweep", "pyarrow": "sweep",
+                   "imageio_ffmpeg": "video"}
+
+
+class MissingExtra(PhalanxError):
+    """An optional dependency a command needs is not installed: one line with the pip command."""
+
+
+def _installed(module: str) -> bool:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def missing_extra_message(module: str, what: str | None = None) -> str | None:
+    """The one line for a missing module of an extra, or None when no extra installs it."""
+    top = module.split(".")[0]
+    extra = EXTRA_OF_MODULE.get(top)
+    if extra is None:
+        return None
+    return (f"{what or 'this'} needs the '{extra}' extra ({top} is not installed): "
+            f"pip install 'phalanx[{extra}]'")
+
+
+def require_extra(what: str, *modules: str) -> None:
+    """Raise :class:`MissingExtra` when one of the modules is not installed.
+
+    Parameters
+    ----------
+    what : str
+        What needs them, e.g. ``"phalanx sweep"``.
+    *modules : str
+        Top-level module names (keys of :data:`EXTRA_OF_MODULE`).
+    """
+    for m in modules:
+        if not _installed(m):
+            raise MissingExtra(missing_extra_message(m, what))
+
+
 @dataclass(frozen=True)
 class Settings:
     """What the environment says, read once when the command line starts.
@@ -438,7 +482,9 @@ def reproduce(
     """Run every example of the paper; write summary.md, summary.json and report.html.
 
     Each example goes into OUT/NAME as with 'phalanx run' (NAME: the scenario's name made
-    a safe folder name); report.html compares every example with the paper's claims;
+    a safe folder name); report.html and summary.md compare every example with the paper's
+    claims, each with a verdict (reproduced, borderline or not reproduced) and the criteria
+    and tolerances it comes from;
     OUT/adaptation shows what adaptation buys. OUT must be empty or new, or hold an earlier
     run and --overwrite be given; it is written beside and moved into place when complete.
     """
@@ -503,6 +549,9 @@ def reproduce(
                     "paper_figure": s.paper_figure,
                     "paper_claim": cmp.get("claim"),
                     "paper_claim_reproduced": cmp.get("reproduced"),
+                    "paper_claim_verdict": cmp.get("verdict"),
+                    "paper_claim_criteria": cmp.get("criteria"),
+                    "paper_claim_preconditions": cmp.get("preconditions"),
                 }
                 if s.outputs.report:
                     runs.append(art)
@@ -549,19 +598,39 @@ def reproduce(
 
 
 def write_summary(rows: dict, out: Path) -> None:
+    """summary.json (every digit) and summary.md (rounded): a row per example with its
+    verdict on the paper's claim, then the criteria of each verdict and the rule."""
     from phalanx.io.numbers import format_number
+    from phalanx.io.report import rules_text
 
     (out / "summary.json").write_text(json.dumps(_json_safe(rows), indent=2) + "\n")
     cols = ["example", "paper figure", *SUMMARY_KEYS, "paper claim"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    verdict = {True: "reproduced", False: "not reproduced", None: ""}
+    old = {True: "reproduced", False: "not reproduced"}
     for name, r in rows.items():
         cells = [name, r.get("paper_figure") or ""]
         for k in SUMMARY_KEYS:
             v = r.get(k)
             cells.append(format_number(v))
-        cells.append(verdict.get(r.get("paper_claim_reproduced"), ""))
+        verdict = r.get("paper_claim_verdict") or old.get(r.get("paper_claim_reproduced"), "")
+        cells.append(verdict)
         lines.append("| " + " | ".join(cells) + " |")
+    judged = [(n, r) for n, r in rows.items() if r.get("paper_claim_criteria")]
+    if judged:
+        lines += ["", "Verdicts on the paper's claims: " + rules_text(), "",
+                  "| example | what is compared | measured | limit | rule | outcome |",
+                  "|---|---|---|---|---|---|"]
+        for name, r in judged:
+            for c in r["paper_claim_criteria"]:
+                u = f" {c['unit']}" if c.get("unit") else ""
+                lines.append(
+                    f"| {name} | {c['what']} | {format_number(c['measured'])}{u} | "
+                    f"{format_number(c['limit'])}{u} | {c['rule']} | {c['outcome']} |"
+                )
+            for pc in r.get("paper_claim_preconditions") or []:
+                lines.append(f"| {name} | precondition: {pc['what']} | "
+                             f"{'met' if pc['met'] else 'not met'} | | the paper's setup | "
+                             f"{'met' if pc['met'] else 'not met: not reproduced'} |")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
 
 
@@ -590,6 +659,31 @@ def _reflow(text: str | None) -> str | None:
     )
 
 
+#: what the value of an option is, shown after it in the help (``--fps FPS``), by the
+#: option's parameter name; options not listed show their name in capitals
+METAVARS = {
+    "out": "DIR", "examples": "DIR", "fps": "FPS", "duration": "SECONDS", "max_frames": "N",
+    "size": "PIXELS", "trail": "SECONDS", "until": "SECONDS", "controllers": "NAME,...",
+    "variants": "none|robustness", "mass_error": "FRACTION", "inertia_error": "FRACTION",
+    "ns": "N,N,...", "repeats": "N", "dtype": "float64|float32",
+    "scheduler": "tcp://HOST:PORT", "workers": "N", "batch_size": "N",
+    "compile_cache": "DIR|none", "figure": "NAME", "only": "NAME", "metric": "METRIC",
+}
+
+
+def value_name(param) -> str:
+    """The name of an option's value in the help: its metavar, its choices (``png|svg``),
+    :data:`METAVARS`, else its name in capitals; never a type such as ``<path>``."""
+    if param.metavar:
+        return param.metavar
+    desc = getattr(param, "type_descriptor", None)  # typer's description of the type
+    choices = (getattr(desc, "choices", None) if getattr(desc, "is_choice", False)
+               else getattr(getattr(param, "type", None), "choices", None))
+    if choices:
+        return "|".join(str(c) for c in choices)
+    return METAVARS.get(param.name or "", (param.name or "value").upper())
+
+
 def _polish_param(param) -> None:
     """Help of one option or argument as a person reads it (see :class:`_Command`)."""
     from typer import core
@@ -616,7 +710,7 @@ def _command_classes():
         def display_type_rich(self, ctx):
             if self.is_flag and self.metavar is None:
                 return None
-            return super().display_type_rich(ctx)
+            return value_name(self)
 
     class Argument(core.TyperArgument):
         @property
@@ -628,7 +722,7 @@ def _command_classes():
             return name + ("..." if self.nargs != 1 else "")
 
         def display_type_rich(self, ctx):
-            return self.display_type(ctx) if hasattr(self, "display_type") else None
+            return None  # the argument's name says what it is (SCENARIO, RESULT, DIR)
 
     class Command(core.TyperCommand):
         def get_params(self, ctx):
@@ -727,6 +821,12 @@ def main(argv: list[str] | None = None, settings: Settings | None = None) -> Non
             raise
         typer.echo("interrupted", err=True)
         sys.exit(EXIT_INTERRUPTED)
+    except ModuleNotFoundError as e:
+        line = missing_extra_message(e.name or "")
+        if debug or line is None:
+            raise
+        typer.echo(f"error: {line}", err=True)
+        sys.exit(EXIT_USER)
     except Exception as e:
         if click_errors and isinstance(e, click_errors):
             if type(e).__name__ == "NoArgsIsHelpError":  # bare 'phalanx': typer printed the help

@@ -29,6 +29,7 @@ from pydantic import (
 
 from phalanx.config._common import Flag
 from phalanx.config.safety import Arena, Obstacle, Safety, build_scene, check_scene
+from phalanx.config.tasks import Communication, FormationMotion
 from phalanx.errors import ScenarioError, pydantic_one_line
 
 # Numbers are strict: "0.01" (a string) or true (a boolean) where a number is expected is
@@ -288,6 +289,11 @@ class Formation(_Strict):
     base formation is the target from t = 0, each entry from its ``time`` on; every segment
     is checked as a formation of its own and built with the base's structure
     (:class:`phalanx.model.schedule.ScheduledFormation`).
+
+    motion: a moving formation (:class:`~phalanx.config.tasks.FormationMotion`,
+    ``[formation.motion]``, :mod:`phalanx.model.motion`). leaders: robot numbers (from 1) of
+    the robots that know the reference motion; the others follow their graph neighbours.
+    Leaders without a motion hold the target points where they are written.
     """
 
     shape: ShapeName = "hexagon"
@@ -304,6 +310,8 @@ class Formation(_Strict):
     kind: FamilyName = "distance"
     scale_edge: list[Annotated[int, Field(strict=True)]] | None = None
     schedule: list[FormationSegment] | None = None
+    motion: FormationMotion | None = None
+    leaders: list[Annotated[int, Field(strict=True)]] | None = None
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -370,7 +378,8 @@ class Formation(_Strict):
         without its schedule), then each schedule entry's, the base's keys with the entry's
         in their place. ValueError (one line naming the entry) where an entry is out of
         order, changes the structure or is no valid formation."""
-        base = {k: getattr(self, k) for k in self.model_fields_set if k != "schedule"}
+        base = {k: getattr(self, k) for k in self.model_fields_set
+                if k not in ("schedule", "motion", "leaders")}
         out = [(0.0, self if not self.schedule else Formation.model_validate(base))]
         for k, seg in enumerate(self.schedule or []):
             where = f"formation.schedule[{k}]"
@@ -629,6 +638,23 @@ class Formation(_Strict):
                 f"formation.global_targets has {len(self.global_targets)} entries for "
                 f"robots.count = {n}: give one value or {n}"
             )
+        if self.leaders is not None:
+            if not self.leaders:
+                raise ValueError(
+                    "formation.leaders = []: give the robot numbers of the leaders, e.g. "
+                    "leaders = [1], or remove the key (every robot then knows the reference)"
+                )
+            for k, r in enumerate(self.leaders):
+                if not 1 <= r <= n:
+                    raise ValueError(
+                        f"formation.leaders[{k}] = {r} but there are {n} robots: use robot "
+                        f"numbers 1 ... {n}"
+                    )
+            if len(set(self.leaders)) != len(self.leaders):
+                raise ValueError(
+                    f"formation.leaders = {list(self.leaders)} names a robot twice: list each "
+                    "leader once"
+                )
         if graph:
             self._check_graph(n)
         if self.schedule:
@@ -694,6 +720,39 @@ class Formation(_Strict):
             raise ScenarioError(
                 f"formation.schedule[{e.segment - 1}] cannot share the base formation's "
                 f"structure ({e}): give every segment the same robot count, kind and graph"
+            ) from None
+
+    def adjacency(self, n: int) -> np.ndarray:
+        """(N, N) the interaction graph's edge weights (> 0 on an edge)."""
+        from phalanx.model.formations import edge_weights, knn_graph
+
+        if self.graph == "knn":
+            return knn_graph(self.target_points(n), self.neighbors)
+        if self.graph == "edges":
+            return edge_weights(n, np.asarray(self.edges, dtype=np.int64) - 1)
+        return np.ones((n, n)) - np.eye(n)
+
+    def moving(self, formation, n: int, dtype):
+        """The formation with the reference motion and leaders of ``[formation.motion]`` and
+        ``leaders`` (:func:`phalanx.model.motion.moving_formation`); as it is without them."""
+        if self.motion is None and self.leaders is None:
+            return formation
+        from phalanx.config.tasks import FormationMotion
+        from phalanx.model.formations import points_from_distances
+        from phalanx.model.motion import moving_formation
+
+        pts = self.target_points(n)
+        if pts is None:
+            pts = points_from_distances(np.asarray(self.distances, float))
+        mot = self.motion or FormationMotion(kind="velocity")
+        leaders = None if self.leaders is None else [r - 1 for r in self.leaders]
+        try:
+            return moving_formation(formation, mot.build(pts, dtype), pts, gain=mot.gain,
+                                    leaders=leaders, adjacency=self.adjacency(n), dtype=dtype)
+        except ValueError as e:
+            raise ScenarioError(
+                f"formation.leaders = {list(self.leaders or [])}: {e}: add an edge to a leader "
+                "or make that robot a leader"
             ) from None
 
     def _build_one(self, n: int, dtype):
@@ -847,6 +906,7 @@ class Scenario(_Strict):
     safety: Safety = Safety()
     obstacles: list[Obstacle] = Field(default_factory=list)
     arena: Arena | None = None
+    communication: Communication | None = None
     outputs: Outputs = Outputs()
 
     @model_validator(mode="after")
@@ -873,6 +933,8 @@ class Scenario(_Strict):
                     f"run (simulation.duration = {duration:g} s): give a time below {duration:g} "
                     "or a longer simulation.duration"
                 )
+        if self.communication is not None:
+            self.communication.steps(self.simulation.dt)
         if self.actuators.wheels:
             for i, p in enumerate(self.robots.presets()):
                 if p.wheel_radius is None:
@@ -1179,6 +1241,18 @@ def _safe(s: Scenario, controller, actuators, m, J, L, dtype):
     return SafeController(controller, filt, jnp.asarray(s.simulation.dt, dtype))
 
 
+def _communicating(s: Scenario, controller, formation, dtype):
+    """The controller fed from messages only (``[communication]``)."""
+    from phalanx.controllers.communicating import Communicating
+    from phalanx.model.communication import channel
+
+    c = s.communication
+    delay, period = c.steps(s.simulation.dt)
+    return Communicating(controller, formation, channel(
+        delay=delay, period=period, model=c.model, range_m=c.range_m, dropout=c.dropout,
+        burst_length=c.burst_length, dtype=dtype))
+
+
 def _with_obstacles(s: Scenario, formation, L, dtype):
     """The formation plus the repulsive terms of the obstacles with a weight."""
     import jax.numpy as jnp
@@ -1228,6 +1302,7 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
         if obstacle_terms:
             segments = [_with_obstacles(s, f, L, dtype) for f in segments]
         formation = s.formation.stack_segments(segments, dtype)
+        formation = s.formation.moving(formation, n, dtype)
     else:
         from phalanx.config.plugins import check_formation
 
@@ -1278,6 +1353,8 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
     )
     if s.safety.kind == "cbf":
         controller = _safe(s, controller, act, m, J, L, dtype)
+    if s.communication is not None:
+        controller = _communicating(s, controller, formation, dtype)
     system = System(
         robots=robots,
         formation=formation,

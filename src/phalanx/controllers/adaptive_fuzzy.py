@@ -286,10 +286,39 @@ def optimal_parameters(
     theta grid. With D_H / D_G given the fit is restricted to the ball |phi_H| <= D_H /
     |phi_G| <= D_G (in phi_G's own units; the controller's Omega_G bounds psi = phi_G S when
     it scales its inputs). m, J, L: (N,) plant values.
+
+    The fits are remembered per process (the same inputs give the same arrays, copied):
+    a sweep or a study evaluates (46) for hundreds of runs of the same robots.
     """
     h_basis = paper_h_basis() if h_basis is None else h_basis
     g_basis = paper_g_basis() if g_basis is None else g_basis
     m, J, L = (np.atleast_1d(np.asarray(a, float)) for a in (m, J, L))
+    key = (_tree_key(h_basis), _tree_key(g_basis), m.tobytes(), J.tobytes(), L.tobytes(),
+           None if samples is None else np.asarray(samples, float).tobytes(), n_samples,
+           float(z_range), float(zdot_range), seed, D_H, D_G, n_grid)
+    hit = _OPTIMAL.get(key)
+    if hit is None:
+        hit = _optimal_parameters(m, J, L, h_basis, g_basis, samples, n_samples, z_range,
+                                  zdot_range, seed, D_H, D_G, n_grid)
+        if len(_OPTIMAL) >= 64:
+            _OPTIMAL.clear()
+        _OPTIMAL[key] = hit
+    return hit[0].copy(), hit[1].copy()
+
+
+# fits of optimal_parameters already made in this process
+_OPTIMAL: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _tree_key(tree) -> tuple:
+    """A hashable key of a pytree's structure and leaf values."""
+    leaves, treedef = jax.tree.flatten(tree)
+    return (treedef,) + tuple((np.shape(a), np.asarray(a).tobytes()) for a in leaves)
+
+
+def _optimal_parameters(m, J, L, h_basis, g_basis, samples, n_samples, z_range, zdot_range,
+                        seed, D_H, D_G, n_grid):
+    """:func:`optimal_parameters` without its memory; robots with equal values share one fit."""
     if samples is None:
         rng = np.random.default_rng(seed)
         samples = np.concatenate([
@@ -299,16 +328,21 @@ def optimal_parameters(
         ], axis=1)
     samples = np.asarray(samples, float)
     X = np.asarray(basis_matrix(h_basis, jnp.asarray(samples)))
-    phi_H = np.stack([
-        _ball_lstsq(X, true_h(samples[:, 2:4], samples[:, 4], Li), D_H) for Li in L
-    ])
+    fit_H: dict[float, np.ndarray] = {}
+    for Li in L:
+        if float(Li) not in fit_H:
+            fit_H[float(Li)] = _ball_lstsq(X, true_h(samples[:, 2:4], samples[:, 4], Li), D_H)
+    phi_H = np.stack([fit_H[float(Li)] for Li in L])
     th = theta_grid(n_grid)
     Z = np.asarray(basis_matrix(g_basis, jnp.asarray(th)[:, None]))
     c, s = np.cos(th), np.sin(th)
-    phi_G = []
+    fit_G: dict[tuple, np.ndarray] = {}
     for mi, Ji, Li in zip(m, J, L, strict=True):
-        Gs = np.stack([c / mi, -Li * s / Ji, s / mi, Li * c / Ji], axis=1)  # Gamma (13), corrected
-        phi_G.append(_ball_lstsq(Z, Gs, D_G).reshape(-1, 2, 2))
+        k = (float(mi), float(Ji), float(Li))
+        if k not in fit_G:
+            Gs = np.stack([c / mi, -Li * s / Ji, s / mi, Li * c / Ji], axis=1)  # Gamma (13)
+            fit_G[k] = _ball_lstsq(Z, Gs, D_G).reshape(-1, 2, 2)
+    phi_G = [fit_G[(float(mi), float(Ji), float(Li))] for mi, Ji, Li in zip(m, J, L, strict=True)]
     return phi_H, np.stack(phi_G)
 
 

@@ -5,18 +5,34 @@ and their look-ahead points z_i = (x_i + L cos theta_i, y_i + L sin theta_i) of 
 fading trails of the robot centres, the target polygon fitted (rotation and translation,
 :func:`phalanx.model.geometry.fit_similarity`) to the current look-ahead points, the time and
 the formation potential F(z) of (51), and a strip of F(t) with the current time marked.
-Failed robots (held stationary) are drawn grey with a red cross. With the run's scene
+Failed robots (held stationary) keep their colour and get a red cross. With the run's scene
 (:mod:`phalanx.model.scene`, the dataset's attribute ``scene``) each robot's body disc moves
 with it and the obstacles (filled grey) and the arena (a rectangle) are drawn, all inside
 the frame's fixed limits.
+
+Each robot carries its number. The time, the playback speed (simulated seconds per
+second of animation, which varies with the time warp) and the potential are printed above
+the arena, beside the title; the legend sits in a row under them, so that nothing is drawn
+over the arena's corners at any frame size (the layout is computed in pixels for the
+frame's size).
 
 The frame count is bounded (``max_frames``) so that long runs give short files:
 
     frames = min(round(fps * duration), max_frames, number of recorded times)
 
 and when fewer frames than ``fps * duration`` are drawn the frame rate is lowered so the
-animation still lasts ``duration`` seconds. Frames are spread evenly over the run's
-recorded times.
+animation still lasts ``duration`` seconds.
+
+Frames are spread over the run by a *time warp* (``warp``): with ``"motion"`` (the
+default) frame k of n sits where the run's progress
+
+    p(t) = (1 - w) S(t) / S(T) + w (t - t0) / (T - t0),   w = MOTION_TIME_SHARE,
+
+reaches k / (n - 1), S(t) being the arc length of the motion up to t (the summed path
+lengths of every robot's wheel-axle centre and look-ahead point, so that turning on the
+spot counts too). Where the robots move fast the frames are dense, where they are still
+the time runs fast; the share w of plain time keeps the clock moving over a still tail.
+``"time"`` spreads the frames evenly in time.
 
 >>> from phalanx.io.animation import animate
 >>> info = animate("out/ex1/result.nc", "ex1.gif", fps=15, duration=6)   # doctest: +SKIP
@@ -42,6 +58,10 @@ DEFAULT_FPS = 20.0
 DEFAULT_MAX_FRAMES = 300
 #: longest default animation [s]: longer runs play faster than real time
 DEFAULT_MAX_DURATION = 15.0
+#: how frames are spread over a run: by the arc length of the motion, or evenly in time
+WARPS = ("motion", "time")
+#: share of plain time in the motion warp's progress (the rest: arc length of the motion)
+MOTION_TIME_SHARE = 0.25
 
 
 class AnimationError(PhalanxError, ValueError):
@@ -60,14 +80,54 @@ class AnimationInfo:
     frame_times: np.ndarray
 
 
+def motion_progress(ds, time_share: float = MOTION_TIME_SHARE) -> np.ndarray:
+    """Progress (R,) of a run from 0 to 1 at its records, for the motion time warp:
+    ``(1 - time_share) S(t) / S(T) + time_share (t - t0) / (T - t0)`` with S the arc length
+    of the motion (the summed path lengths [m] of every robot's wheel-axle centre and
+    look-ahead point). Plain time where nothing moves."""
+    t = np.asarray(ds["time"].values, float)
+    if len(t) < 2 or not t[-1] > t[0]:
+        return np.linspace(0.0, 1.0, len(t))
+    centres = np.stack([ds["x"].values, ds["y"].values], -1)
+    step = np.linalg.norm(np.diff(centres, axis=0), axis=-1).sum(1)
+    if "z" in ds:
+        step = step + np.linalg.norm(np.diff(ds["z"].values, axis=0), axis=-1).sum(1)
+    step = np.where(np.isfinite(step), step, 0.0)
+    s = np.r_[0.0, np.cumsum(step)]
+    clock = (t - t[0]) / (t[-1] - t[0])
+    if not s[-1] > 0:
+        return clock
+    return (1 - time_share) * s / s[-1] + time_share * clock
+
+
+def _spread(progress: np.ndarray, n: int) -> np.ndarray:
+    """n distinct record indices (n <= len(progress)) at evenly spaced progress, the first
+    and last records included."""
+    r = len(progress)
+    if n >= r:
+        return np.arange(r)
+    if n == 1:
+        return np.array([r - 1])
+    want = np.linspace(progress[0], progress[-1], n)
+    idx = np.clip(np.searchsorted(progress, want, side="left"), 0, r - 1)
+    idx[0], idx[-1] = 0, r - 1
+    for k in range(1, n):  # distinct: push forward, then back from the end
+        idx[k] = max(idx[k], idx[k - 1] + 1)
+    for k in range(n - 2, -1, -1):
+        idx[k] = min(idx[k], idx[k + 1] - 1)
+    return idx
+
+
 def frame_plan(
     n_records: int, t_end: float, *, fps: float = DEFAULT_FPS, duration: float | None = None,
-    max_frames: int = DEFAULT_MAX_FRAMES,
+    max_frames: int = DEFAULT_MAX_FRAMES, progress: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, float]:
     """Record indices of the frames, the frame rate [1/s] and the length [s] of an animation.
 
     n_records: recorded times in the run; t_end: simulated duration [s]; duration: length of
-    the animation [s] (default: the simulated time, at most :data:`DEFAULT_MAX_DURATION`).
+    the animation [s] (default: the simulated time, at most :data:`DEFAULT_MAX_DURATION`);
+    progress: (n_records,) non-decreasing progress of the run (:func:`motion_progress`),
+    frames at even steps of it; None: evenly over the records.
     """
     if not (fps > 0 and math.isfinite(fps)):
         raise AnimationError(f"fps = {fps}: use a positive frame rate, e.g. 20")
@@ -80,7 +140,10 @@ def frame_plan(
     n = int(max(1, min(round(fps * duration), max_frames, n_records)))
     if n < fps * duration - 0.5:  # bounded: keep the length, lower the rate
         fps = n / duration
-    idx = np.unique(np.round(np.linspace(0, n_records - 1, n)).astype(int))
+    if progress is not None and len(progress) == n_records:
+        idx = _spread(np.maximum.accumulate(np.asarray(progress, float)), n)
+    else:
+        idx = np.unique(np.round(np.linspace(0, n_records - 1, n)).astype(int))
     return idx, float(fps), float(len(idx) / fps)
 
 
@@ -125,6 +188,7 @@ class FrameRenderer:
             ax = fig.add_axes([0.1, 0.3, 0.86, 0.64])
             axp = fig.add_axes([0.1, 0.07, 0.86, 0.15])
         self.ax, self.axp = ax, axp
+        self.frame_times = None  # the times of the frames, for the playback speed
         scene = P.scene_of(ds)
         rho = None if scene is None else np.asarray(scene.radius, float)
         if rho is not None and len(rho) != self.n:
@@ -146,7 +210,8 @@ class FrameRenderer:
         ax.set_ylabel("y [m]", fontsize=9)
         ax.tick_params(labelsize=8)
         ax.grid(True, alpha=0.3)
-        ax.set_title(str(ds.attrs.get("title", "run")), fontsize=10)
+        self.title = fig.text(8 / size, 1 - 6 / size, str(ds.attrs.get("title", "run")),
+                              ha="left", va="top", fontsize=10)
         scene_handles = [] if scene is None else P.draw_scene(ax, scene, zorder=0.5)
         self.discs = None
         if rho is not None and self.n:
@@ -185,18 +250,16 @@ class FrameRenderer:
             edgecolors="k",
             linewidths=0.5,
         )
-        (self.cross,) = ax.plot([], [], "x", color="crimson", ms=10, mew=2.2, zorder=7)
-        self.text = ax.text(
-            0.02,
-            0.98,
-            "",
-            transform=ax.transAxes,
-            va="top",
-            ha="left",
-            fontsize=9,
+        (self.cross,) = ax.plot([], [], "x", color=P.FAILED_MARK, ms=10, mew=2.2, zorder=7)
+        # robot numbers, beside each body (up and to the right, clear of its trail's end)
+        self.numbers = [
+            ax.text(0, 0, str(i + 1), fontsize=7, fontweight="bold", color=P.robot_color(i),
+                    ha="left", va="bottom", zorder=8, clip_on=True)
+            for i in range(self.n if self.n <= 50 else 0)
+        ]
+        self.text = fig.text(
+            1 - 8 / size, 1 - 6 / size, "", ha="right", va="top", fontsize=8,
             family="monospace",
-            zorder=8,
-            bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none", "pad": 2},
         )
         handles = [
             Line2D([], [], color="k", ls="--", lw=1.0, label="target (fitted)"),
@@ -204,10 +267,10 @@ class FrameRenderer:
         ]
         if np.isfinite(self.fail_time).any():
             handles.append(
-                Line2D([], [], marker="x", ls="none", color="crimson", mew=2, label="failed")
+                Line2D([], [], marker="x", ls="none", color=P.FAILED_MARK, mew=2, label="failed")
             )
         handles += scene_handles
-        ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.8, frameon=True)
+        self._handles = handles
         # potential strip
         pot = P._positive(self.pot)
         axp.semilogy(self.t, pot, color="0.75", lw=1.0)
@@ -219,6 +282,7 @@ class FrameRenderer:
         axp.set_ylabel("F [m$^4$]", fontsize=8)
         axp.tick_params(labelsize=7)
         axp.grid(True, alpha=0.3)
+        self._layout(axp)
         dt = np.diff(self.t)
         # enough decimals to tell consecutive records apart (dt = 0.01 s: two)
         step = float(np.median(dt)) if len(dt) else 0.01
@@ -235,6 +299,7 @@ class FrameRenderer:
             self.rods,
             self.look,
             self.cross,
+            *self.numbers,
             self.text,
             self.pot_done,
             self.pot_dot,
@@ -243,6 +308,46 @@ class FrameRenderer:
             a.set_animated(True)
         fig.canvas.draw()
         self._background = fig.canvas.copy_from_bbox(fig.bbox)
+
+    def _layout(self, axp) -> None:
+        """Place the title line, the legend row, the arena and the F(t) strip for this
+        frame size, from the sizes of their texts in pixels: nothing overlaps and every
+        label stays inside the frame."""
+        fig, ax, size = self.fig, self.ax, self.size
+        r = fig.canvas.get_renderer()
+        # the title line, and the text beside it at its tallest (two lines with failures)
+        self.text.set_text("t\nfailed" if np.isfinite(self.fail_time).any() else "t")
+        line = max(self.title.get_window_extent(r).height,
+                   self.text.get_window_extent(r).height)
+        self.text.set_text("")
+        top = 6 + line + 4  # px from the top
+        # the legend in a row under the title: as many columns as fit the width
+        self.legend = None
+        for ncol in range(len(self._handles), 0, -1):
+            if self.legend is not None:
+                self.legend.remove()
+            self.legend = fig.legend(
+                handles=self._handles, loc="upper center", ncols=ncol, fontsize=7,
+                frameon=False, handlelength=1.6, columnspacing=1.0, borderaxespad=0.0,
+                bbox_to_anchor=(0.5, 1 - top / size), bbox_transform=fig.transFigure,
+            )
+            box = self.legend.get_window_extent(r)
+            if box.width <= size - 12:
+                break
+        top += (box.height if self._handles else 0) + 6
+        strip = max(40.0, 0.13 * size)
+        below, left = 36.0, 58.0  # px under an axes and left of it, first guesses
+        for _ in range(2):  # place, measure the tick labels and axis labels, place again
+            bottom = 4 + below
+            arena_bottom = bottom + strip + below
+            h = size - top - arena_bottom
+            w = size - left - 10
+            ax.set_position([left / size, arena_bottom / size, w / size, max(h, 20) / size])
+            axp.set_position([left / size, bottom / size, w / size, strip / size])
+            below = 4 + max(a.get_window_extent(r).y0 - a.xaxis.get_tightbbox(r).y0
+                            for a in (ax, axp))
+            left = 6 + max(a.get_window_extent(r).x0 - a.yaxis.get_tightbbox(r).x0
+                           for a in (ax, axp))
 
     def render(self, k: int) -> np.ndarray:
         """Frame of record k: (size, size, 3) uint8 RGB."""
@@ -270,24 +375,23 @@ class FrameRenderer:
         for i in range(self.n):
             xi, yi, ti = self.x[k, i], self.y[k, i], self.th[k, i]
             self.bodies[i].set_xy(P.robot_outline(xi, yi, ti, self.rsize))
-            self.bodies[i].set_facecolor(P.FAILED_COLOR if failed[i] else P.robot_color(i))
+            self.bodies[i].set_facecolor(P.robot_color(i))
             for w, pts in zip(self.wheels[i], P.robot_wheels(xi, yi, ti, self.rsize), strict=True):
                 w.set_xy(pts)
         if self.discs is not None:
             self.discs.set_offsets(np.c_[self.x[k], self.y[k]])
-            edge = self._rgb.copy()
-            edge[failed] = _to_rgb(P.FAILED_COLOR)
-            self.discs.set_edgecolor(edge)
-            self.discs.set_facecolor(np.c_[edge, np.full(self.n, 0.18)])
         zk = self.z[k]
         self.rods.set_segments(np.stack([np.stack([self.x[k], self.y[k]], 1), zk], 1))
         self.look.set_offsets(zk)
         self.cross.set_data(self.x[k, failed], self.y[k, failed])
+        off = 1.1 * self.rsize
+        for i, num in enumerate(self.numbers):
+            num.set_position((self.x[k, i] + off, self.y[k, i] + off))
         ring = P.fitted_target_ring(self.ds, zk)
         self.ring.set_data(ring[:, 0], ring[:, 1])
         nf = int(failed.sum())
         self.text.set_text(
-            f"t = {t:.{self._t_decimals}f} s\nF = {self.pot[k]:.3e} m^4"
+            f"t = {t:.{self._t_decimals}f} s{self._speed(k)}  F = {self.pot[k]:.2e} m^4"
             + (f"\nfailed: {', '.join(str(i + 1) for i in np.nonzero(failed)[0])}" if nf else "")
         )
         self.pot_done.set_data(self.t[: k + 1], self._pot[: k + 1])
@@ -295,9 +399,19 @@ class FrameRenderer:
         canvas = self.fig.canvas
         canvas.restore_region(self._background)
         for a in self.moving:
-            a.axes.draw_artist(a)
+            (a.axes or self.fig).draw_artist(a)
         buf = np.asarray(canvas.buffer_rgba())
         return np.ascontiguousarray(buf[..., :3])
+
+    def _speed(self, k: int) -> str:
+        """`` (0.05×)``: simulated seconds per second of animation at record k, when the
+        frames are known (:attr:`frame_times` [s] and :attr:`fps`)."""
+        ft, fps = self.frame_times, getattr(self, "fps", None)
+        if ft is None or fps is None or len(ft) < 2:
+            return ""
+        j = int(np.clip(np.searchsorted(ft, self.t[k]), 1, len(ft) - 1))
+        rate = float(ft[j] - ft[j - 1]) * fps
+        return f" ({rate:.2g}×)"
 
     def close(self):
         import matplotlib.pyplot as plt
@@ -338,7 +452,13 @@ def _gif_bytes(frames, fps: float) -> bytes:
 
 
 def _write_mp4(frames, path: Path, fps: float, size: int) -> None:
-    import imageio_ffmpeg
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        raise AnimationError(
+            f"{path.name}: MP4 needs the 'video' extra (imageio_ffmpeg is not installed): "
+            "pip install 'phalanx[video]', or write a .gif"
+        ) from None
 
     w = imageio_ffmpeg.write_frames(
         str(path),
@@ -395,7 +515,7 @@ def _frames(renderer: FrameRenderer, idx, on_frame):
             on_frame(j + 1, len(idx))
 
 
-def _prepare(run, *, fps, duration, max_frames, size, trail, until):
+def _prepare(run, *, fps, duration, max_frames, size, trail, until, warp="motion"):
     """Validated options: (dataset cut at ``until``, record indices, fps, length [s], size [px])."""
     from phalanx.io.plotting import as_dataset
 
@@ -412,14 +532,23 @@ def _prepare(run, *, fps, duration, max_frames, size, trail, until):
         cut = int(np.searchsorted(t, until + 1e-9 * max(1.0, abs(until)), side="right"))
         ds = ds.isel(time=slice(0, cut))
         t = ds["time"].values
+    if warp not in WARPS:
+        raise AnimationError(f"warp = {warp!r}: use one of {', '.join(WARPS)}")
     idx, fps, length = frame_plan(
         len(t),
         float(t[-1]) if len(t) else 0.0,
         fps=fps,
         duration=duration,
         max_frames=int(max_frames),
+        progress=motion_progress(ds) if warp == "motion" else None,
     )
     return ds, idx, fps, length, size
+
+
+def _renderer(ds, idx, fps, size, trail) -> FrameRenderer:
+    r = FrameRenderer(ds, size=size, trail=trail)
+    r.frame_times, r.fps = ds["time"].values[idx], fps
+    return r
 
 
 def render_animation(
@@ -433,6 +562,7 @@ def render_animation(
     trail: float | None = None,
     until: float | None = None,
     on_frame: Callable[[int, int], None] | None = None,
+    warp: str = "motion",
 ) -> tuple[bytes, AnimationInfo]:
     """An animation of a run as bytes, and what it holds.
 
@@ -458,6 +588,9 @@ def render_animation(
         Animate only up to this simulated time [s].
     on_frame : callable or None
         ``on_frame(i, n)``, called after each frame.
+    warp : str
+        ``"motion"``: frames spread by the arc length of the motion (dense where the
+        robots move); ``"time"``: evenly in time (see the module docstring).
 
     Returns
     -------
@@ -473,9 +606,10 @@ def render_animation(
     if fmt not in FORMATS:
         raise AnimationError(f"format {fmt!r}: use gif or mp4")
     ds, idx, fps, length, size = _prepare(
-        run, fps=fps, duration=duration, max_frames=max_frames, size=size, trail=trail, until=until
+        run, fps=fps, duration=duration, max_frames=max_frames, size=size, trail=trail,
+        until=until, warp=warp,
     )
-    r = FrameRenderer(ds, size=size, trail=trail)
+    r = _renderer(ds, idx, fps, size, trail)
     try:
         if fmt == "gif":
             data = _gif_bytes(_frames(r, idx, on_frame), fps)
@@ -500,6 +634,7 @@ def animate(
     trail: float | None = None,
     until: float | None = None,
     on_frame: Callable[[int, int], None] | None = None,
+    warp: str = "motion",
 ) -> AnimationInfo:
     """Write an animation of a run to a file.
 
@@ -509,7 +644,7 @@ def animate(
         The run.
     path : str or Path
         ``.gif`` or ``.mp4``; its folder is created.
-    fps, duration, max_frames, size, trail, until, on_frame
+    fps, duration, max_frames, size, trail, until, on_frame, warp
         As in :func:`render_animation`.
 
     Returns
@@ -525,9 +660,10 @@ def animate(
     path = Path(path)
     fmt = _check_output(path)
     ds, idx, fps, length, size = _prepare(
-        run, fps=fps, duration=duration, max_frames=max_frames, size=size, trail=trail, until=until
+        run, fps=fps, duration=duration, max_frames=max_frames, size=size, trail=trail,
+        until=until, warp=warp,
     )
-    r = FrameRenderer(ds, size=size, trail=trail)
+    r = _renderer(ds, idx, fps, size, trail)
     try:
         if fmt == "mp4":  # ffmpeg writes the file itself, frames streamed to it
             _write_mp4(_frames(r, idx, on_frame), path, fps, size)
@@ -547,6 +683,7 @@ def show(
     size: int = 400,
     trail: float | None = None,
     until: float | None = None,
+    warp: str = "motion",
 ):
     """An animation of a run for a notebook: a GIF shown inline.
 
@@ -558,7 +695,7 @@ def show(
     ----------
     run : xarray.Dataset, Result or path
         The run.
-    fps, duration, max_frames, size, trail, until
+    fps, duration, max_frames, size, trail, until, warp
         As in :func:`render_animation` (smaller defaults: a notebook's preview).
 
     Returns
@@ -574,7 +711,7 @@ def show(
 
     data, _ = render_animation(
         run, "gif", fps=fps, duration=duration, max_frames=max_frames, size=size,
-        trail=trail, until=until,
+        trail=trail, until=until, warp=warp,
     )
     try:
         from IPython.display import HTML

@@ -3,8 +3,16 @@
 Every function takes a run's :class:`xarray.Dataset` (``result.dataset``), a
 :class:`phalanx.io.results.Result`, or the path of a ``result.nc``, so any figure can be
 redrawn from a file without rerunning. The figures share one style (:data:`STYLE`,
-:func:`style`): SI units on every axis, a legend where there is more than one line,
-sizes that read in print (one column, about 15 cm) and on screen.
+:func:`style`): SI units on every axis label, a legend outside the axes (it covers no
+data), one colour per robot in every figure (:func:`robot_color`; a failed robot keeps it
+and gets a red cross), sizes that read in print and on screen.
+
+Signals with a transient orders of magnitude above their tail (inputs, speeds) are drawn on
+symmetric log axes with ticks at 0 and whole decades only (:func:`symlog_axis`). When the
+action is over within :data:`ZOOM_WHEN_WITHIN` of the run (:func:`action_end`: every
+signal within :data:`ACTION_FRACTION` of its largest deviation from its final value),
+``inputs``, ``speeds`` and ``distances`` get two time axes, the first 1.5 times that time
+(rounded up, :func:`time_zoom`) beside the whole run.
 
 =================  ===========================================================  ==============
 name               what                                                          paper
@@ -41,6 +49,7 @@ import numpy as np
 from matplotlib.layout_engine import TightLayoutEngine
 from matplotlib.patches import Polygon
 
+from phalanx.io.numbers import format_number
 from phalanx.model.geometry import fit_similarity
 
 STYLE = {
@@ -61,7 +70,9 @@ STYLE = {
     "pdf.fonttype": 42,  # TrueType in PDF: editable text
 }
 COLORS = plt.get_cmap("tab10").colors
-FAILED_COLOR = "0.55"
+#: colour of the cross on failed robots (a failed robot keeps its own colour)
+FAILED_MARK = "crimson"
+FAILED_COLOR = "0.55"  # no longer used for robots; kept for callers
 #: fill and edge of obstacles, and the arena's walls
 OBSTACLE_COLOR, OBSTACLE_EDGE, ARENA_COLOR = "0.62", "0.35", "0.2"
 #: robots beyond this count are summarised (median and range) instead of one line each
@@ -135,8 +146,9 @@ def robot_wheels(x: float, y: float, theta: float, size: float) -> tuple[np.ndar
 
 def draw_robot(ax, x, y, theta, size, color, *, filled=True, alpha=1.0, failed=False, zorder=3,
                wheels=True):
-    """Draw one robot as an oriented body with its two wheels; failed robots get a cross."""
-    face = (FAILED_COLOR if failed else color) if filled else "none"
+    """Draw one robot as an oriented body with its two wheels; failed robots get a red cross
+    (and keep their colour, so that a robot has one colour in every figure)."""
+    face = color if filled else "none"
     poly = Polygon(
         robot_outline(x, y, theta, size), closed=True, facecolor=face,
         edgecolor="k" if filled else color, lw=0.8, alpha=alpha, zorder=zorder,
@@ -148,7 +160,7 @@ def draw_robot(ax, x, y, theta, size, color, *, filled=True, alpha=1.0, failed=F
                                  edgecolor="k" if filled else color, lw=0.6, alpha=alpha,
                                  zorder=zorder))
     if failed:
-        ax.plot([x], [y], marker="x", color="crimson", ms=9, mew=2, zorder=zorder + 1)
+        ax.plot([x], [y], marker="x", color=FAILED_MARK, ms=9, mew=2, zorder=zorder + 1)
 
 
 def robot_size(ds) -> float:
@@ -190,6 +202,117 @@ def _tight(fig) -> None:
     resolution it is drawn at: saving it then draws it once, not three times (a layout at
     the screen's dpi, then a draw to measure and one to write at the file's)."""
     fig.set_layout_engine("tight")
+
+
+def legend_outside(ax, handles=None, **kw):
+    """A legend to the right of the axes, outside them, so that it covers no data (tight
+    layout makes room for it)."""
+    kw = {"loc": "upper left", "bbox_to_anchor": (1.02, 1.0), "borderaxespad": 0.0,
+          "fontsize": 8} | kw
+    return ax.legend(handles=handles, **kw) if handles is not None else ax.legend(**kw)
+
+
+def symlog_axis(ax, peak: float, axis: str = "y") -> None:
+    """A symmetric log axis for signals with transients orders of magnitude above their
+    tail: linear within ``linthresh``, the decade two below ``peak``, logarithmic beyond.
+
+    Ticks sit at 0 and at the decades ±10^k from ``linthresh`` up: with the linear part
+    one decade high (``linscale = 1``) no two tick labels are closer than a decade, so
+    none overprints another (the default locator puts ticks inside the linear part)."""
+    from matplotlib.ticker import FixedLocator, NullLocator
+
+    if not (peak > 0 and np.isfinite(peak)):
+        return
+    k0 = int(np.floor(np.log10(peak))) - 2
+    lin = 10.0**k0
+    k1 = int(np.ceil(np.log10(peak)))
+    decades = [10.0**k for k in range(k0, k1 + 1)]
+    if axis == "y":
+        ax.set_yscale("symlog", linthresh=lin, linscale=1.0)
+        target = ax.yaxis
+    else:
+        ax.set_xscale("symlog", linthresh=lin, linscale=1.0)
+        target = ax.xaxis
+    target.set_major_locator(FixedLocator([-d for d in decades[::-1]] + [0.0] + decades))
+    target.set_minor_locator(NullLocator())
+
+
+#: share of a signal's largest deviation from its final value below which it is at rest
+ACTION_FRACTION = 0.02
+#: a time zoom is drawn when the action ends within this share of the run
+ZOOM_WHEN_WITHIN = 0.15
+
+
+def action_end(t: np.ndarray, *signals) -> float | None:
+    """Time [s] after which every signal (arrays with time first) stays within
+    :data:`ACTION_FRACTION` of its largest deviation from its final value: where the
+    transient is over. None when a signal never changes or does not come to rest."""
+    t = np.asarray(t, float)
+    if len(t) < 3:
+        return None
+    last = 0
+    for a in signals:
+        a = np.asarray(a, float).reshape(len(t), -1)
+        dev = np.nanmax(np.abs(a - a[-1]), axis=1)
+        peak = float(np.nanmax(dev)) if dev.size else 0.0
+        if not peak > 0:
+            continue
+        moving = np.nonzero(dev > ACTION_FRACTION * peak)[0]
+        if len(moving):
+            last = max(last, int(moving[-1]) + 1)
+    if last == 0:
+        return None
+    return float(t[min(last, len(t) - 1)])
+
+
+def _nice_ceil(v: float) -> float:
+    """Smallest of 1, 2, 2.5, 5 times a power of ten that is at least v (> 0)."""
+    e = 10.0 ** np.floor(np.log10(v))
+    return float(next(m * e for m in (1, 2, 2.5, 5, 10) if m * e >= v * (1 - 1e-12)))
+
+
+def time_zoom(t: np.ndarray, *signals) -> float | None:
+    """End [s] of a zoomed time axis over the transient, or None when the action fills
+    enough of the run to be seen on a plain one: 1.5 times :func:`action_end`, rounded up
+    to a round number, when the action ends within :data:`ZOOM_WHEN_WITHIN` of the run."""
+    t = np.asarray(t, float)
+    end = action_end(t, *signals)
+    if end is None:
+        return None
+    span = float(t[-1] - t[0])
+    if not span > 0 or end - t[0] > ZOOM_WHEN_WITHIN * span:
+        return None
+    return float(t[0] + _nice_ceil(max(1.5 * (end - t[0]), 1e-9)))
+
+
+def _time_panels(rows: int, zoom: float | None, height: float):
+    """A figure of ``rows`` rows: one column, or with a zoom two, the first over
+    [t0, zoom] (wide) and the second over the whole run with the zoom shaded, the y axes
+    shared along each row. Returns (fig, axes (rows, 1 or 2))."""
+    if zoom is None:
+        fig, axes = plt.subplots(rows, 1, figsize=(7.6, height), sharex=True, squeeze=False)
+        return fig, axes
+    fig, axes = plt.subplots(
+        rows, 2, figsize=(9.2, height), sharex="col", sharey="row", squeeze=False,
+        gridspec_kw={"width_ratios": [3, 2]},
+    )
+    return fig, axes
+
+
+def _finish_time_panels(axes, t, zoom: float | None) -> None:
+    """Time labels and limits of :func:`_time_panels`' axes."""
+    t0, t1 = float(t[0]), float(t[-1])
+    if zoom is None:
+        axes[-1, 0].set_xlabel("time [s]")
+        return
+    for ax in axes[:, 0]:
+        ax.set_xlim(t0, zoom)
+    for ax in axes[:, 1]:
+        ax.set_xlim(t0, t1)
+        ax.axvspan(t0, zoom, color="0.85", alpha=0.5, lw=0, zorder=0)
+        ax.tick_params(labelleft=False)
+    axes[-1, 0].set_xlabel(f"time [s] (first {format_number(zoom - t0, 3)} s)")
+    axes[-1, 1].set_xlabel("time [s] (whole run; shaded: left)")
 
 
 def _title(ds, what: str, title: str | None) -> str:
@@ -280,20 +403,29 @@ def plot_trajectory(ds, ax=None, title: str | None = None):
     """
     ds = as_dataset(ds)
     with style():
-        fig, ax = _new_axes(ax, (5.8, 5.2))
+        fig, ax = _new_axes(ax, (7.6, 5.2))
         x, y, th = ds["x"].values, ds["y"].values, ds["theta"].values
         n = x.shape[1]
         size = robot_size(ds)
         t_end = float(ds["time"].values[-1])
         failed = failed_by(ds, t_end)
+        fail = ds["fail_time"].values if "fail_time" in ds else np.full(n, np.inf)
         for i in range(n):
             col = robot_color(i)
+            label = None
+            if n <= MAX_ROBOT_LINES:
+                label = f"robot {i + 1}"
+                if failed[i]:
+                    label += f" (fails at {format_number(float(fail[i]), 3)} s)"
             ax.plot(
                 x[:, i],
                 y[:, i],
                 color=col,
                 lw=1.2,
-                label=f"robot {i + 1}" if n <= MAX_ROBOT_LINES else None,
+                label=label,
+                # a failed robot's entry shows its cross, as it is drawn
+                **({"marker": "x", "mec": FAILED_MARK, "mew": 1.6, "markevery": [-1]}
+                   if failed[i] else {}),
             )
             draw_robot(ax, x[0, i], y[0, i], th[0, i], size, col, filled=False, wheels=n <= 50)
             draw_robot(
@@ -302,7 +434,7 @@ def plot_trajectory(ds, ax=None, title: str | None = None):
         ring = fitted_target_ring(ds, ds["z"].values[-1])
         ax.plot(ring[:, 0], ring[:, 1], "k--", lw=1.0, label="target shape (fitted)")
         if failed.any():
-            ax.plot([], [], "x", color="crimson", mew=2, label="failed (stationary)")
+            ax.plot([], [], "x", color=FAILED_MARK, mew=2, label="failed (stationary)")
         extra = _draw_run_scene(ax, ds, x, y, failed)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x [m]")
@@ -310,7 +442,7 @@ def plot_trajectory(ds, ax=None, title: str | None = None):
         ax.set_title(_title(ds, "paths (start hollow, end filled)", title))
         if n <= MAX_ROBOT_LINES or extra:
             handles, _ = ax.get_legend_handles_labels()
-            ax.legend(handles=handles + extra, loc="best", fontsize=8)
+            legend_outside(ax, handles=handles + extra)
         _tight(fig)
         return fig
 
@@ -328,10 +460,9 @@ def _draw_run_scene(ax, ds, x, y, failed) -> list:
     rho = np.asarray(scene.radius, float)
     if len(rho) == n and n:
         cols = [robot_color(i) for i in range(n)]
-        end_cols = [FAILED_COLOR if f else c for f, c in zip(failed, cols, strict=True)]
         start, end = np.c_[x[0], y[0]], np.c_[x[-1], y[-1]]
         body_discs(ax, start, rho, cols, filled=False)
-        body_discs(ax, end, rho, end_cols, filled=True)
+        body_discs(ax, end, rho, cols, filled=True)
         both = np.concatenate([start, end])
         r2 = np.r_[rho, rho][:, None]
         ax.update_datalim(np.concatenate([both - r2, both + r2]))
@@ -380,14 +511,14 @@ def plot_potential(ds, ax=None, title: str | None = None):
     """
     ds = as_dataset(ds)
     with style():
-        fig, ax = _new_axes(ax, (5.8, 3.6))
+        fig, ax = _new_axes(ax, (7.6, 3.6))
         t = ds["time"].values
         ax.semilogy(t, _positive(ds["potential"].values), color="C0", lw=1.5, label="F(z)")
         _mark_failures(ax, ds)
         ax.set_xlabel("time [s]")
         ax.set_ylabel("potential F [m$^4$]")
         ax.set_title(_title(ds, "formation potential", title))
-        ax.legend(loc="best")
+        legend_outside(ax)
         _tight(fig)
         return fig
 
@@ -400,30 +531,31 @@ def plot_shape_error(ds, ax=None, title: str | None = None):
     ds = as_dataset(ds)
     metrics = json.loads(ds.attrs.get("metrics", "{}"))
     with style():
-        fig, ax = _new_axes(ax, (5.8, 3.6))
+        fig, ax = _new_axes(ax, (7.6, 3.6))
         t = ds["time"].values
         ax.semilogy(t, _positive(ds["shape_error"].values), color="C0", label="RMS shape error")
         thr = metrics.get("settling_threshold_m")
         if thr:
-            ax.axhline(thr, color="0.3", ls="--", lw=1.0, label=f"settling threshold {thr:.3g} m")
+            ax.axhline(thr, color="0.3", ls="--", lw=1.0,
+                       label=f"settling threshold {format_number(thr, 3)} m")
         ts = metrics.get("settling_time_s")
         if ts is not None:
-            ax.axvline(ts, color="C2", ls=":", lw=1.2, label=f"settled at {ts:.3g} s")
+            ax.axvline(ts, color="C2", ls=":", lw=1.2, label=f"settled at {format_number(ts, 3)} s")
         _mark_failures(ax, ds)
         ax.set_xlabel("time [s]")
         ax.set_ylabel("shape error [m]")
         ax.set_title(_title(ds, "shape error", title))
-        ax.legend(loc="best")
+        legend_outside(ax)
         _tight(fig)
         return fig
 
 
 def plot_distances(ds, ax=None, title: str | None = None):
     """Distance |z_i - z_j| [m] of every pair of look-ahead points over time [s], coloured by its
-    target distance (dashed lines). Converged when each curve sits on its target."""
+    target distance (dashed lines). Converged when each curve sits on its target. A fast
+    transient gets a zoomed time axis beside the whole run (:func:`time_zoom`)."""
     ds = as_dataset(ds)
     with style():
-        fig, ax = _new_axes(ax, (5.8, 3.8))
         t = ds["time"].values
         z = ds["z"].values
         td = ds["target_distance"].values
@@ -432,82 +564,107 @@ def plot_distances(ds, ax=None, title: str | None = None):
         if len(i) > 300:  # many robots: a random sample of pairs keeps the figure readable
             pick = np.random.default_rng(0).choice(len(i), 300, replace=False)
             i, j = i[pick], j[pick]
+        d_all = np.linalg.norm(z[:, i] - z[:, j], axis=-1)
+        zoom = time_zoom(t, d_all) if ax is None else None
+        if ax is None:
+            fig, axes = _time_panels(1, zoom, 3.8)
+        else:
+            fig, axes = ax.figure, np.array([[ax]])
         targets = np.round(td[i, j], 9)
         levels = np.unique(targets)
         cmap = plt.get_cmap("viridis")
-        for k, lev in enumerate(levels):
-            col = cmap(0.85 * k / max(len(levels) - 1, 1))
-            sel = targets == lev
-            d = np.linalg.norm(z[:, i[sel]] - z[:, j[sel]], axis=-1)
-            ax.plot(t, d, color=col, lw=0.8, alpha=0.8)
-            ax.axhline(
-                lev,
-                color=col,
-                ls="--",
-                lw=1.2,
-                label=f"target {lev:.3g} m ({sel.sum()} pairs)" if len(levels) <= 8 else None,
-            )
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("distance $|z_i - z_j|$ [m]")
-        ax.set_title(_title(ds, "pair distances of the look-ahead points", title))
+        for a in axes[0]:
+            for k, lev in enumerate(levels):
+                col = cmap(0.85 * k / max(len(levels) - 1, 1))
+                sel = targets == lev
+                a.plot(t, d_all[:, sel], color=col, lw=0.8, alpha=0.8)
+                a.axhline(
+                    lev,
+                    color=col,
+                    ls="--",
+                    lw=1.2,
+                    label=(f"target {format_number(float(lev), 3)} m ({sel.sum()} pairs)"
+                           if len(levels) <= 8 and a is axes[0, -1] else None),
+                )
+        axes[0, 0].set_ylabel("distance $|z_i - z_j|$ [m]")
+        axes[0, 0].set_title(_title(ds, "pair distances of the look-ahead points", title),
+                             loc="left")
+        _finish_time_panels(axes, t, zoom)
         if len(levels) <= 8:
-            ax.legend(loc="best")
+            legend_outside(axes[0, -1])
         _tight(fig)
         return fig
 
 
-def _per_robot_lines(ax, t, a, ylabel, *, dashed=None, symlog=False):
+def _per_robot_lines(ax, t, a, ylabel, *, dashed=None, symlog=False, label=True):
     """One line per robot (a: (R, N)); a median and range band when there are many robots."""
     n = a.shape[1]
     if n <= MAX_ROBOT_LINES:
         for i in range(n):
-            ax.plot(t, a[:, i], color=robot_color(i), lw=1.0, label=f"robot {i + 1}")
+            ax.plot(t, a[:, i], color=robot_color(i), lw=1.0,
+                    label=f"robot {i + 1}" if label else None)
             if dashed is not None and not np.allclose(dashed[:, i], a[:, i]):
                 ax.plot(t, dashed[:, i], color=robot_color(i), lw=0.8, ls="--")
     else:
         ax.fill_between(
-            t, a.min(1), a.max(1), color="C0", alpha=0.25, lw=0, label=f"range over {n} robots"
+            t, a.min(1), a.max(1), color="C0", alpha=0.25, lw=0,
+            label=f"range over {n} robots" if label else None,
         )
-        ax.plot(t, np.median(a, 1), color="C0", label="median")
-    ax.set_ylabel(ylabel)
+        ax.plot(t, np.median(a, 1), color="C0", label="median" if label else None)
+    if ylabel:
+        ax.set_ylabel(ylabel)
     peak = float(np.nanmax(np.abs(a))) if a.size else 0.0
+    if dashed is not None and dashed.size:
+        peak = max(peak, float(np.nanmax(np.abs(dashed))))
     if symlog and peak > 0:
         # Transients peak orders of magnitude above the tail: a symmetric log axis shows both.
-        ax.set_yscale("symlog", linthresh=max(peak * 1e-2, 1e-12))
+        symlog_axis(ax, peak)
+
+
+def _robot_panels(ds, series, what: str, title: str | None):
+    """Rows of per-robot signals [(values (R, N), y label, dashed values or None)] over
+    time, on symmetric log axes, with a zoomed time axis for a fast transient."""
+    t = ds["time"].values
+    zoom = time_zoom(t, *[a for a, _, _ in series])
+    fig, axes = _time_panels(len(series), zoom, 2.5 * len(series))
+    for r, (a, ylabel, dashed) in enumerate(series):
+        for c, ax in enumerate(axes[r]):
+            _per_robot_lines(ax, t, a, ylabel if c == 0 else None, dashed=dashed, symlog=True,
+                             label=(r == 0 and c == len(axes[r]) - 1))
+    _finish_time_panels(axes, t, zoom)
+    axes[0, 0].set_title(_title(ds, what, title), loc="left")
+    legend_outside(axes[0, -1], ncol=1)
+    _tight(fig)
+    return fig
 
 
 def plot_inputs(ds, title: str | None = None):
     """Force F [N] and torque tau [N m] reaching each robot after the actuators (solid) and,
-    where they differ, as commanded (dashed), eq. (9). Symmetric log axes (linear within
-    1 % of the peak), since the start transient is orders of magnitude above the rest."""
+    where they differ, as commanded (dashed), eq. (9). Symmetric log axes
+    (:func:`symlog_axis`), since the start transient is orders of magnitude above the rest,
+    and a zoomed time axis beside the whole run when the transient is short
+    (:func:`time_zoom`)."""
     ds = as_dataset(ds)
     with style():
-        fig, (a1, a2) = plt.subplots(2, 1, figsize=(5.8, 5.0), sharex=True)
-        t = ds["time"].values
         u, uc = ds["u"].values, ds["u_cmd"].values
-        _per_robot_lines(a1, t, u[..., 0], "force F [N]", dashed=uc[..., 0], symlog=True)
-        _per_robot_lines(a2, t, u[..., 1], "torque τ [N m]", dashed=uc[..., 1], symlog=True)
-        a2.set_xlabel("time [s]")
-        a1.set_title(_title(ds, "inputs (solid: applied, dashed: commanded)", title))
-        a1.legend(loc="upper right", ncol=2, fontsize=7)
-        _tight(fig)
-        return fig
+        return _robot_panels(
+            ds,
+            [(u[..., 0], "force F [N]", uc[..., 0]), (u[..., 1], "torque τ [N m]", uc[..., 1])],
+            "inputs (solid: applied, dashed: commanded)", title,
+        )
 
 
 def plot_speeds(ds, title: str | None = None):
     """Forward speed v [m/s] and turn rate omega [rad/s] of each robot, eq. (8), on symmetric
-    log axes."""
+    log axes, with a zoomed time axis for a short transient."""
     ds = as_dataset(ds)
     with style():
-        fig, (a1, a2) = plt.subplots(2, 1, figsize=(5.8, 5.0), sharex=True)
-        t = ds["time"].values
-        _per_robot_lines(a1, t, ds["v"].values, "speed v [m/s]", symlog=True)
-        _per_robot_lines(a2, t, ds["omega"].values, "turn rate ω [rad/s]", symlog=True)
-        a2.set_xlabel("time [s]")
-        a1.set_title(_title(ds, "robot speeds", title))
-        a1.legend(loc="upper right", ncol=2, fontsize=7)
-        _tight(fig)
-        return fig
+        return _robot_panels(
+            ds,
+            [(ds["v"].values, "speed v [m/s]", None),
+             (ds["omega"].values, "turn rate ω [rad/s]", None)],
+            "robot speeds", title,
+        )
 
 
 def controller_variables(ds) -> list[str]:
@@ -515,27 +672,41 @@ def controller_variables(ds) -> list[str]:
     return [str(k) for k in ds.data_vars if str(k).startswith("ctrl_")]
 
 
+#: units of the controllers' recorded diagnostics (``ctrl_<name>``), by name: the error
+#: e of (24) and its rate, the integral of f, Ĥ of (32) (an acceleration), Ĝ and its
+#: determinant (of Γ's units, 1/kg and m/(kg m²) mixed), the fuzzy parameters' norms
+#: and the adaptive input term (force and torque mixed); Bᵀ P E of (42)-(44), whose
+#: parts mix m and m/s, is shown as ``[mixed]``
+CONTROLLER_UNITS = {
+    "e": "m", "edot": "m/s", "integral": "m", "Hhat": "m/s²",
+    "Ghat": "1/kg, 1/(kg m)", "detG": "1/(kg² m)", "phi_G_norm": "1",
+    "phi_H_norm": "1", "u_a": "N, N m", "s": "m/s",
+}
+
+
 def plot_controller(ds, title: str | None = None):
     """Euclidean norm per robot of each recorded controller diagnostic (``ctrl_*``, e.g. the
     formation error e of (24) and its integral, or the fuzzy parameters of (43)-(44)) over
-    time [s], on log axes. Returns None when the run recorded none."""
+    time [s], on log axes, with its unit (:data:`CONTROLLER_UNITS`; ``[mixed]`` for one not
+    listed). Returns None when the run recorded none."""
     ds = as_dataset(ds)
     names = controller_variables(ds)[:6]
     if not names:
         return None
     with style():
         fig, axes = plt.subplots(
-            len(names), 1, figsize=(5.8, 1.9 * len(names) + 0.6), sharex=True, squeeze=False
+            len(names), 1, figsize=(7.6, 1.9 * len(names) + 0.6), sharex=True, squeeze=False
         )
         t = ds["time"].values
-        for ax, name in zip(axes[:, 0], names, strict=True):
+        for r, (ax, name) in enumerate(zip(axes[:, 0], names, strict=True)):
             a = ds[name].values.reshape(len(t), ds.sizes["robot"], -1)
             norm = np.linalg.norm(a, axis=-1)
-            _per_robot_lines(ax, t, _positive(norm), f"|{name[5:]}|")
+            unit = CONTROLLER_UNITS.get(name[5:], "mixed")
+            _per_robot_lines(ax, t, _positive(norm), f"|{name[5:]}| [{unit}]", label=r == 0)
             ax.set_yscale("log")
         axes[-1, 0].set_xlabel("time [s]")
         axes[0, 0].set_title(_title(ds, "controller diagnostics (norm per robot)", title))
-        axes[0, 0].legend(loc="upper right", ncol=3, fontsize=7)
+        legend_outside(axes[0, 0])
         _tight(fig)
         return fig
 

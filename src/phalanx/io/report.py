@@ -5,7 +5,10 @@ the page is a single file that can be mailed or attached), the metrics table, a 
 the run's scene (body radii, obstacles, arena; drawn in the figures and the animation), the
 scenario as run (as TOML, with every default filled in, ready to be saved and rerun),
 the versions that made it, and, for the paper's examples, which figure of the paper the
-run reproduces and how its numbers compare with the paper's claims.
+run reproduces and how its numbers compare with the paper's claims: a verdict among
+:data:`VERDICTS` (reproduced, borderline, not reproduced) from stated criteria, each a
+measured value against a limit with a tolerance band of :data:`CLAIM_TOLERANCE`
+(:class:`Criterion`, :func:`compare_with_paper`, :func:`rules_text`).
 
 Everything taken from the scenario or the file system (names, descriptions, notes,
 paths) is HTML-escaped. The page has no script and loads nothing from outside.
@@ -92,11 +95,78 @@ def potential_settling_time(t: np.ndarray, potential: np.ndarray,
     return float(t[min(k, len(t) - 1)])
 
 
+#: the outcomes of a claim, best first (a claim's verdict is its worst criterion's)
+VERDICTS = ("reproduced", "borderline", "not reproduced")
+#: relative band about a criterion's limit within which a measurement is borderline
+CLAIM_TOLERANCE = 0.10
+#: fraction of the run that must be left after settling for a settled state to be seen
+SETTLED_TAIL_FRACTION = 0.10
+#: fraction of the run at its end over which end values are averaged (noise)
+END_WINDOW_FRACTION = 0.10
+
+
+@dataclass(frozen=True)
+class Criterion:
+    """One comparison of a claim: a measured value against a limit, with a tolerance.
+
+    The rule, the same for every criterion: with ``side == "max"`` (the value must not
+    exceed the limit) a value below ``limit * (1 - tolerance)`` is *reproduced*, one above
+    ``limit * (1 + tolerance)`` (or no value at all: it never happened) *not reproduced*,
+    and one within the band between them *borderline*; ``side == "min"`` mirrors it.
+    ``measured`` None with ``side == "max"`` is a quantity that never reached what it
+    should (e.g. a run that never settles).
+    """
+
+    what: str
+    measured: float | None
+    limit: float
+    unit: str = ""
+    side: str = "max"
+    tolerance: float = CLAIM_TOLERANCE
+
+    @property
+    def band(self) -> tuple[float, float]:
+        """(low, high) ends of the borderline band."""
+        return self.limit * (1 - self.tolerance), self.limit * (1 + self.tolerance)
+
+    @property
+    def outcome(self) -> str:
+        lo, hi = self.band
+        v = self.measured
+        if v is None or not math.isfinite(v):
+            return "not reproduced"
+        if self.side == "max":
+            return "reproduced" if v < lo else ("borderline" if v <= hi else "not reproduced")
+        return "reproduced" if v > hi else ("borderline" if v >= lo else "not reproduced")
+
+    def rule(self) -> str:
+        """The rule in words, e.g. ``reproduced below 18 s, borderline up to 22 s``."""
+        lo, hi = (format_number(b, 3) for b in self.band)
+        u = f" {self.unit}" if self.unit else ""
+        if self.side == "max":
+            return f"reproduced below {lo}{u}, borderline up to {hi}{u}"
+        return f"reproduced above {hi}{u}, borderline down to {lo}{u}"
+
+    def as_dict(self) -> dict:
+        return {
+            "what": self.what, "measured": self.measured, "limit": self.limit,
+            "unit": self.unit, "side": self.side, "tolerance": self.tolerance,
+            "rule": self.rule(), "outcome": self.outcome,
+        }
+
+
+def worst_outcome(outcomes) -> str:
+    """The worst of some outcomes of :data:`VERDICTS` (``reproduced`` for none)."""
+    return max(outcomes, key=VERDICTS.index, default="reproduced")
+
+
 @dataclass(frozen=True)
 class PaperClaim:
     """One claim of the paper about one of its examples, and how to check it on a run.
 
-    check(ds, metrics) -> (what was measured, True/False/None when it cannot be judged).
+    check(ds, metrics) -> (what was measured, in words; the criteria, a list of
+    :class:`Criterion`; the preconditions, a list of (what, met) for the setup the claim
+    is about, each of which unmet makes the claim *not reproduced*).
     """
 
     example: str
@@ -106,16 +176,32 @@ class PaperClaim:
     check: Callable
 
 
+def _settled_by(t: np.ndarray) -> float:
+    """Latest settling time [s] that leaves :data:`SETTLED_TAIL_FRACTION` of a run settled."""
+    return float(t[0] + (1 - SETTLED_TAIL_FRACTION) * (t[-1] - t[0]))
+
+
 def _check_stabilised(limit_s: float):
     def check(ds, metrics):
-        ts = potential_settling_time(ds["time"].values, ds["potential"].values)
+        t = ds["time"].values
+        f = ds["potential"].values
+        ts = potential_settling_time(t, f)
         if metrics.get("diverged"):
-            return "the run diverged", False
-        if ts is None:
-            return "the potential is not finite at the end", False
-        f0, f1 = float(ds["potential"].values[0]), float(ds["potential"].values[-1])
-        return ((f"F stabilised at t = {ts:.3g} s (from {f0:.3g} to {f1:.3g} m⁴ at "
-                f"{float(ds['time'].values[-1]):.3g} s)"), bool(ts < limit_s))
+            return "the run diverged", [], [("the run does not diverge", False)]
+        f0, f1 = float(f[0]), float(f[-1])
+        crit = [
+            Criterion("time after which F stays within 1 % of its range above its final "
+                      "value", ts, limit_s, "s"),
+            Criterion("the same time, against the run's end less "
+                      f"{SETTLED_TAIL_FRACTION:.0%} of it (a settled stretch must be seen)",
+                      ts, _settled_by(t), "s"),
+            Criterion("final F over initial F", f1 / f0 if f0 > 0 else None, 1e-2),
+        ]
+        measured = (f"F stabilised at t = {format_number(ts, 3)} s (from "
+                    f"{format_number(f0, 3)} to {format_number(f1, 3)} m⁴ at "
+                    f"{format_number(float(t[-1]), 3)} s)" if ts is not None
+                    else "the potential is not finite at the end")
+        return measured, crit, []
     return check
 
 
@@ -125,35 +211,47 @@ def _check_failure_noise(ds, metrics):
     snr = (scen.get("sensing") or {}).get("snr_db")
     n = ds.sizes["robot"]
     if n != 6 or metrics.get("diverged"):
-        return ("the run diverged" if metrics.get("diverged") else f"{n} robots, not 6"), False
+        what = "the run diverged" if metrics.get("diverged") else f"{n} robots, not 6"
+        return what, [], [("six robots, no divergence", False)]
+    t = ds["time"].values
     fail = ds["fail_time"].values
     moved3 = float(np.max(np.hypot(ds["x"].values[:, 2] - ds["x"].values[0, 2],
                                    ds["y"].values[:, 2] - ds["y"].values[0, 2])))
     err = ds["shape_error"].values
-    tail = err[int(0.9 * len(err)):]
+    tail = err[int((1 - END_WINDOW_FRACTION) * len(err)):]
     err_tail = float(np.mean(tail)) if len(tail) else float("nan")
     thr = metrics.get("settling_threshold_m") or 0.0
-    working = int(np.sum(~(fail <= ds["time"].values[-1])))
+    settled = metrics.get("settling_time_s")
+    working = int(np.sum(~(fail <= t[-1])))
     parts = [
         (
             "robot 3 "
-            + (f"fails at t = {fail[2]:.3g} s" if np.isfinite(fail[2]) else "never fails")
-            + f" and moves {moved3:.2g} m"
+            + (f"fails at t = {format_number(float(fail[2]), 3)} s" if np.isfinite(fail[2])
+               else "never fails")
+            + f" and moves {format_number(moved3, 2)} m"
         ),
         f"{working} working robots",
-        f"noise SNR = {snr} dB" if snr is not None else "no measurement noise",
-        f"mean shape error over the last 10 % of the run {err_tail:.3g} m (threshold {thr:.3g} m)",
+        f"noise SNR = {format_number(snr)} dB" if snr is not None else "no measurement noise",
+        (f"mean shape error over the last {END_WINDOW_FRACTION:.0%} of the run "
+         f"{format_number(err_tail, 3)} m (threshold {format_number(thr, 3)} m)"),
+        ("the shape error stays below the threshold from "
+         f"t = {format_number(settled, 3)} s of {format_number(float(t[-1]), 3)} s"
+         if settled is not None else "the shape error never stays below the threshold"),
     ]
-    ok = bool(
-        np.isfinite(fail[2])
-        and fail[2] <= 1e-9
-        and moved3 < 1e-6
-        and working == 5
-        and snr is not None
-        and abs(snr - 20) < 1e-9
-        and err_tail <= thr
-    )
-    return "; ".join(parts), ok
+    pre = [
+        ("robot 3 stationary from t = 0",
+         bool(np.isfinite(fail[2]) and fail[2] <= 1e-9 and moved3 < 1e-6)),
+        ("five working robots", working == 5),
+        ("20 dB measurement noise", snr is not None and abs(snr - 20) < 1e-9),
+    ]
+    crit = [
+        Criterion(f"mean shape error over the last {END_WINDOW_FRACTION:.0%} of the run, "
+                  "against the settling threshold", err_tail, thr, "m"),
+        Criterion("time after which the shape error stays below the threshold, against the "
+                  f"run's end less {SETTLED_TAIL_FRACTION:.0%} of it (a settled stretch must "
+                  "be seen)", settled, _settled_by(t), "s"),
+    ]
+    return "; ".join(parts), crit, pre
 
 
 PAPER_CLAIMS = {
@@ -195,23 +293,40 @@ def paper_claim_for(scenario: dict) -> PaperClaim | None:
 
 
 def compare_with_paper(run) -> dict | None:
-    """For a run of one of the paper's examples: {example, figure, section, claim, measured,
-    reproduced (True/False/None)}; None for other runs."""
+    """For a run of one of the paper's examples, how it compares with the paper's claim.
+
+    Returns None for other runs, else a dict: ``example``, ``figure``, ``section``,
+    ``claim``; ``measured`` (in words); ``verdict``: ``reproduced``, ``borderline`` or
+    ``not reproduced`` (the worst outcome of the criteria, *not reproduced* when a
+    precondition is unmet), or None when the claim could not be checked;
+    ``reproduced``: True for *reproduced*, False otherwise, None when not checked;
+    ``criteria``: per criterion what is compared, the measured value, the limit, the
+    tolerance, the rule in words and its outcome (:meth:`Criterion.as_dict`);
+    ``preconditions``: [{"what", "met"}].
+    """
     ds, metrics = _ds_metrics(run)
     claim = paper_claim_for(_scenario_dict(ds))
     if claim is None:
         return None
     try:
-        measured, ok = claim.check(ds, metrics)
+        measured, criteria, pre = claim.check(ds, metrics)
+        outcomes = [c.outcome for c in criteria]
+        if not all(met for _, met in pre):
+            outcomes.append("not reproduced")
+        verdict = worst_outcome(outcomes)
     except Exception as e:  # noqa: BLE001 - a claim that cannot be checked is reported, not fatal
-        measured, ok = f"could not be checked ({e.__class__.__name__}: {e})", None
+        measured, criteria, pre = f"could not be checked ({e.__class__.__name__}: {e})", [], []
+        verdict = None
     return {
         "example": claim.example,
         "figure": claim.figure,
         "section": claim.section,
         "claim": claim.claim,
         "measured": measured,
-        "reproduced": ok,
+        "verdict": verdict,
+        "reproduced": None if verdict is None else verdict == "reproduced",
+        "criteria": [c.as_dict() for c in criteria],
+        "preconditions": [{"what": w, "met": bool(m)} for w, m in pre],
     }
 
 
@@ -377,7 +492,8 @@ CSS = (
     "table{border-collapse:collapse;margin:.6em 0}"
     "td,th{border:1px solid #ccc;padding:.25em .6em;vertical-align:top}\n"
     "th{background:#f3f3f5;text-align:left}td.num{text-align:right;font-variant-numeric:tabular-nums}\n"
-    ".ok{color:#0a7a2f;font-weight:600}.bad{color:#b00020;font-weight:600}.na{color:#666}\n"
+    ".ok{color:#0a7a2f;font-weight:600}.bad{color:#b00020;font-weight:600}.na{color:#666}"
+    ".mid{color:#9a5b00;font-weight:600}\n"
     "figure{display:inline-block;margin:.6em;vertical-align:top;max-width:520px}\n"
     "figure img{max-width:100%;height:auto;border:1px solid #eee}\n"
     "figcaption{font-size:.85em;color:#444}\n"
@@ -387,12 +503,55 @@ CSS = (
 )
 
 
-def _verdict(ok) -> str:
-    if ok is True:
+def _verdict(verdict) -> str:
+    """A verdict of :data:`VERDICTS` (or True/False of older results) as coloured HTML."""
+    verdict = {True: "reproduced", False: "not reproduced"}.get(verdict, verdict)
+    if verdict == "reproduced":
         return '<span class="ok">✓ reproduced</span>'
-    if ok is False:
+    if verdict == "borderline":
+        return '<span class="mid">~ borderline</span>'
+    if verdict == "not reproduced":
         return '<span class="bad">✗ not reproduced</span>'
     return '<span class="na">not judged</span>'
+
+
+def rules_text() -> str:
+    """The verdict rules in words (the same in reports and ``summary.md``)."""
+    lo, hi = 1 - CLAIM_TOLERANCE, 1 + CLAIM_TOLERANCE
+    return (
+        "Each claim is checked by criteria, each a measured value against a limit: a value "
+        f"on the claim's side of the limit by more than {CLAIM_TOLERANCE:.0%} of it "
+        f"(below {lo:g} × limit for an upper limit) is reproduced, one within "
+        f"±{CLAIM_TOLERANCE:.0%} of the limit borderline, one beyond {hi:g} × limit (or a "
+        "quantity that never settles) not reproduced; a settled state must last the "
+        f"final {SETTLED_TAIL_FRACTION:.0%} of the run to be seen. A claim's verdict is "
+        "its worst criterion's, and not reproduced when the run's setup is not the "
+        "paper's (preconditions)."
+    )
+
+
+def _criteria_html(cmp: dict) -> str:
+    rows = [
+        f"<tr><td>{esc(c['what'])}</td>"
+        f"<td class='num'>{esc(_fmt(c['measured']))}{' ' + esc(c['unit']) if c['unit'] else ''}"
+        f"</td><td class='num'>{esc(_fmt(c['limit']))}"
+        f"{' ' + esc(c['unit']) if c['unit'] else ''}</td>"
+        f"<td>{esc(c['rule'])}</td><td>{_verdict(c['outcome'])}</td></tr>"
+        for c in cmp.get("criteria", [])
+    ]
+    rows += [
+        f"<tr><td>precondition: {esc(p['what'])}</td><td colspan='3'>the paper's setup</td>"
+        + ("<td><span class='ok'>✓ met</span></td></tr>" if p["met"] else
+           "<td><span class='bad'>✗ not met: not reproduced</span></td></tr>")
+        for p in cmp.get("preconditions", [])
+    ]
+    if not rows:
+        return ""
+    return (
+        "<table><tr><th>what is compared</th><th>measured</th><th>limit</th>"
+        "<th>rule</th><th>outcome</th></tr>" + "".join(rows) + "</table>"
+        f"<p class='muted'>{esc(rules_text())}</p>"
+    )
 
 
 def _claim_html(cmp: dict | None) -> str:
@@ -403,7 +562,8 @@ def _claim_html(cmp: dict | None) -> str:
         f"({esc(cmp['example'])}, {esc(cmp['section'])}).</p>"
         "<table><tr><th>the paper claims</th><th>this run</th><th>verdict</th></tr>"
         f"<tr><td>{esc(cmp['claim'])}</td><td>{esc(cmp['measured'])}</td>"
-        f"<td>{_verdict(cmp['reproduced'])}</td></tr></table>"
+        f"<td>{_verdict(cmp.get('verdict', cmp.get('reproduced')))}</td></tr></table>"
+        + _criteria_html(cmp)
     )
 
 
@@ -667,7 +827,7 @@ def write_reproduce_report(
             f"<tr><td><a href='#{esc(anchor)}'>{esc(name)}</a></td>"
             f"<td>{esc(cmp.get('figure', ''))}</td>"
             f"<td>{esc(cmp.get('claim', ''))}</td><td>{esc(cmp.get('measured', ''))}</td>"
-            f"<td>{_verdict(cmp.get('reproduced')) if cmp else ''}</td>"
+            f"<td>{_verdict(cmp.get('verdict')) if cmp else ''}</td>"
             f"<td class='num'>{esc(_fmt(metrics.get('final_potential')))}</td>"
             f"<td class='num'>{esc(_fmt(metrics.get('settling_time_s')))}</td></tr>"
         )
@@ -694,7 +854,8 @@ def write_reproduce_report(
     )
     if wall_s is not None:
         intro += f"<p class='muted'>All runs took {wall_s:.1f} s.</p>"
-    body = "<h1>phalanx reproduce</h1>" + intro + table + "\n".join(sections)
+    rules = f"<p class='muted'>Verdicts: {esc(rules_text())}</p>"
+    body = "<h1>phalanx reproduce</h1>" + intro + table + rules + "\n".join(sections)
     path = Path(out) / filename
     path.write_text(_page("phalanx reproduce", body), encoding="utf-8")
     return path

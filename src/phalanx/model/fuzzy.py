@@ -61,6 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from phalanx.arrays import const
 from phalanx.model.robots import wrap_angle
 
 # number of parameters of each built-in kind (None: any)
@@ -141,7 +142,11 @@ def fuzzy_set(name: str, variable: str, kind: str, *params: float, fn=None) -> F
         )
     if kind == "custom" and fn is None:
         raise ValueError(f"fuzzy set {name!r}: kind 'custom' needs fn(x, params)")
-    return FuzzySet(name, variable, kind, jnp.asarray(params, dtype=float), fn)
+    if jax.config.jax_enable_x64:  # a host conversion and a device_put: nothing to compile
+        p = const(np.asarray(params, dtype=np.float64))
+    else:
+        p = jnp.asarray(params, dtype=float)
+    return FuzzySet(name, variable, kind, p, fn)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -342,12 +347,24 @@ H_VARIABLES = ("z_x", "z_y", "zdot_x", "zdot_y", "theta")
 G_VARIABLES = ("theta",)
 
 
+# the paper's sets per float width (JAX's default float type follows jax_enable_x64): the
+# sets are immutable, so every controller shares them (a sweep builds hundreds)
+_PAPER_SETS: dict[bool, tuple[FuzzySet, ...]] = {}
+
+
 def paper_sets() -> tuple[FuzzySet, ...]:
     """The 13 membership functions of Table 2, named ``F{a}_{b}`` for F_a^b.
 
     F1_1, F1_2 on z_x; F1_3, F1_4 on z_y; F2_1..F2_3 on zdot_x; F2_4..F2_6 on zdot_y;
     F3_1..F3_3 on theta. E.g. F1_1: 1/(1 + exp(3 (z_x + 0.5))) = sigmoid(a=-3, c=-0.5).
     """
+    x64 = bool(jax.config.jax_enable_x64)
+    if x64 not in _PAPER_SETS:
+        _PAPER_SETS[x64] = _make_paper_sets()
+    return _PAPER_SETS[x64]
+
+
+def _make_paper_sets() -> tuple[FuzzySet, ...]:
     pi = float(np.pi)
     return (
         fuzzy_set("F1_1", "z_x", "sigmoid", -3.0, -0.5),

@@ -84,17 +84,36 @@ def _check_inputs(k1, k2, Q, r, rho) -> np.ndarray:
     return 0.5 * (Q + Q.T)
 
 
+# solutions already computed in this process, keyed by the exact inputs: a sweep's
+# variants share their gains, and each scenario check and build asks again
+_SOLVED: dict[tuple, np.ndarray] = {}
+_SOLVED_MAX = 256
+
+
 def solve_riccati(
     k1: float = 15.0, k2: float = 4.0, Q=None, r: float = 0.05, rho: float = 0.2
 ) -> np.ndarray:
     """Solve (45) for P (4, 4), symmetric positive definite.
 
     k1, k2: gains of (27); Q: (4, 4) symmetric PSD weight (default I4); r > 0: robust
-    term weight of (42); rho > 0: attenuation level, 2 rho^2 >= r.
+    term weight of (42); rho > 0: attenuation level, 2 rho^2 >= r. A solution is
+    remembered per process for the same inputs (a new array is returned each call).
     """
     Q = np.eye(4) if Q is None else Q
     Q = _check_inputs(k1, k2, Q, r, rho)
     k1, k2, r, rho = float(k1), float(k2), float(r), float(rho)
+    key = (k1, k2, r, rho, Q.tobytes())
+    P = _SOLVED.get(key)
+    if P is None:
+        P = _solve(k1, k2, Q, r, rho)
+        if len(_SOLVED) >= _SOLVED_MAX:
+            _SOLVED.clear()
+        _SOLVED[key] = P
+    return P.copy()
+
+
+def _solve(k1: float, k2: float, Q: np.ndarray, r: float, rho: float) -> np.ndarray:
+    """:func:`solve_riccati` after its input checks: solve, symmetrise, check P."""
     A, B = error_matrices(k1, k2)
     c = 2.0 / r - 1.0 / rho**2
     lyapunov = abs(2.0 * rho**2 - r) <= RHO_RTOL * r

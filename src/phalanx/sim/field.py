@@ -253,12 +253,34 @@ def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
     return plant_n, cstate_n
 
 
-def advance(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, noise, d):
+#: the PRNG stream of the messages of a step: ``fold_in(fold_in(key, step), MESSAGE_STREAM)``
+MESSAGE_STREAM = 0x6D736773
+
+
+def message_key(key: Array, step: Array) -> Array:
+    """The PRNG key of step ``step``'s messages (a stream apart from the noise's)."""
+    return jax.random.fold_in(jax.random.fold_in(key, step), MESSAGE_STREAM)
+
+
+def advance(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, noise, d,
+            messages=None):
     """One step of one run from (t, plant, cstate) under its held inputs (noise, d).
+
+    A controller with a ``sample(t, step, state, meas, xy, key)`` method (one that hears
+    the others through messages, :mod:`phalanx.controllers.communicating`) first updates
+    its state with this step's measurement, the true positions xy (N, 2) and the key of
+    ``messages = (step, key)`` (:func:`message_key`); the lanes layout has no such step
+    (:class:`~phalanx.sim._fast.lanes.NotLaneable`: the batch runs with vmap).
 
     Returns (plant, cstate) after the step and the record of its start: (u_cmd, aux) plus
     u when the run has actuators and d when it has a disturbance.
     """
+    if hasattr(system.controller, "sample"):
+        if messages is None or mode.layout == "lanes":
+            raise NotLaneable("a controller that samples messages runs with vmap")
+        step, key = messages
+        meas = _measure(system, plant, noise)
+        cstate = system.controller.sample(t, step, cstate, meas, plant[:, :2], key)
     first, (u_cmd, u, aux) = first_stage(system, mode, cfg, t, plant, cstate, noise, d)
     plant_n, cstate_n = finish_step(system, mode, cfg, t, plant, cstate, noise, d, first)
     feats = mode.features

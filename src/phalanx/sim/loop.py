@@ -182,7 +182,10 @@ def init(system: System, plant0: Array, key: Array, cfg: SimConfig) -> Carry:
 def _step(system: System, mode: Mode, cfg: SimConfig, c: Carry, drawn=None, lazy=True):
     """One step and the record of its start: (carry after it, (t, plant) + advance's record)."""
     noise, d = field.step_inputs(system, mode, c.key, c.step, c.t, c.plant.dtype, drawn)
-    plant, cstate, rec = field.advance(system, mode, cfg, c.t, c.plant, c.cstate, noise, d)
+    messages = ((c.step, field.message_key(c.key, c.step))
+                if hasattr(system.controller, "sample") else None)
+    plant, cstate, rec = field.advance(system, mode, cfg, c.t, c.plant, c.cstate, noise, d,
+                                       messages)
     return accept(c, plant, cstate, cfg, lazy=lazy), (c.t, c.plant) + rec
 
 

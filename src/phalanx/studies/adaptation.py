@@ -55,7 +55,7 @@ def adaptation_study(scenario, out: str | Path) -> dict:
             ax[0].semilogy(ds["time"], np.maximum(ds["shape_error"], 1e-12), color=col, label=name)
             ax[1].semilogy(ds["time"], np.maximum(ds["potential"], 1e-300), color=col, label=name)
         ax[0].set_ylabel("RMS shape error [m]")
-        ax[1].set_ylabel("potential F")
+        ax[1].set_ylabel("potential F [m$^4$]")
         for a in ax:
             a.set_xlabel("time [s]")
             a.legend(fontsize=8)

@@ -637,8 +637,8 @@ def write_comparison_figures(comp: Comparison, out: Path, fmt: str = "png") -> l
 
     quantities = (
         ("shape_error", "RMS shape error [m]"),
-        ("potential", "potential F"),
-        ("effort_rate", "sum_i |u_i|^2"),
+        ("potential", "potential F [m$^4$]"),
+        ("effort_rate", r"effort rate $\Sigma_i\,\|u_i\|^2$ [N², (N m)²]"),
     )
     files = {"shape_error": "shape_error", "potential": "potential", "effort_rate": "effort"}
     paths = []

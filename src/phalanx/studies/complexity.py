@@ -133,7 +133,7 @@ def complexity_study(
     dev = jax.devices()[0]
     return {
         "ns": [int(n) for n in ns], "kinds": kinds, "rows": rows, "dtype": dtype,
-        "device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
+        "device": _device_text(dev),
         "cpu": platform.processor() or platform.machine(), "repeats": repeats,
         "jax_version": jax.__version__,
     }
@@ -181,6 +181,17 @@ def complexity_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _device_text(dev) -> str:
+    """A JAX device as a person names it: ``CPU (x86_64, 2 cores)``, ``GPU (NVIDIA H100)``."""
+    import os
+
+    kind = str(getattr(dev, "device_kind", "") or "")
+    name = dev.platform.upper()
+    if dev.platform == "cpu":
+        return f"{name} ({platform.machine()}, {os.cpu_count()} cores)"
+    return f"{name} ({kind})" if kind and kind.lower() != dev.platform else name
+
+
 def complexity_figure(res: dict, path: str | Path) -> Path:
     import matplotlib
 
@@ -194,7 +205,7 @@ def complexity_figure(res: dict, path: str | Path) -> Path:
     labels = {PROPOSED: "proposed (adaptive fuzzy H-inf)", SMC: "adaptive fuzzy SMC [34]"}
     colors = {PROPOSED: "C0", SMC: "C3"}
     with plt.rc_context(STYLE):
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.5, 4.0))
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.5, 5.0))
         for k in res["kinds"]:
             a1.loglog(ns, [r[f"{k}_rules"] for r in res["rows"]], "o-", base=2,
                       color=colors[k], label=labels[k])
@@ -205,14 +216,14 @@ def complexity_figure(res: dict, path: str | Path) -> Path:
         a1.loglog(ns, 8 * ns, "k--", lw=0.8, base=2, label="8N")
         a2.loglog(ns, [r["gradient_s"] * 1e6 for r in res["rows"]], "s--", color="0.5",
                   label="f, f' (shared by all)")
-        a1.set_xlabel("swarm size N")
-        a1.set_ylabel("adaptation rules per robot")
+        a1.set_xlabel("swarm size N [robots]")
+        a1.set_ylabel("adaptation rules per robot [count]")
         a1.set_title("(a) adaptation rules per robot (Sect. 4.2)")
-        a1.legend(fontsize=8)
-        a2.set_xlabel("swarm size N")
-        a2.set_ylabel("controller time per step [us]")
+        a1.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
+        a2.set_xlabel("swarm size N [robots]")
+        a2.set_ylabel("controller time per step [µs]")
         a2.set_title(f"(b) measured step time ({res['device']})")
-        a2.legend(fontsize=7)
+        a2.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
         fig.suptitle("Fig. 2: computational complexity against swarm size", fontsize=11)
         fig.tight_layout()
         fig.savefig(path, bbox_inches="tight")

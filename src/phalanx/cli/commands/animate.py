@@ -17,6 +17,7 @@ def register(app: typer.Typer) -> None:
             typer.Option(
                 "--out",
                 "-o",
+                metavar="FILE",
                 help="Output file, .gif or .mp4 (default: animation.gif beside RESULT).",
             ),
         ] = None,
@@ -49,6 +50,15 @@ def register(app: typer.Typer) -> None:
             float | None,
             typer.Option(help="Animate the run only up to this simulated time, in seconds."),
         ] = None,
+        warp: Annotated[
+            str,
+            typer.Option(
+                metavar="motion|time",
+                help="How frames are spread over the run: 'motion', by the arc length of the "
+                "robots' motion (dense where they move, fast where they are still), or "
+                "'time', evenly in time.",
+            ),
+        ] = "motion",
         quiet: Annotated[
             bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")
         ] = False,
@@ -57,8 +67,9 @@ def register(app: typer.Typer) -> None:
 
         Robots are drawn as differential-drive bodies with wheels and look-ahead points,
         with fading trails, the target shape fitted to the current positions, the time and
-        the potential; failed robots are crossed. GIF through Pillow, MP4 (H.264) through
-        imageio-ffmpeg's own ffmpeg. Frames are spread evenly over the run.
+        the potential; each robot carries its number, failed robots are crossed. GIF
+        through Pillow, MP4 (H.264) through imageio-ffmpeg's own ffmpeg (the 'video' extra:
+        pip install 'phalanx[video]'). Frames are spread by the robots' motion (--warp).
         """
         from phalanx.cli.app import _say, show_progress
         from phalanx.io.animation import animate as make_animation
@@ -73,6 +84,7 @@ def register(app: typer.Typer) -> None:
             "size": size,
             "trail": trail,
             "until": until,
+            "warp": warp,
         }
         if show_progress(quiet):
             from rich.console import Console

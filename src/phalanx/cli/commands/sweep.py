@@ -102,6 +102,9 @@ def sweep(
     trajectories/*.nc and report/ (summary table and plots). One sweep at a time writes
     into OUT (it holds OUT/sweep.lock); --resume refuses a sweep file whose runs changed.
     """
+    from phalanx.cli.app import require_extra
+
+    require_extra("phalanx sweep", "distributed", "pyarrow")
     from phalanx.studies.sweep import load_sweep_file, make_tasks, run_sweep
 
     hooks = hooks_from_env()  # the environment is read here, once, at the command's start
@@ -153,10 +156,18 @@ def sweep_report(
         + " (or any other column of the results).")] = "shape_error",
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
 ):
-    """Write a sweep's summary table and plots into DIR/report."""
-    from phalanx.studies.sweep.report import write_report
+    """Write a sweep's summary table and plots into DIR/report.
+
+    With the default metric the table is DIR/report/summary.md; with another, it goes to
+    DIR/report/summary_METRIC.md beside it (summary.md is kept), and the plots to
+    METRIC_vs_AXIS.png.
+    """
+    from phalanx.cli.app import require_extra
+
+    require_extra("phalanx sweep-report", "pyarrow")
+    from phalanx.studies.sweep.report import summary_path, write_report
 
     files = write_report(folder, metric=metric)
     if not quiet:
-        typer.echo((folder / "report" / "summary.md").read_text())
+        typer.echo(summary_path(folder, metric).read_text())
         typer.echo(f"wrote {len(files)} files in {folder / 'report'}", err=True)

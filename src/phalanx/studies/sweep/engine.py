@@ -170,7 +170,7 @@ class Progress:
         line = (
             f"sweep: {self.done}/{self.total} runs "
             f"({100 * self.done / max(self.total, 1):.0f} %), "
-            f"{rate:.2f} runs/s, elapsed {_fmt_s(el)}, ETA {_fmt_s(eta)}"
+            f"{rate:.2f} runs/s computing, elapsed {_fmt_s(el)}, ETA {_fmt_s(eta)}"
             + (f", {self.issues} diverged or failed" if self.issues else "")
         )
         if self.tty:
@@ -359,6 +359,19 @@ def probe_scheduler(addr: str, timeout: float = PROBE_TIMEOUT_S) -> None:
             raise SweepError(not_dask.format(f"it answered {_shown(head + body)!r}"))
 
 
+def _exit_at_close():
+    """A worker plugin that ends the worker's process (``os._exit(0)``) when the worker
+    closes: for the workers of a LocalCluster started here only, whose results are all in
+    by then."""
+    from distributed import WorkerPlugin
+
+    class ExitAtClose(WorkerPlugin):
+        def teardown(self, worker):
+            os._exit(0)
+
+    return ExitAtClose()
+
+
 class _Cluster:
     """A dask client on a fresh LocalCluster (started and stopped here) or an existing one."""
 
@@ -389,6 +402,9 @@ class _Cluster:
                 silence_logs=logging.ERROR if self.quiet else logging.WARNING,
             )
             self.client = Client(self.cluster)
+            # our own workers end at once when the cluster closes: their interpreter's
+            # teardown (JAX, XLA) can outlast the nanny's 4 s and be killed with a warning
+            self.client.register_plugin(_exit_at_close(), name="phalanx-exit-at-close")
         return self
 
     def n_workers(self) -> int:
@@ -413,6 +429,19 @@ class _Cluster:
 
 
 # --- Worker tasks -----------------------------------------------------------------------
+
+
+def sweep_config(cfg):
+    """The SimConfig a sweep compiles its runs with: ``cfg`` with its RK4 stages looped.
+
+    Each worker compiles one batched program per shape group and reuses it for every task;
+    with the stages looped XLA compiles one copy of the vector field instead of four (as
+    :func:`phalanx.runner.once` does for a single run), which for the adaptive controller
+    cuts the compilation about threefold at the same speed per step. The results are those
+    of :func:`phalanx.run` (which loops the stages too), to round-off those of the unrolled
+    loop.
+    """
+    return cfg._replace(stages="looped")
 
 
 def _one_line(e: Exception) -> str:
@@ -522,7 +551,9 @@ def run_task(task: dict) -> dict:
     builts, ids = [], []
     for r in task["runs"]:
         try:
-            builts.append(build(scenario_from_dict(r["scenario"], r["run_id"])))
+            built = build(scenario_from_dict(r["scenario"], r["run_id"]))
+            built.cfg = sweep_config(built.cfg)
+            builts.append(built)
             ids.append(r["run_id"])
         except Exception as e:  # noqa: BLE001 - recorded in the row, the sweep goes on
             rows[r["run_id"]] = {"status": "error", "error": _one_line(e)}
@@ -734,7 +765,8 @@ def _sweep_locked(plan: Plan, out: Path, lock, *, t_start: float, scheduler, wor
         outcome.report = write_report(out)
     progress.say(
         f"sweep: {len(df)}/{plan.size} runs in {out} ({outcome.n_new} new in {_fmt_s(wall)}, "
-        f"{outcome.runs_per_s:.2f} runs/s; {outcome.n_diverged} diverged, "
+        f"{outcome.runs_per_s:.2f} runs/s overall, {progress.rate():.2f} runs/s computing; "
+        f"{outcome.n_diverged} diverged, "
         f"{outcome.n_error} errors)"
     )
     return outcome

@@ -6,8 +6,10 @@ the output folder through :mod:`phalanx.studies.sweep.store`.
 Written into ``DIR/report/``:
 
 - ``summary.csv``, ``summary.md``: one row per combination of axis values (pooled over
-  seeds): runs, success rate, diverged and error counts, the metric's median and 10th / 90th
-  percentiles, median final potential and settling time, median wall time per run;
+  seeds): runs, success rate, diverged and error counts, the shape error's median and 10th /
+  90th percentiles, median final potential and settling time, median wall time per run;
+  with another ``metric``, ``summary_<metric>.csv`` and ``.md`` with that metric's
+  percentiles instead (``summary.md`` is left as it is, written when missing);
 - ``<metric>_vs_<axis>.png`` for every numeric axis: the metric's median over the runs that
   did not diverge with 25-75 % and 10-90 % bands, one curve per value of a second axis when
   there is one with few values;
@@ -108,7 +110,8 @@ def summary_table(df, axes: list[str], metric: str = "shape_error"):
     pandas.DataFrame
         The axis values, ``runs``, ``success_rate``, ``diverged``, ``errors``, the metric's
         ``_median``, ``_p10``, ``_p90`` over runs that did not diverge, and the medians of
-        final potential, settling time and wall time.
+        shape error, final potential, settling time and wall time (those that are not the
+        metric).
     """
     import pandas as pd
 
@@ -132,7 +135,7 @@ def summary_table(df, axes: list[str], metric: str = "shape_error"):
             f"{metric}_p10": float(np.percentile(vals, 10)) if len(vals) else np.nan,
             f"{metric}_p90": float(np.percentile(vals, 90)) if len(vals) else np.nan,
         }
-        for col in ("final_potential", "settling_time_s", "wall_time_s"):
+        for col in ("shape_error", "final_potential", "settling_time_s", "wall_time_s"):
             if col in g and col != metric:
                 v = g.loc[good.loc[g.index], col].astype(float)
                 v = v[np.isfinite(v)]
@@ -152,7 +155,23 @@ def summary_table(df, axes: list[str], metric: str = "shape_error"):
     return pd.DataFrame([agg(d).to_dict()])
 
 
+#: the metric of ``summary.md`` (other metrics get ``summary_<metric>.md``)
+DEFAULT_METRIC = "shape_error"
+
+
+def metric_label(metric: str) -> str:
+    """An axis label for a run metric with its unit, e.g. ``final shape error [m]``
+    (units from :data:`phalanx.io.report.METRIC_INFO`; ``[1]`` for a pure number)."""
+    from phalanx.io.report import METRIC_INFO
+
+    label, unit, _ = METRIC_INFO.get(metric, (metric, "", ""))
+    label = label.removeprefix("final ")
+    return f"final {label} [{unit or '1'}]"
+
+
 def _markdown(table, title: str, info: str) -> str:
+    from phalanx.io.numbers import format_number
+
     cols = list(table.columns)
     lines = [f"# {title}", "", info, "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -163,7 +182,8 @@ def _markdown(table, title: str, info: str) -> str:
             if isinstance(v, float) and not np.isfinite(v):
                 cells.append("")
             elif isinstance(v, float):
-                cells.append(f"{v:.3g}" if c != "success_rate" else f"{100 * v:.0f} %")
+                cells.append(format_number(v, 3) if c != "success_rate"
+                             else f"{100 * v:.0f} %")
             else:
                 cells.append(str(v))
         lines.append("| " + " | ".join(cells) + " |")
@@ -177,7 +197,7 @@ def _plot_metric_vs(df, axis: str, other: str | None, metric: str, path: Path) -
     import matplotlib.pyplot as plt
 
     good = df[df["status"] == "ok"]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = plt.subplots(figsize=(8.0, 4.2))
     if other is None:
         groups = [(None, good)]
     else:
@@ -208,11 +228,12 @@ def _plot_metric_vs(df, axis: str, other: str | None, metric: str, path: Path) -
     if len(vals) and np.all(vals > 0) and vals.max() / max(vals.min(), 1e-300) > 50:
         ax.set_yscale("log")
     ax.set_xlabel(axis)
-    ax.set_ylabel(f"final {metric}" + (" [m]" if metric == "shape_error" else ""))
+    ax.set_ylabel(metric_label(metric))
     ax.set_title(f"final {metric} against {axis}\n(runs that did not diverge; median, bands "
                  + ("25-75 % and 10-90 %)" if other is None else "25-75 %)"), fontsize=10)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, ncol=2 if len(groups) > 4 else 1)
+    ax.legend(fontsize=7, ncol=2 if len(groups) > 8 else 1, loc="upper left",
+              bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)  # outside: over no data
     fig.tight_layout()
     fig.savefig(path, dpi=120, format="png")
     plt.close(fig)
@@ -232,19 +253,39 @@ def _plot_success_by(df, axis: str, path: Path) -> Path:
     dv = [div[df[axis] == v].mean() for v in vals]
     x = np.arange(len(vals))
     fig, ax = plt.subplots(figsize=(max(4.8, 0.6 * len(vals) + 2), 3.8))
-    ax.bar(x - 0.2, s, 0.4, label="success (settled, not diverged)", color="tab:green")
-    ax.bar(x + 0.2, dv, 0.4, label="diverged", color="tab:red")
+    ax.bar(x - 0.2, 100 * np.asarray(s), 0.4, label="success (settled, not diverged)",
+           color="tab:green")
+    ax.bar(x + 0.2, 100 * np.asarray(dv), 0.4, label="diverged", color="tab:red")
     ax.set_xticks(x, [str(v) for v in vals], rotation=45 if len(vals) > 8 else 0)
-    ax.set_ylim(0, 1.05)
+    ax.set_ylim(0, 105)
     ax.set_xlabel(axis)
-    ax.set_ylabel("fraction of runs")
+    ax.set_ylabel("runs [%]")
     ax.set_title(f"success rate by {axis} ({len(df)} runs)")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     ax.grid(True, axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120, format="png")
     plt.close(fig)
     return path
+
+
+def relative_luminance(rgb) -> float:
+    """WCAG relative luminance of an sRGB colour (r, g, b[, a]) in [0, 1]."""
+    c = np.asarray(rgb, float)[:3]
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return float(lin @ np.array([0.2126, 0.7152, 0.0722]))
+
+
+def contrast_ratio(a, b) -> float:
+    """WCAG contrast ratio (1 to 21) of two colours."""
+    la, lb = sorted((relative_luminance(a), relative_luminance(b)), reverse=True)
+    return (la + 0.05) / (lb + 0.05)
+
+
+def text_color_on(background) -> str:
+    """Black or white, whichever contrasts more with the background colour."""
+    return "k" if contrast_ratio(background, (0, 0, 0)) >= contrast_ratio(background,
+                                                                           (1, 1, 1)) else "w"
 
 
 def _plot_success_grid(df, a: str, b: str, path: Path) -> Path:
@@ -263,17 +304,19 @@ def _plot_success_grid(df, a: str, b: str, path: Path) -> Path:
                 grid[i, j] = ok[sel].mean()
     fig, ax = plt.subplots(figsize=(max(4.5, 0.7 * len(vb) + 2.5),
                                     max(3, 0.5 * len(va) + 1.8)))
-    im = ax.imshow(grid, vmin=0, vmax=1, cmap="RdYlGn", aspect="auto")
+    pct = 100 * grid
+    im = ax.imshow(pct, vmin=0, vmax=100, cmap="RdYlGn", aspect="auto")
     for i in range(len(va)):
         for j in range(len(vb)):
-            if np.isfinite(grid[i, j]):
-                ax.text(j, i, f"{100 * grid[i, j]:.0f}", ha="center", va="center", fontsize=8)
+            if np.isfinite(pct[i, j]):
+                ax.text(j, i, f"{pct[i, j]:.0f}", ha="center", va="center", fontsize=8,
+                        color=text_color_on(im.cmap(im.norm(pct[i, j]))))
     ax.set_xticks(range(len(vb)), [str(v) for v in vb])
     ax.set_yticks(range(len(va)), [str(v) for v in va])
     ax.set_xlabel(b)
     ax.set_ylabel(a)
-    ax.set_title("success rate [%]")
-    fig.colorbar(im, ax=ax, fraction=0.046)
+    ax.set_title(f"success rate (settled, not diverged) by {a} and {b}")
+    fig.colorbar(im, ax=ax, fraction=0.046, label="success rate [%]")
     fig.tight_layout()
     fig.savefig(path, dpi=120, format="png")
     plt.close(fig)
@@ -293,8 +336,10 @@ def write_report(out: str | Path, *, metric: str = "shape_error") -> list[Path]:
     Returns
     -------
     list of Path
-        The files written (``summary.csv``, ``summary.md``, the plots); an unknown metric
-        raises :class:`~phalanx.config.sweep.SweepError` naming the columns there are.
+        The files written (``summary.csv``, ``summary.md``, the plots; for a metric other
+        than :data:`DEFAULT_METRIC` ``summary_<metric>.csv`` and ``.md``, the default
+        summary being kept, or written when missing); an unknown metric raises
+        :class:`~phalanx.config.sweep.SweepError` naming the columns there are.
     """
     out = Path(out)
     man = read_manifest(out)
@@ -308,12 +353,16 @@ def write_report(out: str | Path, *, metric: str = "shape_error") -> list[Path]:
     rdir = out / "report"
     rdir.mkdir(exist_ok=True)
     files: list[Path] = []
-    if len(df):
-        table = summary_table(df, axes, metric)
-    else:
-        table = summary_table(df.assign(**{metric: []}), [], metric)
-    atomic_write(rdir / "summary.csv", lambda p: table.to_csv(p, index=False))
-    files.append(rdir / "summary.csv")
+
+    def table_of(m):
+        if len(df):
+            return summary_table(df, axes, m)
+        return summary_table(df.assign(**{m: []}), [], m)
+
+    wanted = [metric]
+    if metric != DEFAULT_METRIC and not (rdir / "summary.md").exists():
+        wanted.insert(0, DEFAULT_METRIC)  # the sweep's own summary, never replaced by --metric
+    tables = {m: table_of(m) for m in wanted if m in df.columns or not len(df)}
     n_ok = int(success_mask(df).sum()) if len(df) else 0
     walls = df["batch_wall_s"].groupby(df["batch_id"]).first() if "batch_wall_s" in df else []
     info = (
@@ -323,8 +372,13 @@ def write_report(out: str | Path, *, metric: str = "shape_error") -> list[Path]:
         f"Axes: {', '.join(axes) or 'none'}; seeds: {len(man.get('seeds', []))}; "
         f"worker time {float(np.sum(walls)):.1f} s in {len(walls)} tasks."
     )
-    write_text(rdir / "summary.md", _markdown(table, f"Sweep {man.get('name', '')}", info))
-    files.append(rdir / "summary.md")
+    for m, table in tables.items():
+        stem = "summary" if m == DEFAULT_METRIC else f"summary_{_safe(m)}"
+        atomic_write(rdir / f"{stem}.csv", lambda p, t=table: t.to_csv(p, index=False))
+        files.append(rdir / f"{stem}.csv")
+        title = f"Sweep {man.get('name', '')}" + ("" if m == DEFAULT_METRIC else f": {m}")
+        write_text(rdir / f"{stem}.md", _markdown(table, title, info))
+        files.append(rdir / f"{stem}.md")
     if len(df) == 0:
         return files
     numeric = [a for a in axes if _is_numeric(df[a]) and df[a].nunique() > 1]
@@ -343,9 +397,27 @@ def write_report(out: str | Path, *, metric: str = "shape_error") -> list[Path]:
     if not axes:
         p = rdir / f"{_safe(metric)}_hist.png"
         files.append(atomic_write(p, lambda tmp: _hist(df, metric, tmp)))
-    index = {"files": [f.name for f in files], "metric": metric}
-    write_text(rdir / "report.json", json.dumps(index) + "\n")
+    index = _read_index(rdir)
+    by_metric = index.get("metrics", {})
+    by_metric[metric] = [f.name for f in files]
+    every = sorted({f for names in by_metric.values() for f in names})
+    write_text(rdir / "report.json",
+               json.dumps({"files": every, "metric": metric, "metrics": by_metric}) + "\n")
     return files
+
+
+def summary_path(out: str | Path, metric: str = DEFAULT_METRIC) -> Path:
+    """The summary table (Markdown) that :func:`write_report` writes for a metric."""
+    stem = "summary" if metric == DEFAULT_METRIC else f"summary_{_safe(metric)}"
+    return Path(out) / "report" / f"{stem}.md"
+
+
+def _read_index(rdir: Path) -> dict:
+    try:
+        index = json.loads((rdir / "report.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return index if isinstance(index, dict) and isinstance(index.get("metrics"), dict) else {}
 
 
 def _hist(df, metric: str, path: Path) -> Path:
@@ -359,8 +431,8 @@ def _hist(df, metric: str, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     if len(v):
         ax.hist(v, bins=min(30, max(5, len(v) // 3)))
-    ax.set_xlabel(f"final {metric}")
-    ax.set_ylabel("runs")
+    ax.set_xlabel(metric_label(metric))
+    ax.set_ylabel("runs [count]")
     ax.set_title(f"{metric} over {len(v)} runs that did not diverge")
     fig.tight_layout()
     fig.savefig(path, dpi=120, format="png")
