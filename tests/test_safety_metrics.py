@@ -372,3 +372,19 @@ def test_result_without_a_scene_still_loads_and_plots(tmp_path):
     fr.render(r - 1)
     assert np.allclose(fr.discs.get_offsets(), xy[-1])
     fr.close()
+
+
+def test_overlapping_pairs_dense_and_tree_agree():
+    """Small swarms compare every pair, large ones use a k-d tree: the same pairs either way."""
+    from phalanx.model import scene as sc
+
+    rng = np.random.default_rng(11)
+    p = rng.uniform(0, 3.0, (300, 2))
+    rho = rng.uniform(0.02, 0.08, 300)
+    tree = {tuple(x) for x in sc.overlapping_pairs(p, rho)}  # 300 > DENSE_MAX_N: the tree
+    i, j = np.triu_indices(300, 1)
+    brute = {(int(a), int(b)) for a, b in zip(i, j, strict=True)
+             if np.linalg.norm(p[a] - p[b]) < rho[a] + rho[b]}
+    assert tree == brute and len(brute) > 10
+    sub = sc.overlapping_pairs(p[:200], rho[:200])  # dense
+    assert {tuple(x) for x in sub} == {(a, b) for a, b in brute if b < 200}

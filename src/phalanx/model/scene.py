@@ -124,15 +124,26 @@ def wall_clearances(positions: np.ndarray, scene: Scene) -> np.ndarray:
     return np.stack([x - x0 - rho, x1 - x - rho, y - y0 - rho, y1 - y - rho], axis=-1)
 
 
-def overlapping_pairs(positions: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """Pairs (P, 2) of bodies i < j that overlap (clearance < 0), positions (N, 2); a k-d tree
-    finds the candidates, so large swarms are cheap."""
-    from scipy.spatial import cKDTree
+#: up to this many bodies the pairs are compared all at once (N (N - 1) / 2 distances); above,
+#: a k-d tree finds the candidates (and SciPy's spatial module, 0.3 s to import, is loaded)
+DENSE_MAX_N = 256
 
+
+def overlapping_pairs(positions: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Pairs (P, 2) of bodies i < j that overlap (clearance < 0), positions (N, 2), sorted by
+    i then j; above :data:`DENSE_MAX_N` bodies a k-d tree finds the candidates, so large
+    swarms are cheap."""
     p = np.asarray(positions, float)
     rho = np.asarray(radius, float)
     if len(p) < 2:
         return np.zeros((0, 2), int)
+    if len(p) <= DENSE_MAX_N:
+        i, j = np.triu_indices(len(p), 1)
+        d = np.linalg.norm(p[i] - p[j], axis=1)
+        hit = d < rho[i] + rho[j]
+        return np.stack([i[hit], j[hit]], axis=1)
+    from scipy.spatial import cKDTree
+
     cand = cKDTree(p).query_pairs(2.0 * float(rho.max()), output_type="ndarray")
     if not len(cand):
         return np.zeros((0, 2), int)
