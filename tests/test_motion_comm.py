@@ -238,7 +238,8 @@ def test_a_robots_command_depends_only_on_what_it_measured_and_received():
     carry, _ = jax.jit(sim.run, static_argnums=(2, 3))(built.system, carry, cfg, 30)
     meas = true_measurement(carry.plant, built.system.robots.L)
     sig = Signals(jnp.zeros_like(meas.z), jnp.zeros_like(meas.z))
-    u, *_ = ctrl.step(carry.t, carry.cstate, meas, sig)
+    command = jax.jit(lambda t, st, ms, sg: ctrl.step(t, st, ms, sg)[0])
+    u = command(carry.t, carry.cstate, meas, sig)
     rng = np.random.default_rng(4)
     others = jnp.arange(6) != 0
     meas2 = meas._replace(
@@ -248,14 +249,14 @@ def test_a_robots_command_depends_only_on_what_it_measured_and_received():
     m = carry.cstate.messages
     m2 = m._replace(z=m.z.at[1:].add(0.7), zdot=m.zdot.at[1:].add(-0.3))
     st2 = carry.cstate._replace(messages=m2)
-    u2, *_ = ctrl.step(carry.t, st2, meas2, sig)
+    u2 = command(carry.t, st2, meas2, sig)
     np.testing.assert_array_equal(u2[0], u[0])
     assert float(jnp.max(jnp.abs(u2[1:] - u[1:]))) > 1e-3
     m3 = m._replace(z=m.z.at[0, 3].add(0.1))
-    u3, *_ = ctrl.step(carry.t, carry.cstate._replace(messages=m3), meas, sig)
+    u3 = command(carry.t, carry.cstate._replace(messages=m3), meas, sig)
     assert float(jnp.max(jnp.abs(u3[0] - u[0]))) > 1e-6
     # the signals of the loop (everyone's true state) are not read
-    u4, *_ = ctrl.step(carry.t, carry.cstate, meas, Signals(sig.f + 9.0, sig.fdot + 9.0))
+    u4 = command(carry.t, carry.cstate, meas, Signals(sig.f + 9.0, sig.fdot + 9.0))
     np.testing.assert_array_equal(u4, u)
     # local_signals of a robot with the truth as its beliefs is the global signal
     full = carry.cstate.messages._replace(z=jnp.broadcast_to(meas.z, (6, 6, 2)),
