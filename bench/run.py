@@ -894,8 +894,14 @@ def bench_sweep(args):
     a local cluster of two workers, against the batch engine on the same runs."""
     from phalanx.config.scenario import build, scenario_from_dict
     from phalanx.studies.batch import run_batch
-    from phalanx.studies.sweep.engine import run_sweep, sweep_config
+    from phalanx.studies.sweep.engine import run_sweep
     from phalanx.studies.sweep.plan import load_sweep_file, make_tasks
+
+    try:
+        from phalanx.studies.sweep.engine import sweep_config
+    except ImportError:  # a tree from before sweeps had their own settings (before/after runs)
+        def sweep_config(cfg):
+            return cfg
 
     seeds = 2 if args.quick else None
     with tempfile.TemporaryDirectory() as tmp:

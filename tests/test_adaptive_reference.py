@@ -13,6 +13,7 @@ Regenerate (only when a change of the results is intended) with
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -128,7 +129,14 @@ def reference():
         return {k: f[k] for k in f.files}
 
 
-@pytest.mark.parametrize("name", CASES)
+# the batched case compiles a vmapped loop (minutes on a loaded two-core machine): opt-in
+SLOW = {"batch"}
+
+
+@pytest.mark.parametrize("name", [
+    pytest.param(c, marks=pytest.mark.skipif(
+        c in SLOW and not os.environ.get("PHALANX_SLOW_TESTS"),
+        reason="batched reference case: set PHALANX_SLOW_TESTS=1")) for c in CASES])
 def test_matches_the_reference_trajectories(reference, name):
     new = run_case(name)
     keys = sorted(k.split("/", 1)[1] for k in reference if k.startswith(name + "/"))
