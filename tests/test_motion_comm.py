@@ -320,3 +320,16 @@ def test_bad_input_is_refused_in_one_line(capsys, tmp_path, old, new, words):
     assert code == 2, (code, stdout, err)
     assert len(lines) == 1 and "Traceback" not in stdout + err, err
     assert words in lines[0], lines[0]
+
+
+def test_the_communication_study_plans_its_144_runs(capsys, tmp_path):
+    """examples/studies/communication.toml (not run by the suite: 144 runs of 12 robots) is a
+    valid sweep of what its comment says: 3 controllers x 4 delays x 3 losses x 2 ranges x 2
+    seeds, every variant a valid scenario."""
+    study = ROOT / "examples" / "studies" / "communication.toml"
+    code, out, err = cli(capsys, "sweep", study, "--out", tmp_path / "s", "--dry-run")
+    assert code == 0, err
+    assert "144 runs = 3 controller x 4 communication.delay_s x 3 communication.dropout x 2 " \
+           "communication.range_m x 2 seeds" in out + err
+    base = load_scenario(ROOT / "examples" / "studies" / "communication_base.toml")
+    assert base.robots.count == 12 and base.communication.rate_hz == 50.0
