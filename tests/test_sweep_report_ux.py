@@ -1,8 +1,10 @@
-"""The sweep report as a person reads it: ``sweep-report --metric`` writes its own files
-beside the sweep's summary (which keeps its shape-error columns), the success heatmap in
-percent with a colour bar in percent and cell labels that contrast with their cells
-(WCAG ratio), a unit on every axis label; and a missing extra is one line with the pip
-command. On a made-up sweep folder (the report reads only sweep.json and metrics/)."""
+"""The sweep report and the comparison figures as a person reads them:
+``sweep-report --metric`` writes its own files beside the sweep's summary (which keeps its
+shape-error columns), the success heatmap in percent with a colour bar in percent and cell
+labels that contrast with their cells (WCAG ratio), a unit on every axis label (the sweep
+axes' from their keys), the comparison's legends beside its data; and a missing extra is
+one line with the pip command. On made-up sweep folders and comparisons (the report reads
+only sweep.json and metrics/)."""
 
 import json
 import subprocess
@@ -15,6 +17,7 @@ import pytest
 
 matplotlib.use("Agg")
 
+from phalanx.io import plotting as P  # noqa: E402
 from phalanx.studies.sweep import report as R  # noqa: E402
 
 
@@ -85,13 +88,25 @@ def test_summary_numbers_are_rounded(sweep_folder):
 
 
 def test_contrast_helpers():
-    assert R.contrast_ratio((0, 0, 0), (1, 1, 1)) == pytest.approx(21.0)
-    assert R.contrast_ratio((0.5, 0.5, 0.5), (0.5, 0.5, 0.5)) == pytest.approx(1.0)
-    assert R.text_color_on((0.0, 0.4, 0.1)) == "w"  # dark green
-    assert R.text_color_on((1.0, 1.0, 0.75)) == "k"  # pale yellow
+    assert P.contrast_ratio((0, 0, 0), (1, 1, 1)) == pytest.approx(21.0)
+    assert P.contrast_ratio((0.5, 0.5, 0.5), (0.5, 0.5, 0.5)) == pytest.approx(1.0)
+    assert P.text_color_on((0.0, 0.4, 0.1)) == "w"  # dark green
+    assert P.text_color_on((1.0, 1.0, 0.75)) == "k"  # pale yellow
 
 
-def test_heatmap_in_percent_with_readable_labels(sweep_folder, monkeypatch):
+def test_axis_labels_carry_the_unit_of_their_key():
+    assert R.axis_label("communication.delay_s") == "communication.delay_s [s]"
+    assert R.axis_label("communication.range_m") == "communication.range_m [m]"
+    assert R.axis_label("sensing.snr_db") == "sensing.snr_db [dB]"
+    assert R.axis_label("communication.dropout") == "communication.dropout [probability]"
+    assert R.axis_label("robots.m") == "robots.m [kg]"
+    assert R.axis_label("failed_robot") == "failed_robot [robot, 1-based]"
+    assert R.axis_label("controller.k1") == "controller.k1 [scenario units]"
+    assert R.axis_label("controller") == "controller"  # a named axis of several fields
+
+
+def _keep_figures(monkeypatch) -> dict:
+    """Figures saved while the patch holds, drawn, by the path they were saved to."""
     import matplotlib.pyplot as plt
 
     seen = {}
@@ -104,6 +119,18 @@ def test_heatmap_in_percent_with_readable_labels(sweep_folder, monkeypatch):
 
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
     monkeypatch.setattr(plt, "close", lambda *a: None)
+    return seen
+
+
+def _cell_labels_readable(ax, cmap_of_text) -> None:
+    for t in ax.texts:
+        cell = cmap_of_text(t)
+        assert P.contrast_ratio(cell, matplotlib.colors.to_rgb(t.get_color())) >= 4.5, (
+            t.get_text(), t.get_color())
+
+
+def test_heatmap_in_percent_with_readable_labels(sweep_folder, monkeypatch):
+    seen = _keep_figures(monkeypatch)
     R.write_report(sweep_folder)
     grid = next(f for p, f in seen.items() if "success_sensing" in p)
     ax, cbar = grid.axes
@@ -113,20 +140,54 @@ def test_heatmap_in_percent_with_readable_labels(sweep_folder, monkeypatch):
     texts = {(round(t.get_position()[1]), round(t.get_position()[0])): t for t in ax.texts}
     assert texts[(0, 0)].get_text() == "25" and texts[(2, 0)].get_text() == "100"
     im = ax.images[0]
-    for t in ax.texts:
-        cell = im.cmap(im.norm(float(t.get_text())))
-        assert R.contrast_ratio(cell, matplotlib.colors.to_rgb(t.get_color())) >= 4.5, (
-            t.get_text(), t.get_color())
+    _cell_labels_readable(ax, lambda t: im.cmap(im.norm(float(t.get_text()))))
+    _read_as_a_person_would(seen)
+
+
+def _read_as_a_person_would(seen: dict) -> None:
+    import matplotlib.pyplot as plt
     from test_figures_ux import data_under_legends, overlapping_tick_labels
 
+    assert seen
     for path, fig in seen.items():
         assert data_under_legends(fig) == [], path
         assert overlapping_tick_labels(fig) == [], path
         for a in fig.axes:
             for label in (a.get_xlabel(), a.get_ylabel()):
-                if label and label not in ("sensing.snr_db", "failed_robot"):  # axis names
-                    assert "[" in label and "]" in label, label
+                if label:
+                    assert "[" in label and "]" in label, (path, label)
         plt.close(fig)
+
+
+def test_comparison_figures_keep_legends_off_the_data_and_label_cells_readably(
+        tmp_path, monkeypatch):
+    from phalanx.studies.compare import Comparison, write_comparison_figures
+
+    t = np.linspace(0, 5, 200)
+    comp = Comparison(name="made-up", cases=["nominal", "20 dB"],
+                      controllers=["feedback_linearization", "pd_gradient", "fuzzy_smc"])
+    for k, case in enumerate(comp.cases):
+        for j, c in enumerate(comp.controllers):
+            diverged = (case, c) == ("20 dB", "fuzzy_smc")
+            decay = np.exp(-(j + 1) * t)
+            comp.series[(case, c)] = {"t": t, "shape_error": 0.5 * decay + 1e-4 * (k + 1),
+                                      "potential": decay**2 + 1e-8,
+                                      "effort_rate": 10 * decay + 1e-3}
+            comp.rows.append({"case": case, "controller": c, "diverged": diverged,
+                              "shape_error": None if diverged else 10.0 ** (-1 - j - k)})
+    seen = _keep_figures(monkeypatch)
+    paths = write_comparison_figures(comp, tmp_path)
+    assert {p.name for p in paths} >= {"shape_error.png", "potential.png", "effort.png",
+                                       "summary.png"}
+    heat = next(f for p, f in seen.items() if p.endswith("summary.png"))
+    ax = heat.axes[0]
+    im = ax.images[0]
+    labels = {t.get_text() for t in ax.texts}
+    assert labels == {"div", "-1.0", "-2.0", "-3.0"}
+    _cell_labels_readable(ax, lambda t: im.cmap.get_bad() if t.get_text() == "div"
+                          else im.cmap(im.norm(float(t.get_text()))))
+    assert "[m]" in heat.axes[1].get_ylabel()
+    _read_as_a_person_would(seen)
 
 
 def _blocked(modules: set[str], code: str) -> subprocess.CompletedProcess:

@@ -212,6 +212,25 @@ def legend_outside(ax, handles=None, **kw):
     return ax.legend(handles=handles, **kw) if handles is not None else ax.legend(**kw)
 
 
+def relative_luminance(rgb) -> float:
+    """WCAG relative luminance of an sRGB colour (r, g, b[, a]) in [0, 1]."""
+    c = np.asarray(rgb, float)[:3]
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return float(lin @ np.array([0.2126, 0.7152, 0.0722]))
+
+
+def contrast_ratio(a, b) -> float:
+    """WCAG contrast ratio (1 to 21) of two colours."""
+    la, lb = sorted((relative_luminance(a), relative_luminance(b)), reverse=True)
+    return (la + 0.05) / (lb + 0.05)
+
+
+def text_color_on(background) -> str:
+    """Black or white, whichever contrasts more with the background colour."""
+    return "k" if contrast_ratio(background, (0, 0, 0)) >= contrast_ratio(background,
+                                                                           (1, 1, 1)) else "w"
+
+
 def symlog_axis(ax, peak: float, axis: str = "y") -> None:
     """A symmetric log axis for signals with transients orders of magnitude above their
     tail: linear within ``linthresh``, the decade two below ``peak``, logarithmic beyond.

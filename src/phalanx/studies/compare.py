@@ -633,7 +633,7 @@ def write_comparison_figures(comp: Comparison, out: Path, fmt: str = "png") -> l
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from phalanx.io.plotting import STYLE
+    from phalanx.io.plotting import STYLE, legend_outside
 
     quantities = (
         ("shape_error", "RMS shape error [m]"),
@@ -657,7 +657,7 @@ def write_comparison_figures(comp: Comparison, out: Path, fmt: str = "png") -> l
             ax.set_xlabel("time [s]")
             ax.set_ylabel(label)
             ax.set_title(f"{case}: {label}")
-            ax.legend(loc="best", fontsize=8)
+            legend_outside(ax)
             fig.tight_layout()
             fig.savefig(path, bbox_inches="tight")
             plt.close(fig)
@@ -679,7 +679,7 @@ def write_comparison_figures(comp: Comparison, out: Path, fmt: str = "png") -> l
 def _summary_heatmap(comp: Comparison, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
-    from phalanx.io.plotting import STYLE
+    from phalanx.io.plotting import STYLE, text_color_on
 
     vals = np.full((len(comp.cases), len(comp.controllers)), np.nan)
     for i, case in enumerate(comp.cases):
@@ -691,14 +691,17 @@ def _summary_heatmap(comp: Comparison, path: Path) -> Path:
     with plt.rc_context({**STYLE, "axes.grid": False}):
         fig, ax = plt.subplots(figsize=(1.2 * len(comp.controllers) + 3.5,
                                         0.32 * len(comp.cases) + 1.8))
-        im = ax.imshow(vals, aspect="auto", cmap="viridis_r")
+        cmap = plt.get_cmap("viridis_r").copy()
+        cmap.set_bad("0.85")  # diverged: light grey, labelled "div"
+        im = ax.imshow(vals, aspect="auto", cmap=cmap)
         ax.set_xticks(range(len(comp.controllers)), comp.controllers, rotation=30, ha="right")
         ax.set_yticks(range(len(comp.cases)), comp.cases, fontsize=7)
         for i in range(vals.shape[0]):
             for j in range(vals.shape[1]):
-                txt = "div" if np.isnan(vals[i, j]) else f"{vals[i, j]:.1f}"
-                ax.text(j, i, txt, ha="center", va="center", fontsize=6,
-                        color="w" if np.isnan(vals[i, j]) or vals[i, j] > np.nanmean(vals) else "k")
+                nan = np.isnan(vals[i, j])
+                cell = cmap.get_bad() if nan else cmap(im.norm(vals[i, j]))
+                ax.text(j, i, "div" if nan else f"{vals[i, j]:.1f}", ha="center", va="center",
+                        fontsize=6, color=text_color_on(cell))
         fig.colorbar(im, ax=ax, label="log10 final shape error [m] (div: diverged)")
         ax.set_title(f"{comp.name}: final shape error")
         fig.tight_layout()

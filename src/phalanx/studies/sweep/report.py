@@ -169,6 +169,33 @@ def metric_label(metric: str) -> str:
     return f"final {label} [{unit or '1'}]"
 
 
+#: units of sweep axes by the last part of their dotted field: the scenario's keys carry
+#: their unit as a suffix (``delay_s``, ``range_m``, ``snr_db``), these do not
+_AXIS_UNITS = {
+    "dropout": "probability", "burst_length": "messages", "count": "robots",
+    "m": "kg", "J": "kg m²", "m_error": "relative", "J_error": "relative",
+    "seed": "index", "failed_robot": "robot, 1-based", "radius": "m", "spread": "m",
+    "period": "s", "speed": "m/s", "gain": "1/s", "duration": "s", "dt": "s",
+}
+_AXIS_SUFFIXES = (("_db", "dB"), ("_hz", "Hz"), ("_mps", "m/s"), ("_rad", "rad"),
+                  ("_deg", "°"), ("_kg", "kg"), ("_s", "s"), ("_m", "m"))
+
+
+def axis_label(name: str) -> str:
+    """A plot label for a sweep axis with its unit, e.g. ``communication.delay_s [s]``:
+    the unit of the key's suffix or of :data:`_AXIS_UNITS`; a named axis over several
+    fields (``controller``) is a category and keeps its name; other keys, such as a
+    controller's gains, are ``[scenario units]`` (what the scenario file says)."""
+    last = name.rsplit(".", 1)[-1]
+    if "." not in name and name not in _AXIS_UNITS:
+        return name
+    unit = _AXIS_UNITS.get(last)
+    for suffix, u in _AXIS_SUFFIXES:
+        if unit is None and last.endswith(suffix):
+            unit = u
+    return f"{name} [{unit or 'scenario units'}]"
+
+
 def _markdown(table, title: str, info: str) -> str:
     from phalanx.io.numbers import format_number
 
@@ -227,7 +254,7 @@ def _plot_metric_vs(df, axis: str, other: str | None, metric: str, path: Path) -
     vals = vals[np.isfinite(vals)]
     if len(vals) and np.all(vals > 0) and vals.max() / max(vals.min(), 1e-300) > 50:
         ax.set_yscale("log")
-    ax.set_xlabel(axis)
+    ax.set_xlabel(axis_label(axis))
     ax.set_ylabel(metric_label(metric))
     ax.set_title(f"final {metric} against {axis}\n(runs that did not diverge; median, bands "
                  + ("25-75 % and 10-90 %)" if other is None else "25-75 %)"), fontsize=10)
@@ -258,7 +285,7 @@ def _plot_success_by(df, axis: str, path: Path) -> Path:
     ax.bar(x + 0.2, 100 * np.asarray(dv), 0.4, label="diverged", color="tab:red")
     ax.set_xticks(x, [str(v) for v in vals], rotation=45 if len(vals) > 8 else 0)
     ax.set_ylim(0, 105)
-    ax.set_xlabel(axis)
+    ax.set_xlabel(axis_label(axis))
     ax.set_ylabel("runs [%]")
     ax.set_title(f"success rate by {axis} ({len(df)} runs)")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
@@ -269,30 +296,13 @@ def _plot_success_by(df, axis: str, path: Path) -> Path:
     return path
 
 
-def relative_luminance(rgb) -> float:
-    """WCAG relative luminance of an sRGB colour (r, g, b[, a]) in [0, 1]."""
-    c = np.asarray(rgb, float)[:3]
-    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-    return float(lin @ np.array([0.2126, 0.7152, 0.0722]))
-
-
-def contrast_ratio(a, b) -> float:
-    """WCAG contrast ratio (1 to 21) of two colours."""
-    la, lb = sorted((relative_luminance(a), relative_luminance(b)), reverse=True)
-    return (la + 0.05) / (lb + 0.05)
-
-
-def text_color_on(background) -> str:
-    """Black or white, whichever contrasts more with the background colour."""
-    return "k" if contrast_ratio(background, (0, 0, 0)) >= contrast_ratio(background,
-                                                                           (1, 1, 1)) else "w"
-
-
 def _plot_success_grid(df, a: str, b: str, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from phalanx.io.plotting import text_color_on
 
     va, vb = _order(df[a]), _order(df[b])
     ok = success_mask(df)
@@ -313,8 +323,8 @@ def _plot_success_grid(df, a: str, b: str, path: Path) -> Path:
                         color=text_color_on(im.cmap(im.norm(pct[i, j]))))
     ax.set_xticks(range(len(vb)), [str(v) for v in vb])
     ax.set_yticks(range(len(va)), [str(v) for v in va])
-    ax.set_xlabel(b)
-    ax.set_ylabel(a)
+    ax.set_xlabel(axis_label(b))
+    ax.set_ylabel(axis_label(a))
     ax.set_title(f"success rate (settled, not diverged) by {a} and {b}")
     fig.colorbar(im, ax=ax, fraction=0.046, label="success rate [%]")
     fig.tight_layout()
