@@ -1,10 +1,21 @@
 """Tests run in float64 (as the CLI and scenario runner do)."""
 
 import os
+import shutil
+import tempfile
 
 # the CLI's persistent compilation cache stays off in tests (test_compile_cache turns it on
-# in its own processes): no files outside the test folders, no test depends on another's
+# in its own processes): no files outside the test folders
 os.environ.setdefault("PHALANX_COMPILE_CACHE", "0")
+# one JAX compilation cache for this test session, in a temporary folder removed at its
+# end: the worker processes and the command lines the tests start inherit it, so a
+# program that several test files compile (the paper's examples, the sweep's runs) is
+# compiled once. Executables are keyed by their program and options: a hit is the same
+# executable a compilation would give. A cache the user set is used as it is.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="phalanx-tests-xla-")
+    os.environ["PHALANX_TESTS_OWN_XLA_CACHE"] = os.environ["JAX_COMPILATION_CACHE_DIR"]
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -27,6 +38,12 @@ PAPER_POSES = np.array(
         [-0.7, -0.9, 0.5],
     ]
 )
+
+
+def pytest_unconfigure(config):
+    own = os.environ.get("PHALANX_TESTS_OWN_XLA_CACHE")
+    if own and not hasattr(config, "workerinput"):  # the session's first process
+        shutil.rmtree(own, ignore_errors=True)
 
 
 @pytest.fixture

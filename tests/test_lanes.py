@@ -3,6 +3,7 @@ phalanx.sim._fast.fastmath."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import jax
@@ -149,68 +150,54 @@ def test_lanes_batch_matches_vmap(loop):
     assert np.all(pot[:, -1] < 1e-2 * pot[:, 0])
 
 
-def test_lanes_noise_and_random_disturbance_match_vmap():
-    # measurement noise at 20 dB and a random disturbance: the same draws on both paths
-    from phalanx.model.sensing import sensing_from_snr
-
-    sb, pb = _example1_batch(4)
-    sens = sensing_from_snr(20.0)
-    sb = sb._replace(
-        sensing=jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + jnp.shape(a)), sens),
-        disturbance=sb.disturbance._replace(std=jnp.full(sb.disturbance.std.shape, 0.3)),
-    )
-    cfg = sim.SimConfig(dt=0.005, n_records=12, record_every=20)
-    got, want = _both(sb, pb, cfg)
-    feats = sim.system_features(sb)
-    assert feats.noise and feats.noise_draws and feats.random_disturbance
-    np.testing.assert_allclose(np.asarray(got.d), np.asarray(want.d), rtol=0, atol=1e-15)
-    np.testing.assert_allclose(np.asarray(got.plant), np.asarray(want.plant), rtol=1e-8, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(got.u_cmd), np.asarray(want.u_cmd), rtol=1e-7, atol=1e-7)
-    # the members differ (their own keys), so the draws are not shared by mistake
-    assert np.max(np.abs(np.asarray(got.d[0]) - np.asarray(got.d[1]))) > 1e-3
-
-
 def _lane_flags_true(sb):
     return [f for f in sim_batch.lane_flags(sb) if f]
 
 
-def test_lanes_divergence_matches_vmap():
-    # one member with a gain that makes RK4 at 0.01 s unstable diverges, the others do not
+def test_lanes_noise_disturbance_divergence_and_failure_match_vmap():
+    # everything that branches per member in one batch (one program per path): measurement
+    # noise at 20 dB and a random disturbance (the same draws on both paths), a member with
+    # a gain that makes RK4 at 0.01 s unstable (it diverges, the others do not), and a robot
+    # that fails at 0.5 s (an indexed update of its velocities: the scatter rule)
+    from phalanx.model.sensing import sensing_from_snr
+
     sb, pb = _example1_batch(4, vary_params=False)
     k1 = np.array(sb.controller.k1)
     k1[2] = 400.0
-    sb = sb._replace(controller=type(sb.controller)(
-        k1=jnp.asarray(k1), k2=sb.controller.k2, m_model=sb.controller.m_model,
-        J_model=sb.controller.J_model, L=sb.controller.L, error_start=sb.controller.error_start))
+    sens = sensing_from_snr(20.0)
+    sb = sb._replace(
+        controller=dataclasses.replace(sb.controller, k1=jnp.asarray(k1)),
+        sensing=jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + jnp.shape(a)), sens),
+        disturbance=sb.disturbance._replace(std=jnp.full(sb.disturbance.std.shape, 0.3)),
+        failures=sb.failures._replace(fail_time=jnp.asarray(
+            np.where(np.arange(6) == 3, 0.5, np.inf)[None].repeat(4, 0))),
+    )
     cfg = sim.SimConfig(dt=0.01, n_records=20, record_every=10, bound=1e4)
     got, want = _both(sb, pb, cfg)
+    feats = sim.system_features(sb)
+    assert feats.noise and feats.noise_draws and feats.random_disturbance and feats.failures
     status = np.asarray(got.status)
     assert status[2] != sim.STATUS_OK and np.all(status[[0, 1, 3]] == sim.STATUS_OK)
     for name in ("status", "t_fail", "robot_fail", "n_valid"):
         np.testing.assert_array_equal(np.asarray(getattr(got, name)),
                                       np.asarray(getattr(want, name)), err_msg=name)
+    ok = [0, 1, 3]
+    np.testing.assert_allclose(np.asarray(got.d)[ok], np.asarray(want.d)[ok], rtol=0,
+                               atol=1e-15)
+    np.testing.assert_allclose(np.asarray(got.plant)[ok], np.asarray(want.plant)[ok],
+                               rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(got.u_cmd)[ok], np.asarray(want.u_cmd)[ok],
+                               rtol=1e-7, atol=1e-7)
     n = int(got.n_valid[2])
     np.testing.assert_allclose(np.asarray(got.plant[2, :n]), np.asarray(want.plant[2, :n]),
                                rtol=1e-9, atol=1e-9)
-
-
-def test_lanes_failure_event_matches_vmap():
-    # a robot that fails at 0.5 s (an indexed update of its velocities: the scatter rule)
-    built = build(load_scenario(os.path.join(EXAMPLES, "example1.toml")))
-    system = built.system._replace(
-        failures=built.system.failures._replace(
-            fail_time=jnp.asarray(np.where(np.arange(6) == 3, 0.5, np.inf))))
-    B = sim.LANES_MIN_BATCH
-    sb = jax.tree.map(lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)), system)
-    rng = np.random.default_rng(5)
-    p = np.asarray(built.plant0)[None].repeat(B, 0)
-    p[:, :, :3] += rng.uniform(-0.05, 0.05, (B, 6, 3))
-    got, want = _both(sb, jnp.asarray(p), sim.SimConfig(dt=0.01, n_records=10, record_every=10))
-    np.testing.assert_allclose(np.asarray(got.plant), np.asarray(want.plant), rtol=1e-9, atol=1e-11)
+    # the members differ (their own keys), so the draws are not shared by mistake
+    assert np.max(np.abs(np.asarray(got.d[0]) - np.asarray(got.d[1]))) > 1e-3
     # the failed robot stops and stays where it was at 0.5 s
-    assert np.all(np.asarray(got.plant[:, -1, 3, 3:]) == 0.0)
-    np.testing.assert_allclose(np.asarray(got.plant[:, 6:, 3, :3]),
-                               np.asarray(got.plant[:, -1:, 3, :3]).repeat(5, 1), atol=1e-12)
+    plant = np.asarray(got.plant)[ok]
+    assert np.all(plant[:, -1, 3, 3:] == 0.0)
+    np.testing.assert_allclose(plant[:, 6:, 3, :3], plant[:, -1:, 3, :3].repeat(15, 1),
+                               atol=1e-12)
 
 
 def _sorted_potential(z, d):

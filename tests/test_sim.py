@@ -55,11 +55,10 @@ def test_three_runs_of_1000_steps_end_where_one_run_of_3000_ends(noisy, loop):
                             + [np.asarray(parts[-1].plant)])
     assert joined.shape == np.asarray(traj.plant).shape == (301, 6, 5)
     np.testing.assert_allclose(joined, np.asarray(traj.plant), rtol=0, atol=1e-12)
-    # the noise is really there (the runs differ from a noise-free one)
-    clean = _run(b.system, c0, cfg=cfg._replace(features=sim.system_features(
-        b.system._replace(sensing=b.system.sensing._replace(
-            noise_scale=jnp.zeros_like(b.system.sensing.noise_scale))))), steps=1000)[0]
-    assert np.max(np.abs(np.asarray(clean.plant) - np.asarray(parts[0].plant[-1]))) > 1e-6
+    # the noise is really there: the same program with another key ends elsewhere
+    other = _run(b.system, c0._replace(key=jax.random.fold_in(b.key, 1)), cfg=cfg,
+                 steps=1000)[0]
+    assert np.max(np.abs(np.asarray(other.plant) - np.asarray(parts[0].plant[-1]))) > 1e-6
 
 
 def test_step_is_one_step_of_run(noisy):
