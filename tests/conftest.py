@@ -24,8 +24,12 @@ import pytest  # noqa: E402
 from phalanx.sim import configure_xla_cpu  # noqa: E402
 
 # the tests configure their process as the command line does: XLA:CPU options before the
-# backend starts (importing phalanx sets none), float64
-configure_xla_cpu()
+# backend starts (importing phalanx sets none), float64. All but one: the small-while-loop
+# threshold stays XLA's own (1 kB), as the option compiles the simulator's loops several
+# times slower (a minute for a noisy run); it changes how the loop is emitted, not what it
+# computes. The command lines the tests start inherit it; test_compile_cache runs the
+# command line with its own options and checks its numbers against this process's.
+configure_xla_cpu(small_loop_bytes=1024)
 jax.config.update("jax_enable_x64", True)
 
 PAPER_POSES = np.array(

@@ -1,4 +1,6 @@
-"""The CLI's persistent compilation cache: filled by a first run, used by the next."""
+"""The CLI's persistent compilation cache: filled by a first run, used by the next; and
+the command line's own XLA:CPU options (the tests run with XLA's small-loop threshold,
+tests/conftest.py) give this process's numbers."""
 
 from __future__ import annotations
 
@@ -7,6 +9,8 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper" / "example1.toml"
 
@@ -26,13 +30,18 @@ def test_second_run_uses_the_cache_and_gives_the_same_result(tmp_path):
     env = dict(os.environ, PHALANX_COMPILE_CACHE="1", PHALANX_CACHE_DIR=str(cache),
                JAX_LOG_COMPILES="1")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env.pop("XLA_FLAGS", None)  # the command line sets its own
     first, log1 = _run(tmp_path / "a", env)
     assert any(cache.iterdir()), "the first run wrote no cache entry"
     assert "cache hit for 'jit_simulate'" not in log1
     second, log2 = _run(tmp_path / "b", env)
     assert "cache hit for 'jit_simulate'" in log2  # the simulation loop was not compiled again
+    import phalanx
+
+    here = phalanx.run(phalanx.load_scenario(EXAMPLE)).metrics
     for key in ("final_potential", "shape_error", "settling_time_s", "min_distance"):
         assert first[key] == second[key], key
+        assert first[key] == pytest.approx(here[key], rel=1e-9, abs=1e-15), key
 
 
 def test_switched_off_and_users_own_cache_respected(tmp_path):

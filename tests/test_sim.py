@@ -30,13 +30,19 @@ def noisy():
 
 
 _run = jax.jit(sim.run, static_argnames=("cfg", "steps"))
+
+# the properties of the loop (chunks, vmap) hold for every program it compiles; where a test
+# need not check the CPU's faster forms (polynomial sin/cos, rewritten reductions: tested in
+# tests/test_lanes.py and tests/test_single_run.py) it compiles without them, in half the time
+PLAIN_CPU = {"fast_trig": False, "cpu_rewrites": False}
 _init = jax.jit(sim.init, static_argnames=("cfg",))
 
 
 @pytest.mark.parametrize("loop", ["continuous", "sampled"])
 def test_three_runs_of_1000_steps_end_where_one_run_of_3000_ends(noisy, loop):
     b = noisy
-    cfg = b.cfg._replace(loop=loop, record_every=10)
+    cfg = b.cfg._replace(loop=loop, record_every=10,
+                         **(PLAIN_CPU if loop == "continuous" else {}))
     c0 = _init(b.system, b.plant0, b.key, cfg=cfg)
     whole, traj = _run(b.system, c0, cfg=cfg, steps=3000)
     c = c0
@@ -83,7 +89,7 @@ def test_run_refuses_a_step_count_that_is_not_a_multiple_of_record_every(noisy):
 
 def test_vmap_of_run_is_each_run_alone(noisy):
     b = noisy
-    cfg = b.cfg._replace(record_every=50)
+    cfg = b.cfg._replace(record_every=50, **PLAIN_CPU)
     rng = np.random.default_rng(7)
     plant0s = jnp.asarray(np.asarray(b.plant0)[None] + 0.05 * rng.standard_normal((3, 6, 5)))
     keys = jax.vmap(lambda i: jax.random.fold_in(b.key, i))(jnp.arange(3))

@@ -284,5 +284,9 @@ def test_progress_line_says_what_its_rate_is():
 
     out = io.StringIO()
     p = Progress(10, 0, quiet=False, stream=out, workers=2)
+    p.t0 -= 10.0  # ten seconds since the start, compilation included
     p.update(5, busy_s=2.5)  # two workers at 2 runs/s each while computing
-    assert "4.00 runs/s computing" in out.getvalue()
+    line = out.getvalue()
+    assert "4.00 runs/s computing" in line
+    # the ETA at the rate since the start: 5 runs left at 0.5 runs/s
+    assert "0.50 runs/s since the start" in line and "ETA 10 s" in line, line

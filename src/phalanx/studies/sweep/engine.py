@@ -102,7 +102,8 @@ class Progress:
     The rate is the workers' throughput: ``workers`` x runs / busy seconds of the finished
     tasks, compilation left out (the first tasks carry it, and tasks finish in bursts, so
     the plain rate since the start is far off early on); without busy times, the rate
-    since the first finished task.
+    since the first finished task. The line also gives the rate since the start, and the
+    ETA at that rate (compilations included: a shape group not compiled yet carries its own).
 
     Parameters
     ----------
@@ -165,12 +166,16 @@ class Progress:
             return
         el = time.perf_counter() - self.t0
         rate = self.rate()
+        overall = self.new / el if el > 0 else float("nan")
         left = self.total - self.done
-        eta = left / rate if rate > 0 else float("inf")
+        # the ETA at the rate since the start, compilations included: tasks of shapes not
+        # compiled yet carry theirs (the computing rate alone would promise far too soon)
+        eta = left / overall if overall > 0 else float("inf")
         line = (
             f"sweep: {self.done}/{self.total} runs "
             f"({100 * self.done / max(self.total, 1):.0f} %), "
-            f"{rate:.2f} runs/s computing, elapsed {_fmt_s(el)}, ETA {_fmt_s(eta)}"
+            f"{rate:.2f} runs/s computing, {overall:.2f} runs/s since the start, "
+            f"elapsed {_fmt_s(el)}, ETA {_fmt_s(eta)}"
             + (f", {self.issues} diverged or failed" if self.issues else "")
         )
         if self.tty:
