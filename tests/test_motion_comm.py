@@ -233,7 +233,9 @@ def test_a_robots_command_depends_only_on_what_it_measured_and_received():
     ctrl = built.system.controller
     import phalanx.sim as sim
 
-    cfg = built.cfg
+    # 30 steps to a state with messages in flight (compiled without the CPU's fast forms:
+    # the state, not the program, is what the test needs)
+    cfg = built.cfg._replace(fast_trig=False, cpu_rewrites=False)
     carry = sim.init(built.system, built.plant0, built.key, cfg)
     carry, _ = jax.jit(sim.run, static_argnums=(2, 3))(built.system, carry, cfg, 30)
     meas = true_measurement(carry.plant, built.system.robots.L)
