@@ -290,3 +290,42 @@ def test_progress_line_says_what_its_rate_is():
     assert "4.00 runs/s computing" in line
     # the ETA at the rate since the start: 5 runs left at 0.5 runs/s
     assert "0.50 runs/s since the start" in line and "ETA 10 s" in line, line
+
+
+def test_the_communication_study_figure_draws_every_run(tmp_path, monkeypatch):
+    """examples/studies/communication_figure.py on a made-up sweep folder: a point per run
+    that did not diverge and a cross per diverged run, in the panel of its range."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parent.parent / "examples" / "studies" / "communication_figure.py"
+    spec = importlib.util.spec_from_file_location("communication_figure", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rows = []
+    for kind in ("feedback_linearization", "adaptive_fuzzy_hinf", "kinematic"):
+        for delay in (0.0, 0.1):
+            for dropout in (0.0, 0.3, 0.6):
+                for rng in ("none", "1.2"):
+                    bad = kind == "adaptive_fuzzy_hinf" and rng == "1.2" and dropout == 0.6
+                    rows.append({"controller": json.dumps([kind, "none"]), "status":
+                                 "non-finite state" if bad else "ok",
+                                 "communication.delay_s": delay,
+                                 "communication.dropout": dropout,
+                                 "communication.range_m": rng, "shape_error": 0.01})
+    (tmp_path / "metrics").mkdir()
+    pd.DataFrame(rows).to_parquet(tmp_path / "metrics" / "part-0.parquet")
+    seen = _keep_figures(monkeypatch)
+    out = mod.draw(tmp_path, tmp_path / "fig.png")
+    assert out.exists()
+    fig = next(iter(seen.values()))
+    everyone, short = fig.axes[:2]
+    assert "everyone" in everyone.get_title() and "1.2 m" in short.get_title()
+
+    def count(ax, top):
+        return sum(int(np.sum((c.get_offsets()[:, 1] >= 1.0) == top))
+                   for c in ax.collections)
+
+    assert count(everyone, top=False) == 18 and count(everyone, top=True) == 0
+    assert count(short, top=False) == 16 and count(short, top=True) == 2
+    _read_as_a_person_would(seen)
