@@ -3,7 +3,7 @@ error [m] of every run against the message delay [s], one panel per radio range,
 colour per controller, one marker per loss probability; a diverged run is drawn as a
 cross at the top of its panel.
 
-    python examples/studies/communication_figure.py runs/communication docs/img/study_communication.png
+    python examples/studies/communication_figure.py runs/communication study.png
 """
 
 from __future__ import annotations
