@@ -177,12 +177,14 @@ def test_progress_rate_is_the_workers_throughput():
 
     out = io.StringIO()
     p = Progress(100, 20, quiet=False, stream=out, workers=2)
+    p.t0 -= 20.0  # 20 s since this start, compilation included
     p.update(10, busy_s=5.0)  # a task of 10 runs that computed for 5 s (after compiling)
     p.update(10, issues=1, busy_s=5.0)
     assert p.rate() == pytest.approx(4.0)  # two workers at 2 runs/s each
     lines = out.getvalue().splitlines()
     assert lines[-1].startswith("sweep: 40/100 runs (40 %), 4.00 runs/s")
-    assert "ETA 15 s" in lines[-1]
+    # the ETA at the rate since the start (20 new runs in 20 s): 60 runs left
+    assert "1.00 runs/s since the start" in lines[-1] and "ETA 1 min 00 s" in lines[-1]
     assert "1 diverged or failed" in lines[-1]
     quiet = io.StringIO()
     Progress(10, 0, quiet=True, stream=quiet).update(5)
