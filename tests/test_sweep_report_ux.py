@@ -329,3 +329,7 @@ def test_the_communication_study_figure_draws_every_run(tmp_path, monkeypatch):
     assert count(everyone, top=False) == 18 and count(everyone, top=True) == 0
     assert count(short, top=False) == 16 and count(short, top=True) == 2
     _read_as_a_person_would(seen)
+    r = subprocess.run([sys.executable, str(path), str(tmp_path / "nowhere"), "x.png"],
+                       capture_output=True, text=True, check=False)
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert r.stderr.strip().startswith("error:") and "--out FOLDER" in r.stderr

@@ -4,6 +4,8 @@ colour per controller, one marker per loss probability; a diverged run is drawn 
 cross at the top of its panel.
 
     python examples/studies/communication_figure.py runs/communication study.png
+
+It reads the sweep's Parquet tables (the ``sweep`` extra).
 """
 
 from __future__ import annotations
@@ -25,7 +27,11 @@ MARKERS = {0.0: "o", 0.3: "s", 0.6: "^"}
 
 
 def draw(sweep: Path, out: Path) -> Path:
-    df = pd.concat([pd.read_parquet(p) for p in sorted((sweep / "metrics").glob("*.parquet"))])
+    parts = sorted((sweep / "metrics").glob("*.parquet"))
+    if not parts:
+        raise SystemExit(f"error: {sweep}: no metrics/*.parquet there: give the folder of "
+                         "phalanx sweep examples/studies/communication.toml --out FOLDER")
+    df = pd.concat([pd.read_parquet(p) for p in parts])
     df["kind"] = df["controller"].map(lambda s: json.loads(s)[0] if s.startswith("[") else s)
     ranges = sorted(df["communication.range_m"].astype(str).unique(), key=lambda r: r != "none")
     fig, axes = plt.subplots(1, len(ranges), figsize=(5.2 * len(ranges) + 2.2, 3.8),
