@@ -129,8 +129,11 @@ def test_sigint_before_the_move_keeps_the_earlier_run(tmp_path, capsys):
     env = dict(os.environ, PHALANX_TEST_PAUSE_BEFORE_MOVE=str(flag), PHALANX_RENDER_WORKER="0")
     longer = scenario_file(tmp_path, duration=1.0, stem="longer")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "phalanx.cli.app", "run", str(longer), "--out", str(out),
-         "--quiet", "--overwrite"],
+        # a shell's background job ignores SIGINT and Python keeps it ignored: the child
+        # takes Python's KeyboardInterrupt handler, as under a terminal
+        [sys.executable, "-c", "import signal; signal.signal(signal.SIGINT, "
+         "signal.default_int_handler); from phalanx.cli.app import main; main()",
+         "run", str(longer), "--out", str(out), "--quiet", "--overwrite"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )
     try:
