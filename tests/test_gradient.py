@@ -2,10 +2,12 @@
 
 d F(z(T)) / d plant0 and d F(z(T)) / d m (the robots' masses, a floating leaf of the
 System) for 1 s of Example I (100 RK4 steps of the continuous loop), compared with central
-differences of the same discrete map. Run in a process of its own with XLA's default
-options: the gradient of a loop compiles in about 35 s that way, and several times longer
-with the small-loop option that ``phalanx.sim.configure_xla_cpu`` sets for fast forward
-runs (docs/differentiability.md).
+differences of the same discrete map. The loop is compiled in its plainest form (RK4 stages
+looped, no CPU rewrites: 10 s of compilation against 35 s for the default form); that the
+default form's CPU rewrites (polynomial sin/cos, fused small dots) have the plain form's
+derivatives is checked on one step. Run in a process of its own with XLA's default options:
+the gradient of a loop compiles several times longer with the small-loop option that
+``phalanx.sim.configure_xla_cpu`` sets for fast forward runs (docs/differentiability.md).
 """
 
 import json
@@ -27,7 +29,8 @@ d = phalanx.load_scenario("examples/paper/example1.toml").model_dump()
 d["simulation"]["duration"] = 1.0
 b = build(phalanx.scenario_from_dict(d))
 feats = sim.system_features(b.system) if sys.argv[1] == "found" else sim.ALL_FEATURES
-cfg = b.cfg._replace(record_every=100, features=feats)
+cfg = b.cfg._replace(record_every=100, features=feats, stages="looped", fast_trig=False,
+                     cpu_rewrites=False)
 
 def final_potential(s, p):
     carry, traj = sim.run(s, sim.init(s, p, b.key, cfg), cfg, 100)
@@ -52,6 +55,16 @@ for i in (0, 3):
         return b.system._replace(robots=b.system.robots._replace(m=jnp.asarray(mm)))
     fd = (float(f(with_m(m + e), b.plant0)) - float(f(with_m(m - e), b.plant0))) / (2 * eps)
     out["m"].append([float(g_sys.robots.m[i]), fd])
+
+def potential_after_one_step(p, c):  # the default form (fast sin/cos, rewrites) and the plain
+    carry = sim.step(b.system, sim.init(b.system, p, b.key, c), c)
+    return sim.field.true_potential(b.system, carry.plant)
+
+fast = b.cfg._replace(features=feats)
+g_fast = jax.jit(jax.grad(lambda p: potential_after_one_step(p, fast)))(b.plant0)
+g_plain = jax.jit(jax.grad(lambda p: potential_after_one_step(p, cfg)))(b.plant0)
+out["fast_vs_plain"] = float(np.max(np.abs(np.asarray(g_fast) - np.asarray(g_plain))))
+out["scale"] = float(np.max(np.abs(np.asarray(g_plain))))
 print(json.dumps(out))
 """
 
@@ -79,3 +92,4 @@ def test_gradient_of_final_potential_matches_finite_differences(features):
     for grad, fd in out["m"]:
         assert grad == pytest.approx(fd, rel=1e-5, abs=1e-9)
     assert abs(out["m"][0][0]) > 1e-8  # the mass matters to F(T) at all
+    assert out["scale"] > 1e-3 and out["fast_vs_plain"] <= 1e-12 * out["scale"], out

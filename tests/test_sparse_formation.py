@@ -1,6 +1,5 @@
 """Sparse formations (neighbour lists, O(N k)) and the simulator's specialised fast path."""
 
-import os
 
 import jax
 import jax.numpy as jnp
@@ -123,18 +122,8 @@ def _example1(**kw):
     return _system(polynomial_formation(distance_table(regular_polygon(6))), 6, **kw), plant0
 
 
-_SLOW = pytest.mark.skipif(
-    not os.environ.get("PHALANX_SLOW_TESTS"),
-    reason="compiles the general continuous loop twice more (minutes): PHALANX_SLOW_TESTS=1")
-
-
-@pytest.mark.parametrize("loop,case", [
-    *[("sampled", c) for c in ("plain", "noise", "disturbance", "failure")],
-    ("continuous", "plain"),
-    ("continuous", "noise"),
-    pytest.param("continuous", "disturbance", marks=_SLOW),
-    pytest.param("continuous", "failure", marks=_SLOW),
-])
+@pytest.mark.parametrize("loop", ["sampled", "continuous"])
+@pytest.mark.parametrize("case", ["plain", "noise", "disturbance", "failure"])
 def test_specialised_loop_matches_the_general_loop(loop, case):
     n = 6
     kw = {}
@@ -148,8 +137,10 @@ def test_specialised_loop_matches_the_general_loop(loop, case):
     system, plant0 = _example1(**kw)
     dt = 0.01 if loop == "continuous" else 0.002
     # 2 chunks of drawn-ahead noise; sub-steps in the sampled loop (the plant's RK4 only)
+    # both compiled in the plainest form (the property is the features', not the CPU forms')
     cfg = sim.SimConfig(dt=dt, n_records=50, record_every=3,
-                        substeps=2 if loop == "sampled" else 1, loop=loop)
+                        substeps=2 if loop == "sampled" else 1, loop=loop, stages="looped",
+                        fast_trig=False, cpu_rewrites=False)
     key = jax.random.PRNGKey(3)
     fast = sim.simulate_jit(system, plant0, key, cfg)
     general = sim.simulate_jit(system, plant0, key, cfg, features=sim.ALL_FEATURES)
