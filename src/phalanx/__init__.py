@@ -14,7 +14,7 @@ Float64 is used when a scenario asks for it (the default): :func:`run` enables
 from phalanx._version import __version__
 from phalanx.config.scenario import Scenario, build, load_scenario, scenario_from_dict  # noqa: E402
 from phalanx.errors import PhalanxError, ResultFileError, ScenarioError  # noqa: E402
-from phalanx.runner import run  # noqa: E402
+from phalanx.runner import run, run_streamed  # noqa: E402
 
 # Heavier parts of the API, imported on first use (keeps ``import phalanx`` and the CLI fast).
 _LAZY = {
@@ -67,5 +67,6 @@ __all__ = [
     "potential_formation",
     "register_controller",
     "run",
+    "run_streamed",
     "scenario_from_dict",
 ]

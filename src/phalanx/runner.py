@@ -8,6 +8,7 @@ imported only by :func:`result_of`, so that a caller can import it while the run
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import TYPE_CHECKING
 
@@ -139,6 +140,64 @@ def simulate_built(built: BuiltRun):
     return traj, time.perf_counter() - t0
 
 
+#: the per-record fields of a Trajectory (leading axis R)
+SERIES = ("t", "plant", "u_cmd", "u", "d", "potential", "aux")
+
+
+@functools.lru_cache(maxsize=16)
+def _chunk_program(cfg, steps: int):
+    """``(system, carry) -> (carry, Trajectory)``: :func:`phalanx.sim.run` of ``steps``
+    steps, compiled."""
+    import jax
+
+    from phalanx import sim
+
+    return jax.jit(lambda system, carry: sim.run(system, carry, cfg, steps))
+
+
+def chunks(built: BuiltRun, length: int):
+    """The run of a built scenario, ``length`` records at a time.
+
+    Every chunk is one call of one compiled :func:`phalanx.sim.run` program (see
+    :func:`once`), resuming from the carry the previous call returned; the chunks together
+    are the one-call run (the random inputs of step k come from ``fold_in(key, k)``).
+
+    Parameters
+    ----------
+    built : BuiltRun
+        The run as built from its scenario.
+    length : int
+        Records per chunk; it must divide ``built.cfg.n_records``.
+
+    Yields
+    ------
+    phalanx.sim.Trajectory
+        As NumPy arrays: ``length + 1`` records, the last of which is the next chunk's
+        first, and ``n_valid`` counting this chunk's records before a divergence. After a
+        chunk in which the run diverged no more are made (the loop would stay frozen).
+    """
+    import jax
+
+    from phalanx import sim
+    from phalanx.sim.types import STATUS_OK
+
+    cfg = built.cfg
+    if length < 1 or cfg.n_records % length:
+        raise ValueError(f"length={length}: use a divisor of the run's {cfg.n_records} records")
+    run_cfg = once(cfg)
+    if run_cfg.features is None:
+        run_cfg = run_cfg._replace(features=sim.system_features(built.system))
+    program = _chunk_program(run_cfg, length * cfg.record_every)
+    carry = jax.jit(sim.init, static_argnames="cfg")(built.system, built.plant0, built.key,
+                                                     cfg=run_cfg)
+    for _ in range(cfg.n_records // length):
+        carry, traj = program(built.system, carry)
+        traj = jax.tree.map(np.asarray, traj)
+        yield traj._replace(n_valid=np.int32(np.sum(traj.t < traj.t_fail)))
+        if int(traj.status) != STATUS_OK:
+            return
+
+
 def run(scenario: Scenario | str, *, formation=None) -> Result:
     """Simulate a scenario and return its result.
 
@@ -186,3 +245,135 @@ def result_of(built: BuiltRun, traj, wall: float) -> Result:
 
     ds = trajectory_to_dataset(traj, built, metrics)
     return Result(ds, metrics)
+
+
+#: records of a streamed run kept in memory for its figures and report, at most
+KEEP_RECORDS = 5000
+#: bytes of records per chunk of a streamed run, at most (about)
+CHUNK_BYTES = 32 << 20
+
+
+def stream_chunk(built: BuiltRun, max_bytes: int = CHUNK_BYTES) -> int:
+    """Records per chunk of a streamed run: the largest divisor of the run's record count
+    whose records take at most ``max_bytes`` (about 24 float64 values per robot and record:
+    plant, look-ahead point and velocity, inputs, disturbances, diagnostics)."""
+    n_rec = built.cfg.n_records
+    per_record = 24 * 8 * int(built.plant0.shape[0])
+    most = max(1, min(n_rec, max_bytes // per_record))
+    return max(c for c in range(1, most + 1) if n_rec % c == 0)
+
+
+def run_streamed(scenario: Scenario | str, path, *, chunk_records: int | None = None,
+                 keep_records: int = KEEP_RECORDS, on_progress=None, formation=None
+                 ) -> Result:
+    """Simulate a scenario with its records streamed into ``path`` (a result.nc), in
+    memory independent of the duration.
+
+    The run is :func:`chunks` of one compiled program; each chunk's records are appended
+    to the file (:class:`~phalanx.io.results.ResultAppender`) and its metrics folded into
+    the run's (:class:`~phalanx.analysis.chunked.MetricsFold`), so neither the records nor
+    the metrics' work grow with the run. The file holds every record, as the result.nc
+    of :func:`run` would; the returned Result holds at most ``keep_records`` of them,
+    evenly spaced, and the final one (its attribute ``streamed_every`` says the spacing in
+    records), for the figures and the report.
+
+    Not streamed (``ScenarioError``): formations whose target changes in time or that
+    move (their metrics need the whole run). The controller kind's extra metrics (the
+    adaptive controller's H-infinity criterion (46)) are left out.
+
+    Parameters
+    ----------
+    scenario : Scenario or str
+        A scenario, or the path of its TOML file.
+    path : str or Path
+        The result.nc to write (replaced).
+    chunk_records : int or None
+        Records per chunk, a divisor of the run's records; None: :func:`stream_chunk`.
+    keep_records : int
+        Records kept in memory, at most (plus the final one).
+    on_progress : callable or None
+        ``on_progress(t_sim [s], steps, wall [s])`` after each chunk.
+    formation : formation object, optional
+        As for :func:`run`.
+
+    Returns
+    -------
+    Result
+        The metrics of the whole run (with ``wall_time_s``) and the kept records.
+    """
+    s = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
+    return stream_built(build(s, formation=formation), path, chunk_records=chunk_records,
+                        keep_records=keep_records, on_progress=on_progress)
+
+
+def stream_built(built: BuiltRun, path, *, chunk_records: int | None = None,
+                 keep_records: int = KEEP_RECORDS, on_progress=None) -> Result:
+    """:func:`run_streamed` of a built scenario (the same parameters, ``built`` for the
+    scenario)."""
+    from pathlib import Path
+
+    from phalanx.analysis.chunked import MetricsFold
+    from phalanx.analysis.metrics import lookahead_points
+    from phalanx.errors import ScenarioError
+    from phalanx.io.results import Result, ResultAppender, trajectory_to_dataset
+
+    form = built.system.formation
+    if hasattr(form, "segment_pairs") or hasattr(form, "reference"):
+        raise ScenarioError("outputs.stream = true: a formation whose target changes in time "
+                            "or moves is not streamed (its metrics need the whole run): "
+                            "set outputs.stream = false")
+    cfg = built.cfg
+    length = stream_chunk(built) if chunk_records is None else int(chunk_records)
+    if length < 1 or cfg.n_records % length:
+        raise ScenarioError(f"chunk_records = {length}: use a divisor of the run's "
+                            f"{cfg.n_records} records")
+    if keep_records < 1:
+        raise ValueError(f"keep_records={keep_records}: keep at least one record")
+    every = -(-cfg.n_records // keep_records)  # kept: records 0, every, 2 every, ... and the end
+    L = np.asarray(built.system.robots.L)
+    out = ResultAppender(Path(path))
+    try:
+        fold, kept, done, part = None, [], 0, None
+        t0 = time.perf_counter()
+        for part in chunks(built, length):
+            nv = int(part.n_valid)
+            if fold is None:
+                fold = MetricsFold(lookahead_points(part.plant[:1], L)[0].mean(0))
+            fold.add(metrics_of(built, part, extra=False), t0=float(part.t[0]))
+            new = min(nv, length)  # the chunk's own records: its last is the next one's first
+            out.append(trajectory_to_dataset(part._replace(n_valid=np.int32(new)), built, {}))
+            g = done + np.arange(new)
+            pick = np.nonzero(g % every == 0)[0]
+            kept.append(_take(part, pick))
+            done += length
+            if on_progress is not None:
+                on_progress(float(part.t[min(nv, length)]), done * cfg.record_every,
+                            time.perf_counter() - t0)
+        nv = int(part.n_valid)
+        if nv == length + 1:  # the final record
+            last = _take(part, np.array([length]))
+            out.append(trajectory_to_dataset(last._replace(n_valid=np.int32(1)), built, {}))
+            kept.append(last)
+        metrics = fold.result(lookahead_points(part.plant[nv - 1:nv], L)[0].mean(0))
+        metrics["wall_time_s"] = time.perf_counter() - t0
+        out.close(metrics, int(part.status))
+    finally:
+        out.close()
+    traj = part._replace(**{f: _concat([getattr(k, f) for k in kept]) for f in SERIES})
+    traj = traj._replace(n_valid=np.int32(len(traj.t)))
+    ds = trajectory_to_dataset(traj, built, metrics, extra_attrs={"streamed_every": every})
+    return Result(ds, metrics)
+
+
+def _take(traj, idx: np.ndarray):
+    """The records ``idx`` of a NumPy Trajectory (its per-record fields indexed)."""
+    import jax
+
+    return traj._replace(**{f: jax.tree.map(lambda a: a[idx], getattr(traj, f))
+                            for f in SERIES})
+
+
+def _concat(parts):
+    import jax
+
+    return jax.tree.map(lambda *a: np.concatenate(a, axis=0), *parts)

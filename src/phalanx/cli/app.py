@@ -292,15 +292,22 @@ def run_to_folder(
     expected = plan if pool is None else pool.expected_local(plan)
     warm = threading.Thread(target=outputs.import_writers, args=(list(expected),), daemon=True)
     warm.start()
-    if on_progress is None:
-        traj, wall = runner.simulate_built(built)
+    done = None
+    if scenario.outputs.stream:  # result.nc written as the run goes
+        nc = outputs.NetCDF()
+        result = runner.stream_built(built, out / nc.file, on_progress=on_progress)
+        done = {nc: out / nc.file}
+        warm.join()
     else:
-        from phalanx.cli.progress import simulate_chunked
+        if on_progress is None:
+            traj, wall = runner.simulate_built(built)
+        else:
+            from phalanx.cli.progress import simulate_chunked
 
-        traj, wall = simulate_chunked(built, on_progress)
-    warm.join()
-    result = runner.result_of(built, traj, wall)
-    done = outputs.write_outputs(result, plan, out, helpers=pool, on_stage=on_stage)
+            traj, wall = simulate_chunked(built, on_progress)
+        warm.join()
+        result = runner.result_of(built, traj, wall)
+    done = outputs.write_outputs(result, plan, out, done=done, helpers=pool, on_stage=on_stage)
     if artifacts is not None:
         figures = None
         if scenario.outputs.plots:

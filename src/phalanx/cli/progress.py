@@ -17,7 +17,6 @@ rich on standard error; the CLI uses it only on a terminal, never with ``--quiet
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Callable
 
@@ -25,7 +24,6 @@ import numpy as np
 
 MIN_CHUNKED_STEPS = 2000
 MIN_CHUNKS, TARGET_CHUNKS, MAX_CHUNKS = 20, 100, 400
-_SERIES = ("t", "plant", "u_cmd", "u", "d", "potential", "aux")  # per-record fields, joined
 
 ProgressCallback = Callable[[float, int, float], None]
 """on_progress(simulated time reached [s], steps done, wall time so far [s])."""
@@ -41,17 +39,6 @@ def chunk_length(n_records: int) -> int | None:
         ):
             best = k
     return None if best is None else n_records // best
-
-
-@functools.lru_cache(maxsize=16)
-def _chunk_program(cfg, steps: int):
-    """``(system, carry) -> (carry, Trajectory)``: :func:`phalanx.sim.run` of ``steps``
-    steps, compiled."""
-    import jax
-
-    from phalanx import sim
-
-    return jax.jit(lambda system, carry: sim.run(system, carry, cfg, steps))
 
 
 def plan_chunks(built) -> int | None:
@@ -73,8 +60,7 @@ def simulate_chunked(built, on_progress: ProgressCallback | None = None, length:
     """
     import jax
 
-    from phalanx import sim
-    from phalanx.runner import once, simulate_built
+    from phalanx.runner import SERIES, chunks, simulate_built
 
     cfg = built.cfg
     t0 = time.perf_counter()
@@ -84,25 +70,18 @@ def simulate_chunked(built, on_progress: ProgressCallback | None = None, length:
         if on_progress is not None:
             on_progress(float(np.asarray(traj.t)[-1]), cfg.n_steps, wall)
         return traj, wall
-    system = built.system
-    run_cfg = once(cfg)
-    if run_cfg.features is None:
-        run_cfg = run_cfg._replace(features=sim.system_features(system))
-    program = _chunk_program(run_cfg, length * cfg.record_every)
-    carry = jax.jit(sim.init, static_argnames="cfg")(system, built.plant0, built.key, cfg=run_cfg)
     parts, done = [], 0
-    while done < cfg.n_records:
-        carry, traj = program(system, carry)
+    for part in chunks(built, length):
         done += length
-        parts.append(jax.tree.map(np.asarray, traj))
+        parts.append(part)
         if on_progress is not None:
-            on_progress(float(parts[-1].t[-1]), done * cfg.record_every, time.perf_counter() - t0)
+            on_progress(float(part.t[-1]), done * cfg.record_every, time.perf_counter() - t0)
 
     def join(*leaves):  # every chunk's last record is the next one's first: keep it once
         return np.concatenate([a[:-1] for a in leaves[:-1]] + [leaves[-1]], axis=0)
 
     last = parts[-1]
-    series = {f: jax.tree.map(join, *[getattr(p, f) for p in parts]) for f in _SERIES}
+    series = {f: jax.tree.map(join, *[getattr(p, f) for p in parts]) for f in SERIES}
     n_valid = np.int32(np.sum(series["t"] < np.asarray(last.t_fail)))
     traj = last._replace(**series, n_valid=n_valid)
     return traj, time.perf_counter() - t0

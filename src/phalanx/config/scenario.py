@@ -882,11 +882,16 @@ class Actuators(_Strict):
 
 
 class Outputs(_Strict):
-    """What ``phalanx run`` writes besides result.nc and metrics.json."""
+    """What ``phalanx run`` writes besides result.nc and metrics.json.
+
+    stream: write result.nc while the run goes, a chunk of records at a time, in memory
+    independent of the duration (:func:`phalanx.runner.run_streamed`); the figures, the
+    animation and the report are drawn from at most 5000 evenly spaced records."""
 
     plots: Flag = True
     report: Flag = True
     animation: Flag = False
+    stream: Flag = False
 
 
 class Scenario(_Strict):
@@ -935,6 +940,12 @@ class Scenario(_Strict):
                 )
         if self.communication is not None:
             self.communication.steps(self.simulation.dt)
+        if self.outputs.stream and (self.formation.schedule or self.formation.motion):
+            which = "formation.schedule" if self.formation.schedule else "formation.motion"
+            raise ValueError(
+                f"outputs.stream = true with {which}: a formation that changes or moves is "
+                "not streamed (its metrics need the whole run): set outputs.stream = false"
+            )
         if self.actuators.wheels:
             for i, p in enumerate(self.robots.presets()):
                 if p.wheel_radius is None:

@@ -334,3 +334,72 @@ def trajectory_to_dataset(
     if extra_attrs:
         ds.attrs.update(extra_attrs)
     return ds
+
+
+class ResultAppender:
+    """A result.nc written a chunk of records at a time (a streamed run).
+
+    The first chunk's Dataset (:func:`trajectory_to_dataset`) makes the file, with
+    ``time`` an unlimited dimension; each later chunk's records are appended along it
+    (the HDF5 datasets along ``time`` resized in place, the file kept open between
+    chunks); :meth:`close` writes the run's metrics and status into the attributes. The
+    file is the one :meth:`Result.save` writes of the whole run: the same variables,
+    attributes and values.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write (it is replaced).
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.length = 0
+        self._axes: dict[str, int] | None = None
+        self._file = None
+
+    def append(self, ds: xr.Dataset) -> None:
+        """Append the records of ``ds`` (the layout of :func:`trajectory_to_dataset`; the
+        same variables and robots as the first)."""
+        n = ds.sizes["time"]
+        if self._axes is None:
+            self._axes = {k: v.dims.index("time") for k, v in ds.variables.items()
+                          if "time" in v.dims}
+            # HDF5 chunks of one append each (h5py's own guess for an unlimited dimension,
+            # tens of records, makes appends 1.5x and reads 2x slower: bench/README.md)
+            c = max(1, n)
+            enc = {k: {"chunksizes": tuple(c if d == "time" else ds.sizes[d]
+                                           for d in ds[k].dims)} for k in self._axes}
+            ds.to_netcdf(self.path, engine="h5netcdf", unlimited_dims=["time"], encoding=enc)
+            self.length = n
+            return
+        if n == 0:
+            return
+        if self._file is None:
+            import h5py
+
+            self._file = h5py.File(self.path, "a")
+        end = self.length + n
+        for k, axis in self._axes.items():
+            d = self._file[k]
+            d.resize(end, axis=axis)
+            where = [slice(None)] * d.ndim
+            where[axis] = slice(self.length, end)
+            d[tuple(where)] = np.asarray(ds[k].values)
+        self.length = end
+
+    def close(self, metrics: dict | None = None, status: int | None = None) -> Path:
+        """Close the file, writing the run's metrics (JSON) and status into its attributes
+        when given."""
+        if self._file is None and self._axes is not None and metrics is not None:
+            import h5py
+
+            self._file = h5py.File(self.path, "a")
+        if self._file is not None:
+            if metrics is not None:
+                self._file.attrs["metrics"] = json.dumps(_clean(metrics))
+            if status is not None:
+                self._file.attrs["status"] = np.int64(status)
+            self._file.close()
+            self._file = None
+        return self.path
