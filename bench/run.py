@@ -8,7 +8,7 @@ measured alternately in the same process (phalanx and the C loop take turns), so
 load of a shared machine hits both alike. See bench/README.md.
 
 Benchmarks (``--only``): example1, cold, example2, sweep, batch, scaling, numpy, float32,
-safety, live, env.
+safety, live, env, stream.
 """
 
 from __future__ import annotations
@@ -99,6 +99,40 @@ def log(msg):
 def block(x):
     jax.block_until_ready(x)
     return x
+
+
+class PeakRSS:
+    """The peak resident memory [MB] of this process while the ``with`` block runs (the
+    current RSS from /proc/self/statm, sampled every 2 ms by a thread; ru_maxrss where
+    /proc is missing, which is the peak since the process started)."""
+
+    def __enter__(self):
+        import threading
+
+        self.peak = self._now()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+        return self
+
+    @staticmethod
+    def _now() -> float:
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        except (OSError, ValueError):
+            import resource
+
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    def _sample(self):
+        while not self._stop.wait(0.002):
+            self.peak = max(self.peak, self._now())
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._now())
 
 
 def timed(fn, repeats, warmup=1):
@@ -544,12 +578,15 @@ def bench_scaling(args):
                        [100, 1000, 10000] if args.quick else [100, 1000, 10000, 100000])
     k = 6
     reps = 3
+    rss = {}
     dense = {}
     for n in dense_ns:
         pts = regular_polygon(n, max(1.0, n / (2 * np.pi)))
         form = polynomial_formation(distance_table(pts))
         steps = int(np.clip(4e6 / (n * n), 4, 300))
-        t = _per_step(_system_for(form, n), _start(pts, 0, 0.1), steps, reps)
+        with PeakRSS() as mem:
+            t = _per_step(_system_for(form, n), _start(pts, 0, 0.1), steps, reps)
+        rss[f"dense_{n}"] = mem.peak
         dense[str(n)] = float(np.median(t))
         SPREAD[f"scaling_dense_{n}_s_per_step"] = summary(t)
         log(f"  dense  N = {n:6d}: {np.median(t) * 1e6:10.1f} us per step")
@@ -558,13 +595,20 @@ def bench_scaling(args):
         pts = lattice_points(n)
         form = sparse_formation(pts, graph="knn", k=k)
         steps = int(np.clip(2e6 / (n * form.degree), 4, 300))
-        t = _per_step(_system_for(form, n), _start(pts, 0, 0.1), steps, reps)
+        with PeakRSS() as mem:
+            t = _per_step(_system_for(form, n), _start(pts, 0, 0.1), steps, reps)
+        rss[f"sparse_{n}"] = mem.peak
         sparse[str(n)] = float(np.median(t))
         SPREAD[f"scaling_sparse_{n}_s_per_step"] = summary(t)
         log(f"  sparse N = {n:6d}: {np.median(t) * 1e6:10.1f} us per step "
             f"(k = {k}, padded degree {form.degree})")
     FIGURES["scaling_dense_s_per_step"] = dense
     FIGURES["scaling_sparse_s_per_step"] = sparse
+    FIGURES["peak_rss_mb"] = rss
+    UNITS["peak_rss_mb"] = "MB"
+    NOTES["peak_rss_mb"] = ("peak resident memory of this process during each scaling case "
+                            "(compilation, a run of one record; the process's own ~0.3 GB "
+                            "included)")
     big_d = [n for n in dense_ns if n >= 256]
     big_s = [n for n in sparse_ns if n >= 1000]
     put("scaling_dense_exponent", _fit_exponent(big_d, [dense[str(n)] for n in big_d]), "",
@@ -954,6 +998,41 @@ def bench_sweep(args):
         f"{n / batch_wall:.2f} runs/s")
 
 
+def bench_stream(args):
+    """Long and large runs streamed to disk (``[outputs] stream``): peak memory against
+    the duration, each run in a process of its own (bench/stream_case.py)."""
+    out = Path(tempfile.mkdtemp(prefix="phalanx-stream-"))
+    short, long_ = (60.0, 600.0) if args.quick else (360.0, 3600.0)
+    big = 10_000 if args.quick else 100_000
+    cases = [("long_short", 100, short, 10, "stream"), ("long", 100, long_, 10, "stream"),
+             ("long_in_memory", 100, long_, 10, "memory"), ("large", big, 30.0, 100, "stream")]
+    rows = {}
+    try:
+        for name, n, dur, every, mode in cases:
+            r = subprocess.run([sys.executable, str(HERE / "stream_case.py"), name, str(n),
+                                str(dur), str(every), mode, str(out / f"{name}.nc")],
+                               capture_output=True, text=True, cwd=ROOT, check=False,
+                               env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"})
+            if r.returncode:
+                NOTES[f"stream_{name}"] = f"failed: {r.stderr.strip()[-300:]}"
+                continue
+            row = json.loads(r.stdout.strip().splitlines()[-1])
+            (out / f"{name}.nc").unlink(missing_ok=True)
+            rows[name] = row
+            put(f"stream_{name}_peak_rss_mb", row["peak_rss_mb"], "MB",
+                f"N = {n}, {dur:g} s simulated, {row['records']} records "
+                f"({row['file_mb']:.0f} MB file), {mode}, {row['wall_s']:.1f} s wall")
+            log(f"  {name}: N = {n}, {dur:g} s, {mode}: peak {row['peak_rss_mb']:.0f} MB, "
+                f"{row['wall_s']:.1f} s, file {row['file_mb']:.0f} MB")
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    if "long" in rows and "long_short" in rows:
+        put("stream_long_over_short_rss", rows["long"]["peak_rss_mb"]
+            / rows["long_short"]["peak_rss_mb"], "x",
+            f"peak memory of the {long_:g} s run over the {short:g} s run, both streamed "
+            "(memory independent of the duration: about 1)")
+
+
 BENCHES = {
     "example1": bench_example1,
     "cold": bench_cold,
@@ -966,6 +1045,7 @@ BENCHES = {
     "safety": bench_safety,
     "live": bench_live,
     "env": bench_env,
+    "stream": bench_stream,
 }
 
 

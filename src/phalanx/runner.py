@@ -14,7 +14,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from phalanx.config.scenario import BuiltRun, Scenario, build, load_scenario
+from phalanx.config.scenario import (
+    STREAM_CHUNK_BYTES,
+    STREAM_KEEP_RECORDS,
+    STREAM_RECORD_BYTES,
+    BuiltRun,
+    Scenario,
+    build,
+    load_scenario,
+)
 
 if TYPE_CHECKING:
     from phalanx.io.results import Result
@@ -247,18 +255,17 @@ def result_of(built: BuiltRun, traj, wall: float) -> Result:
     return Result(ds, metrics)
 
 
-#: records of a streamed run kept in memory for its figures and report, at most
-KEEP_RECORDS = 5000
-#: bytes of records per chunk of a streamed run, at most (about)
-CHUNK_BYTES = 32 << 20
+KEEP_RECORDS = STREAM_KEEP_RECORDS
+CHUNK_BYTES = STREAM_CHUNK_BYTES
 
 
 def stream_chunk(built: BuiltRun, max_bytes: int = CHUNK_BYTES) -> int:
     """Records per chunk of a streamed run: the largest divisor of the run's record count
-    whose records take at most ``max_bytes`` (about 24 float64 values per robot and record:
-    plant, look-ahead point and velocity, inputs, disturbances, diagnostics)."""
+    whose records take at most ``max_bytes`` (about ``STREAM_RECORD_BYTES`` per robot and
+    record: plant, look-ahead point and velocity, inputs, disturbances, diagnostics, and
+    the chunk's dataset)."""
     n_rec = built.cfg.n_records
-    per_record = 24 * 8 * int(built.plant0.shape[0])
+    per_record = STREAM_RECORD_BYTES * int(built.plant0.shape[0])
     most = max(1, min(n_rec, max_bytes // per_record))
     return max(c for c in range(1, most + 1) if n_rec % c == 0)
 

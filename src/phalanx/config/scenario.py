@@ -1019,6 +1019,26 @@ refused."""
 _FLOPS = 2e9  # floating-point operations per second of one core, on the fast side
 _STEP_S = 1e-6  # the least time of one step, whatever the swarm [s]
 _RECORD_FLOATS = 16  # per robot and record: plant (5), u_cmd, u, d (2 each), aux
+#: records of a streamed run (``outputs.stream``) kept in memory for its figures, at most
+STREAM_KEEP_RECORDS = 5000
+#: bytes of records per chunk of a streamed run, at most (about)
+STREAM_CHUNK_BYTES = 32 << 20
+#: bytes per robot and record of a streamed chunk (the records and their dataset)
+STREAM_RECORD_BYTES = 24 * 8
+
+
+def _graph_size(s: Scenario, n: int) -> tuple[int, int]:
+    """(entries per robot of the formation's arrays, pairs of the formation): N and
+    N (N - 1) / 2 for the complete graph; the padded neighbour count and the edges for
+    ``knn`` and ``edges`` graphs (neighbour lists, :mod:`phalanx.model.formations`)."""
+    f = s.formation
+    if f.graph == "knn":
+        k = min(n - 1, f.neighbors)
+        return min(n, 2 * k), n * k
+    if f.graph == "edges" and f.edges:
+        deg = np.bincount(np.asarray(f.edges, int).ravel(), minlength=1)
+        return min(n, int(deg.max())), len(f.edges)
+    return n, n * (n - 1) // 2
 
 
 def memory_limit() -> int:
@@ -1057,11 +1077,13 @@ def estimate(s: Scenario, controller=None, record_every: int | None = None,
     Returns
     -------
     dict
-        ``memory_bytes`` (the simulation: the N x N formation arrays of every segment and
-        RK4 copies of the state; the records on the device and their host copies; the
-        pairwise distances of every record that the metrics compute, N (N - 1) / 2 per
-        record), ``seconds`` (a low estimate of the run's time), ``records`` and the parts
-        ``simulation_bytes`` and ``records_bytes`` (records and metrics).
+        ``memory_bytes`` (the simulation: the formation arrays of every segment, N x N for
+        the complete graph and N x k for neighbour lists, and RK4 copies of the state; the
+        records on the device and their host copies, for a streamed run only a chunk's and
+        the kept ones; the per-pair series of every record that the metrics compute, one
+        per pair of the formation's graph), ``seconds`` (a low estimate of the run's
+        time), ``records`` and the parts ``simulation_bytes`` and ``records_bytes``
+        (records and metrics).
     """
     if controller is None:
         controller = s.controller_config()
@@ -1073,13 +1095,18 @@ def estimate(s: Scenario, controller=None, record_every: int | None = None,
     item = 8 if sim.dtype == "float64" else 4
     per_robot, per_pair = _controller_size(controller)
     copies = 8  # RK4: state, four stages, temporaries
-    segments = 1 + len(s.formation.schedule or [])  # each with its N x N formation arrays
+    segments = 1 + len(s.formation.schedule or [])  # each with its formation arrays
+    deg, pairs = _graph_size(s, n)
     simulation = item * (copies * (n * (5 + per_robot) + per_pair * n * n)
-                         + (6 + 3 * segments) * n * n)
-    pairs = n * (n - 1) // 2
-    recorded = records * n * _RECORD_FLOATS * (item + 3 * 8) + 48 * records * pairs
+                         + (6 + 3 * segments) * n * deg)
+    held = records  # in memory at once: all, or a streamed run's chunk and kept records
+    if s.outputs.stream:
+        chunk = max(1, STREAM_CHUNK_BYTES // (STREAM_RECORD_BYTES * n))
+        held = min(records, chunk + STREAM_KEEP_RECORDS)
+    # the records on the device and their host copies; the metrics' per-pair series
+    recorded = held * n * _RECORD_FLOATS * (item + 3 * 8) + 48 * held * pairs
     stages = 4 * (sim.substeps if sim.loop == "sampled" else 1)
-    flops = steps * stages * (30 * n * n + 40 * per_pair * n * n + 20 * n * (per_robot + 10))
+    flops = steps * stages * (30 * n * deg + 40 * per_pair * n * n + 20 * n * (per_robot + 10))
     seconds = flops / _FLOPS + steps * _STEP_S + 10 * records * pairs / _FLOPS
     return {
         "memory_bytes": simulation + recorded, "seconds": seconds, "records": records,

@@ -1,0 +1,70 @@
+"""One long or large run in a process of its own, for ``python bench/run.py --only stream``.
+
+``python bench/stream_case.py CASE N DURATION RECORD_EVERY MODE OUT`` runs N robots
+(a lattice of 1 m spacing, each tied to its 6 nearest targets, feedback linearization,
+dt = 0.01 s) for DURATION simulated seconds, recording every RECORD_EVERY-th step, and
+prints one JSON line: wall seconds, records, the size of result.nc and the process's peak
+resident memory (``ru_maxrss``). MODE ``stream``: :func:`phalanx.run_streamed` into OUT;
+``memory``: :func:`phalanx.run` and ``Result.save`` (every record held). CASE names the
+line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import sys
+import time
+
+import numpy as np
+
+
+def scenario(n: int, duration: float, record_every: int):
+    import phalanx
+    from phalanx.model.formations import lattice_points
+
+    pts = lattice_points(n)
+    rng = np.random.default_rng(0)
+    poses = np.concatenate([pts + rng.uniform(-0.1, 0.1, (n, 2)),
+                            rng.uniform(-np.pi, np.pi, (n, 1))], 1)
+    return phalanx.scenario_from_dict({
+        "name": f"stream_{n}",
+        "robots": {"count": n, "m": 0.2, "J": 1.0, "L": 0.1, "radius": 0.05,
+                   "poses": poses.tolist()},
+        "formation": {"shape": "points", "points": pts.tolist(), "graph": "knn",
+                      "neighbors": 6},
+        "controller": {"kind": "feedback_linearization"},
+        "simulation": {"dt": 0.01, "duration": duration, "record_every": record_every},
+        "outputs": {"plots": False, "report": False},
+    })
+
+
+def main(argv):
+    case, n, duration, every, mode, out = argv
+    import jax
+
+    import phalanx
+    from phalanx.sim import configure_xla_cpu
+
+    configure_xla_cpu()
+    jax.config.update("jax_enable_x64", True)
+    s = scenario(int(n), float(duration), int(every))
+    t0 = time.perf_counter()
+    if mode == "stream":
+        r = phalanx.run_streamed(s, out)
+    else:
+        r = phalanx.run(s)
+        r.save(out)
+    wall = time.perf_counter() - t0
+    print(json.dumps({
+        "case": case, "mode": mode, "n": int(n), "duration_s": float(duration),
+        "records": int(s.simulation.n_steps // int(every)) + 1, "wall_s": wall,
+        "file_mb": os.path.getsize(out) / 2**20,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "settled": r.metrics["settling_time_s"] is not None,
+    }))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
