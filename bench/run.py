@@ -1003,9 +1003,8 @@ def bench_stream(args):
     the duration, each run in a process of its own (bench/stream_case.py)."""
     out = Path(tempfile.mkdtemp(prefix="phalanx-stream-"))
     short, long_ = (60.0, 600.0) if args.quick else (360.0, 3600.0)
-    big = 10_000 if args.quick else 100_000
     cases = [("long_short", 100, short, 10, "stream"), ("long", 100, long_, 10, "stream"),
-             ("long_in_memory", 100, long_, 10, "memory"), ("large", big, 30.0, 100, "stream")]
+             ("long_in_memory", 100, long_, 10, "memory")]
     rows = {}
     try:
         for name, n, dur, every, mode in cases:

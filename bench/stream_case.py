@@ -1,4 +1,4 @@
-"""One long or large run in a process of its own, for ``python bench/run.py --only stream``.
+"""One long run in a process of its own, for ``python bench/run.py --only stream``.
 
 ``python bench/stream_case.py CASE N DURATION RECORD_EVERY MODE OUT`` runs N robots
 (a lattice of 1 m spacing, each tied to its 6 nearest targets, feedback linearization,

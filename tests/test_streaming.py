@@ -140,3 +140,24 @@ def test_stream_from_the_command_line(tmp_path, capsys):
     assert code == 2 and err.count("\n") == 1, err
     assert "outputs.stream" in err and "formation.motion" in err, err
     assert not (tmp_path / "o2").exists()
+
+
+def test_a_streamed_run_is_estimated_at_its_chunk_not_its_duration():
+    """The resource check counts a streamed run's chunk and kept records: an hour of 100
+    robots recorded every step is refused in memory under a 2 GB limit and fits streamed,
+    and the streamed estimate does not grow with the duration."""
+    from phalanx.config.scenario import check_resources, estimate, stream_keep_records
+    from phalanx.errors import ScenarioError
+
+    def hour(stream, duration=3600.0):
+        return phalanx.Scenario.model_validate({
+            "robots": {"count": 100, "random": {"seed": 0, "x": [-10, 10], "y": [-10, 10]}},
+            "formation": {"shape": "polygon", "radius": 5.0, "graph": "knn", "neighbors": 6},
+            "simulation": {"dt": 0.01, "duration": duration},
+            "outputs": {"stream": stream}})
+
+    with pytest.raises(ScenarioError, match="record_every"):
+        check_resources(hour(False), limit_bytes=2 * 10**9)
+    assert check_resources(hour(True), limit_bytes=2 * 10**9)["records"] == 360_001
+    assert estimate(hour(True))["records_bytes"] == estimate(hour(True, 600.0))["records_bytes"]
+    assert stream_keep_records(100) == 1747 and stream_keep_records(10**5) == 2

@@ -16,12 +16,12 @@ import numpy as np
 
 from phalanx.config.scenario import (
     STREAM_CHUNK_BYTES,
-    STREAM_KEEP_RECORDS,
     STREAM_RECORD_BYTES,
     BuiltRun,
     Scenario,
     build,
     load_scenario,
+    stream_keep_records,
 )
 
 if TYPE_CHECKING:
@@ -255,7 +255,6 @@ def result_of(built: BuiltRun, traj, wall: float) -> Result:
     return Result(ds, metrics)
 
 
-KEEP_RECORDS = STREAM_KEEP_RECORDS
 CHUNK_BYTES = STREAM_CHUNK_BYTES
 
 
@@ -271,7 +270,7 @@ def stream_chunk(built: BuiltRun, max_bytes: int = CHUNK_BYTES) -> int:
 
 
 def run_streamed(scenario: Scenario | str, path, *, chunk_records: int | None = None,
-                 keep_records: int = KEEP_RECORDS, on_progress=None, formation=None
+                 keep_records: int | None = None, on_progress=None, formation=None
                  ) -> Result:
     """Simulate a scenario with its records streamed into ``path`` (a result.nc), in
     memory independent of the duration.
@@ -296,8 +295,10 @@ def run_streamed(scenario: Scenario | str, path, *, chunk_records: int | None = 
         The result.nc to write (replaced).
     chunk_records : int or None
         Records per chunk, a divisor of the run's records; None: :func:`stream_chunk`.
-    keep_records : int
-        Records kept in memory, at most (plus the final one).
+    keep_records : int or None
+        Records kept in memory, at most (plus the final one); None:
+        :func:`~phalanx.config.scenario.stream_keep_records` (5000, fewer for large swarms:
+        at most 32 MB of them).
     on_progress : callable or None
         ``on_progress(t_sim [s], steps, wall [s])`` after each chunk.
     formation : formation object, optional
@@ -314,7 +315,7 @@ def run_streamed(scenario: Scenario | str, path, *, chunk_records: int | None = 
 
 
 def stream_built(built: BuiltRun, path, *, chunk_records: int | None = None,
-                 keep_records: int = KEEP_RECORDS, on_progress=None) -> Result:
+                 keep_records: int | None = None, on_progress=None) -> Result:
     """:func:`run_streamed` of a built scenario (the same parameters, ``built`` for the
     scenario)."""
     from pathlib import Path
@@ -334,6 +335,8 @@ def stream_built(built: BuiltRun, path, *, chunk_records: int | None = None,
     if length < 1 or cfg.n_records % length:
         raise ScenarioError(f"chunk_records = {length}: use a divisor of the run's "
                             f"{cfg.n_records} records")
+    if keep_records is None:
+        keep_records = stream_keep_records(int(built.plant0.shape[0]))
     if keep_records < 1:
         raise ValueError(f"keep_records={keep_records}: keep at least one record")
     every = -(-cfg.n_records // keep_records)  # kept: records 0, every, 2 every, ... and the end

@@ -1027,18 +1027,23 @@ STREAM_CHUNK_BYTES = 32 << 20
 STREAM_RECORD_BYTES = 24 * 8
 
 
-def _graph_size(s: Scenario, n: int) -> tuple[int, int]:
-    """(entries per robot of the formation's arrays, pairs of the formation): N and
-    N (N - 1) / 2 for the complete graph; the padded neighbour count and the edges for
-    ``knn`` and ``edges`` graphs (neighbour lists, :mod:`phalanx.model.formations`)."""
+def _pair_count(s: Scenario, n: int) -> int:
+    """Pairs the shape metrics compare (the formation's weighted pairs): N (N - 1) / 2 for
+    the complete graph, at most N k for ``knn`` and the edges for ``edges``. (A scenario's
+    formation arrays are N x N whatever the graph: its weights mask the pairs.)"""
     f = s.formation
     if f.graph == "knn":
-        k = min(n - 1, f.neighbors)
-        return min(n, 2 * k), n * k
+        return n * min(n - 1, f.neighbors)
     if f.graph == "edges" and f.edges:
-        deg = np.bincount(np.asarray(f.edges, int).ravel(), minlength=1)
-        return min(n, int(deg.max())), len(f.edges)
-    return n, n * (n - 1) // 2
+        return len(f.edges)
+    return n * (n - 1) // 2
+
+
+def stream_keep_records(n: int) -> int:
+    """Records of a streamed run of n robots kept in memory for its figures: at most
+    :data:`STREAM_KEEP_RECORDS`, and at most :data:`STREAM_CHUNK_BYTES` of them (2 at
+    least)."""
+    return int(max(2, min(STREAM_KEEP_RECORDS, STREAM_CHUNK_BYTES // (STREAM_RECORD_BYTES * n))))
 
 
 def memory_limit() -> int:
@@ -1078,7 +1083,7 @@ def estimate(s: Scenario, controller=None, record_every: int | None = None,
     -------
     dict
         ``memory_bytes`` (the simulation: the formation arrays of every segment, N x N for
-        the complete graph and N x k for neighbour lists, and RK4 copies of the state; the
+        every graph (its weights mask the pairs), and RK4 copies of the state; the
         records on the device and their host copies, for a streamed run only a chunk's and
         the kept ones; the per-pair series of every record that the metrics compute, one
         per pair of the formation's graph), ``seconds`` (a low estimate of the run's
@@ -1095,18 +1100,18 @@ def estimate(s: Scenario, controller=None, record_every: int | None = None,
     item = 8 if sim.dtype == "float64" else 4
     per_robot, per_pair = _controller_size(controller)
     copies = 8  # RK4: state, four stages, temporaries
-    segments = 1 + len(s.formation.schedule or [])  # each with its formation arrays
-    deg, pairs = _graph_size(s, n)
+    segments = 1 + len(s.formation.schedule or [])  # each with its N x N formation arrays
+    pairs = _pair_count(s, n)
     simulation = item * (copies * (n * (5 + per_robot) + per_pair * n * n)
-                         + (6 + 3 * segments) * n * deg)
+                         + (6 + 3 * segments) * n * n)
     held = records  # in memory at once: all, or a streamed run's chunk and kept records
     if s.outputs.stream:
         chunk = max(1, STREAM_CHUNK_BYTES // (STREAM_RECORD_BYTES * n))
-        held = min(records, chunk + STREAM_KEEP_RECORDS)
+        held = min(records, chunk + stream_keep_records(n))
     # the records on the device and their host copies; the metrics' per-pair series
     recorded = held * n * _RECORD_FLOATS * (item + 3 * 8) + 48 * held * pairs
     stages = 4 * (sim.substeps if sim.loop == "sampled" else 1)
-    flops = steps * stages * (30 * n * deg + 40 * per_pair * n * n + 20 * n * (per_robot + 10))
+    flops = steps * stages * (30 * n * n + 40 * per_pair * n * n + 20 * n * (per_robot + 10))
     seconds = flops / _FLOPS + steps * _STEP_S + 10 * records * pairs / _FLOPS
     return {
         "memory_bytes": simulation + recorded, "seconds": seconds, "records": records,
