@@ -115,7 +115,10 @@ def actions(n: int, batch: int, steps: int, seed: int = 0) -> np.ndarray:
 
 def time_phalanx(env, acts: np.ndarray) -> float:
     """Seconds for len(acts) steps of a batch (acts (S, B, N, 2); B = 1: the single env's
-    step), one compiled call per step from Python."""
+    step), one compiled call per step from Python, the state and outputs packed as the
+    Gymnasium and PettingZoo forms step (``env.compiled(..., packed=True)``). Each step's
+    actions are a device array made before the clock starts (on the VMAS side: its list of
+    per-agent tensors), so that neither side times the slicing of the action table."""
     import jax
     import jax.numpy as jnp
 
@@ -127,13 +130,14 @@ def time_phalanx(env, acts: np.ndarray) -> float:
         a = a[:, 0]
     else:
         key = jax.random.split(key, b)
-    reset, step = env.compiled(p, batch=b > 1)  # as the Gymnasium and PettingZoo forms step
+    per_step = list(a)
+    reset, step, _, _ = env.compiled(p, batch=b > 1, packed=True)
     _, st = reset(key)
-    jax.block_until_ready(step(key, st, a[0]))
+    jax.block_until_ready(step(key, st, per_step[0]))
     t0 = time.perf_counter()
     for k in range(steps):
-        _, st, r, _, _ = step(key, st, a[k])
-    jax.block_until_ready(r)
+        st, out = step(key, st, per_step[k])
+    jax.block_until_ready(out)
     return time.perf_counter() - t0
 
 
@@ -169,9 +173,10 @@ def time_vmas(env, acts: np.ndarray) -> float:
 
     a = torch.tensor(acts, dtype=torch.float32)
     n = acts.shape[2]
+    per_step = [[a[k, :, i].contiguous() for i in range(n)] for k in range(acts.shape[0])]
     env.reset()
-    env.step([a[0, :, i] for i in range(n)])
+    env.step(per_step[0])
     t0 = time.perf_counter()
     for k in range(acts.shape[0]):
-        env.step([a[k, :, i] for i in range(n)])
+        env.step(per_step[k])
     return time.perf_counter() - t0

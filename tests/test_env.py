@@ -370,3 +370,34 @@ def test_readme_section_runs(capsys):
     finally:
         os.chdir(cwd)
     assert "return" in capsys.readouterr().out
+
+
+def test_packed_calls_give_the_plain_calls_states_and_outputs(epuck):
+    """``compiled(..., packed=True)``: the state and outputs through a few flat arrays are
+    the plain step's, bit for bit, single and batched; the Packer round-trips any tree."""
+    from phalanx.env.packed import Packer
+
+    tree = {"a": np.arange(6.0).reshape(2, 3), "b": (np.int32(4), np.zeros(0)),
+            "c": np.array([True, False])}
+    pk = Packer(tree)
+    assert len(pk.pack(tree)) == 3  # float64, int32, bool
+    back = pk.unpack(pk.pack(tree))
+    for x, y in zip(jax.tree.leaves(back), jax.tree.leaves(tree), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), y)
+        assert np.asarray(x).dtype == np.asarray(y).dtype
+    p = epuck.default_params
+    a = jnp.asarray(np.full((6, 2), 0.01), epuck.dtype)
+    for batch in (False, True):
+        key = jax.random.split(jax.random.PRNGKey(2), 3) if batch else jax.random.PRNGKey(2)
+        acts = jnp.broadcast_to(a, (3, 6, 2)) if batch else a
+        reset, step = epuck.compiled(p, batch=batch)
+        preset, pstep, unpack_state, unpack_out = epuck.compiled(p, batch=batch, packed=True)
+        _, st = reset(key)
+        obs0, pst = preset(key)
+        for _ in range(3):
+            obs, st, r, d, info = step(key, st, acts)
+            pst, out = pstep(key, pst, acts)
+        pobs, pr, pd, pinfo = unpack_out(jax.device_get(out))
+        for x, y in zip(jax.tree.leaves((obs, r, d, info, st)),
+                        jax.tree.leaves((pobs, pr, pd, pinfo, unpack_state(pst))), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -85,6 +85,7 @@ from jax import Array
 from phalanx.arrays import const
 from phalanx.controllers.base import Signals, innermost
 from phalanx.env.options import EnvError, EnvOptions, env_options
+from phalanx.env.packed import Packer
 from phalanx.model.events import failed_mask
 from phalanx.model.safety import nearest, pad_polygons, polygon_nearest
 from phalanx.model.sensing import Measurement, true_measurement
@@ -298,30 +299,57 @@ class FormationEnv:
         return jax.jit(self.step)
 
     def compiled(self, params: EnvParams | None = None, *, batch: bool = False,
-                 autoreset: bool = False):
+                 autoreset: bool = False, packed: bool = False):
         """(reset(key), step(key, state, actions)) compiled with ``params`` fixed.
 
         The params are constants of the program (XLA folds what they fix), which makes a
-        call from Python cheaper than :attr:`jit_step` with params as an argument; the pair
-        is cached per params object. batch: over a leading batch axis of keys, states and
-        actions (``jax.vmap``); autoreset: the step is :meth:`step_autoreset`.
+        call from Python cheaper than :attr:`jit_step` with params as an argument; the
+        functions are cached per params object. batch: over a leading batch axis of keys,
+        states and actions (``jax.vmap``); autoreset: the step is :meth:`step_autoreset`.
+
+        packed: the state and the step's outputs go in and out as tuples of a few flat
+        arrays, one per dtype (:class:`~phalanx.env.packed.Packer`), instead of about 45
+        leaves: ``reset(key) -> (obs, state)``, ``step(key, state, actions) -> (state,
+        outputs)``; returns ``(reset, step, unpack_state, unpack_outputs)``, the last two
+        turning the packed tuples (JAX or NumPy arrays, batched or not) back into the
+        EnvState and ``(obs, rewards, dones, info)``. A single environment's call costs
+        about half (bench/README.md); the Gymnasium and PettingZoo forms step this way.
         """
         p = self.default_params if params is None else params
         cache = self.__dict__.setdefault("_compiled", {})
-        key = (id(p), batch, autoreset)
-        if key not in cache:
-            step_fn = self.step_autoreset if autoreset else self.step
+        key = (id(p), batch, autoreset, packed)
+        if key in cache:
+            return cache[key][:-1]
+        step_fn = self.step_autoreset if autoreset else self.step
+
+        def reset(k):
+            return self.reset(k, p)
+
+        def step(k, state, actions):
+            return step_fn(k, state, actions, p)
+
+        extra = ()
+        if packed:
+            k0 = jax.random.PRNGKey(0)
+            st_shape = jax.eval_shape(lambda k: reset(k)[1], k0)
+            a_shape = jax.ShapeDtypeStruct((self.n, 2), self.dtype)
+            obs, _, r, d, info = jax.eval_shape(step, k0, st_shape, a_shape)
+            state_p, out_p = Packer(st_shape), Packer((obs, r, d, info))
+            plain_reset, plain_step = reset, step
 
             def reset(k):
-                return self.reset(k, p)
+                obs, state = plain_reset(k)
+                return obs, state_p.pack(state)
 
             def step(k, state, actions):
-                return step_fn(k, state, actions, p)
+                obs, state, r, d, info = plain_step(k, state_p.unpack(state), actions)
+                return state_p.pack(state), out_p.pack((obs, r, d, info))
 
-            if batch:
-                reset, step = jax.vmap(reset), jax.vmap(step)
-            cache[key] = (jax.jit(reset), jax.jit(step), p)  # (p kept: its id stays its own)
-        return cache[key][:2]
+            extra = (state_p.unpack, out_p.unpack)
+        if batch:
+            reset, step = jax.vmap(reset), jax.vmap(step)
+        cache[key] = (jax.jit(reset), jax.jit(step), *extra, p)  # (p kept: its id stays)
+        return cache[key][:-1]
 
     @property
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:

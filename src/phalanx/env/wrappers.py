@@ -70,7 +70,8 @@ class _Episode:
         self.low = np.asarray(self.params.action_low)
         self.high = np.asarray(self.params.action_high)
         self.renderer = EpisodeRenderer(env.built, size=render_size) if render_mode else None
-        self._reset, self._step = env.compiled(self.params)
+        (self._reset, self._step, self._unpack_state,
+         self._unpack_out) = env.compiled(self.params, packed=True)
         self.key = None
         self.state = None
 
@@ -81,9 +82,15 @@ class _Episode:
         obs, self.state = self._reset(seed_key)
         if self.renderer is not None:
             self.renderer.reset()
-            c = self.state.carry
+            c = self.carry()
             self.renderer.record(float(c.t), np.asarray(c.plant), _potential(self.env, c.plant))
         return np.asarray(jax.device_get(obs))
+
+    def carry(self):
+        """The loop state now (:class:`~phalanx.sim.types.Carry`, NumPy arrays)."""
+        import jax
+
+        return self._unpack_state(jax.device_get(self.state)).carry
 
     def check(self, a: np.ndarray, who: str, shape: tuple, low, high) -> np.ndarray:
         names = ", ".join(ACTION_NAMES[self.env.action])
@@ -108,11 +115,10 @@ class _Episode:
 
         if self.state is None:
             raise EnvError("step before reset: call reset() first")
-        obs, self.state, r, d, info = self._step(self.key, self.state,
-                                                 actions.astype(self.env.dtype))
-        obs, r, d, info = jax.device_get((obs, r, d, info))
+        self.state, out = self._step(self.key, self.state, actions.astype(self.env.dtype))
+        obs, r, d, info = self._unpack_out(jax.device_get(out))
         if self.renderer is not None:
-            self.renderer.record(info["t"], np.asarray(self.state.carry.plant),
+            self.renderer.record(info["t"], self.carry().plant,
                                  info["potential"])
         return obs, r, d, info
 
@@ -251,7 +257,7 @@ def parallel_env(scenario, **options):
 
         def state(self):
             """The global state: every robot's plant state (N, 5) flattened."""
-            return np.asarray(self.episode.state.carry.plant).ravel()
+            return self.episode.carry().plant.ravel()
 
     return FormationParallelEnv()
 
@@ -329,7 +335,8 @@ def _gym_classes():
                 self.single_observation_space, num_envs)
             self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
 
-            self._reset, self._step = env.compiled(p, batch=True, autoreset=True)
+            (self._reset, self._step, _, self._unpack_out) = env.compiled(
+                p, batch=True, autoreset=True, packed=True)
             self._split = jax.jit(lambda key: jax.random.split(key, num_envs + 1))
             self._key = self._states = None
 
@@ -360,11 +367,8 @@ def _gym_classes():
                                "make the environment with clip_actions=True")
             keys = self._split(self._key)
             self._key = keys[0]
-            obs, self._states, r, _, info = self._step(keys[1:], self._states,
-                                                       a.astype(self.core.dtype))
-            obs, r, info = jax.device_get((obs, r, {
-                k: info[k] for k in ("shape_error", "settled", "terminated", "truncated",
-                                     "final_obs")}))
+            self._states, out = self._step(keys[1:], self._states, a.astype(self.core.dtype))
+            obs, r, _, info = self._unpack_out(jax.device_get(out))
             r = np.sum(r, axis=1)
             term, trunc = np.asarray(info["terminated"]), np.asarray(info["truncated"])
             done = term | trunc
