@@ -312,7 +312,10 @@ def _run(system: System, mode: Mode, cfg: SimConfig, carry: Carry, n_rec: int, l
     def draw(c, m):
         return field.draw_steps(system, mode, c.key, c.step, c.t, m, cfg.dt, dtype)
 
-    rec_shapes = jax.eval_shape(lambda c: step_recorded(c, None)[1], carry)
+    # the records' shapes from the step traced without the CPU rewrites (which keep every
+    # shape and dtype): a third of the tracing time of the step with them
+    plain = mode._replace(rewrites=False)
+    rec_shapes = jax.eval_shape(lambda c: _step(system, plain, cfg, c, None, lazy)[1], carry)
     bufs = jax.tree.map(lambda s: jnp.zeros((n_rec + 1,) + s.shape, s.dtype), rec_shapes)
     carry, bufs = record_loop(cfg, n_rec, carry, bufs, step_recorded,
                               lambda c, dr: step_recorded(c, dr)[0],

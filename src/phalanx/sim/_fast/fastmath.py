@@ -81,19 +81,33 @@ def _kernels(r: Array) -> tuple[Array, Array]:
     return s, c
 
 
-def sin(x: Array) -> Array:
-    """sin(x) for float64 x, see the module docstring."""
+def parts(x: Array) -> tuple[Array, Array, Array]:
+    """(sin r, cos r, q) of the reduction of x, shared by :func:`sin` and :func:`cos` of
+    the same x (:func:`sin_of`, :func:`cos_of`)."""
     r, q = _reduce(x)
     s, c = _kernels(r)
+    return s, c, q
+
+
+def sin_of(s: Array, c: Array, q: Array) -> Array:
+    """sin x from :func:`parts` of x."""
     even = jnp.where(q < 2.0, s, -s)
     odd = jnp.where(q < 2.0, c, -c)
     return jnp.where((q == 1.0) | (q == 3.0), odd, even)
 
 
-def cos(x: Array) -> Array:
-    """cos(x) for float64 x, see the module docstring."""
-    r, q = _reduce(x)
-    s, c = _kernels(r)
+def cos_of(s: Array, c: Array, q: Array) -> Array:
+    """cos x from :func:`parts` of x."""
     even = jnp.where((q == 0.0) | (q == 3.0), c, -c)
     odd = jnp.where((q == 0.0) | (q == 1.0), -s, s)
     return jnp.where((q == 1.0) | (q == 3.0), odd, even)
+
+
+def sin(x: Array) -> Array:
+    """sin(x) for float64 x, see the module docstring."""
+    return sin_of(*parts(x))
+
+
+def cos(x: Array) -> Array:
+    """cos(x) for float64 x, see the module docstring."""
+    return cos_of(*parts(x))

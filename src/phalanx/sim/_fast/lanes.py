@@ -25,7 +25,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend.core import Literal
+
+try:  # jax.extend imports Pallas (about 20 ms of a command's start); the same class
+    from jax._src.core import Literal
+except ImportError:  # pragma: no cover - JAX moved it
+    from jax.extend.core import Literal
 
 _UNROLL_CONTRACTION = 8  # contractions up to this length are written out as sums
 

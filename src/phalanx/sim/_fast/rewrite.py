@@ -26,7 +26,11 @@ import contextvars
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend.core import Literal
+
+try:  # jax.extend imports Pallas (about 20 ms of a command's start); the same class
+    from jax._src.core import Literal
+except ImportError:  # pragma: no cover - JAX moved it
+    from jax.extend.core import Literal
 
 from phalanx.sim._fast import fastmath
 
@@ -79,6 +83,7 @@ def rewritten(fn, layout: str, fast_trig: bool = True):
 
 def _evaluate(jaxpr, consts, args, layout: str, fast_trig: bool):
     env = {}
+    trig = {}  # input variable -> fastmath.parts of it: sin and cos of one x share them
 
     def read(v):
         return v.val if isinstance(v, Literal) else env[v]
@@ -95,8 +100,16 @@ def _evaluate(jaxpr, consts, args, layout: str, fast_trig: bool):
             and jnp.issubdtype(eqn.invars[0].aval.dtype, jnp.floating)
         ):
             poly = fast_trig and invals[0].dtype == jnp.float64
-            y = (fastmath.sin if name == "sin" else fastmath.cos)(invals[0]) if poly else (
-                jax.lax.sin if name == "sin" else jax.lax.cos)(invals[0])
+            if poly:
+                x = eqn.invars[0]
+                p = trig.get(x) if not isinstance(x, Literal) else None
+                if p is None:
+                    p = fastmath.parts(invals[0])
+                    if not isinstance(x, Literal):
+                        trig[x] = p
+                y = (fastmath.sin_of if name == "sin" else fastmath.cos_of)(*p)
+            else:
+                y = (jax.lax.sin if name == "sin" else jax.lax.cos)(invals[0])
             ans = y if (poly and layout == "single") else _shared(y)
         elif name == "dot_general" and layout != "lanes" and _small_batched_dot(eqn, layout):
             ans = _dot_as_reduce(*invals, eqn.params["dimension_numbers"],
