@@ -1000,11 +1000,13 @@ def bench_sweep(args):
 
 def bench_stream(args):
     """Long and large runs streamed to disk (``[outputs] stream``): peak memory against
-    the duration, each run in a process of its own (bench/stream_case.py)."""
+    the duration, and of a large sparse swarm (10^5 robots, 30 s; --quick: 10^4), each run
+    in a process of its own (bench/stream_case.py)."""
     out = Path(tempfile.mkdtemp(prefix="phalanx-stream-"))
     short, long_ = (60.0, 600.0) if args.quick else (360.0, 3600.0)
+    big = 10_000 if args.quick else 100_000
     cases = [("long_short", 100, short, 10, "stream"), ("long", 100, long_, 10, "stream"),
-             ("long_in_memory", 100, long_, 10, "memory")]
+             ("long_in_memory", 100, long_, 10, "memory"), ("large", big, 30.0, 100, "stream")]
     rows = {}
     try:
         for name, n, dur, every, mode in cases:

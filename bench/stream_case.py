@@ -1,8 +1,9 @@
-"""One long run in a process of its own, for ``python bench/run.py --only stream``.
+"""One long or large run in a process of its own, for ``python bench/run.py --only stream``.
 
 ``python bench/stream_case.py CASE N DURATION RECORD_EVERY MODE OUT`` runs N robots
 (a lattice of 1 m spacing, each tied to its 6 nearest targets, feedback linearization,
-dt = 0.01 s) for DURATION simulated seconds, recording every RECORD_EVERY-th step, and
+dt = 0.01 s; from 1000 robots on the formation's sparse form, ``formation.sparse``) for
+DURATION simulated seconds, recording every RECORD_EVERY-th step, and
 prints one JSON line: wall seconds, records, the size of result.nc and the process's peak
 resident memory (``ru_maxrss``). MODE ``stream``: :func:`phalanx.run_streamed` into OUT;
 ``memory``: :func:`phalanx.run` and ``Result.save`` (every record held). CASE names the
@@ -33,7 +34,7 @@ def scenario(n: int, duration: float, record_every: int):
         "robots": {"count": n, "m": 0.2, "J": 1.0, "L": 0.1, "radius": 0.05,
                    "poses": poses.tolist()},
         "formation": {"shape": "points", "points": pts.tolist(), "graph": "knn",
-                      "neighbors": 6},
+                      "neighbors": 6, "sparse": n >= 1000},
         "controller": {"kind": "feedback_linearization"},
         "simulation": {"dt": 0.01, "duration": duration, "record_every": record_every},
         "outputs": {"plots": False, "report": False},

@@ -312,6 +312,7 @@ class Formation(_Strict):
     schedule: list[FormationSegment] | None = None
     motion: FormationMotion | None = None
     leaders: list[Annotated[int, Field(strict=True)]] | None = None
+    sparse: Flag = False
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -369,6 +370,20 @@ class Formation(_Strict):
                 "formation.graph = 'knn' needs target points, not a distances table: use "
                 "graph = 'complete' or give formation.points"
             )
+        if self.sparse:
+            why = None
+            if self.graph == "complete":
+                why = "graph = 'complete' has every pair: use graph = 'knn' or 'edges'"
+            elif self.kind != "distance":
+                why = f"kind = '{self.kind}' has no sparse form: use kind = 'distance'"
+            elif self.shape == "distances":
+                why = "a distances table has no target points: give formation.points"
+            elif self.distance_mode != "squared":
+                why = "distance_mode = 'literal' is the hexagon's table: use 'squared'"
+            elif self.schedule or self.motion or self.leaders:
+                why = "shape switching, motion and leaders need the dense form: drop them"
+            if why is not None:
+                raise ValueError(f"formation.sparse = true: {why}, or set sparse = false")
         self._family_keys()
         self.segments()  # every schedule entry is a formation of its own
         return self
@@ -538,6 +553,8 @@ class Formation(_Strict):
                     f"formation.scale_edge = [{a}, {b}]: there are {n} robots: use robot "
                     f"numbers 1 ... {n}"
                 )
+        if n > rigidity.MAX_CHECKED_ROBOTS and kind != "bearing":
+            return  # large swarms are not checked (and their N x N graph is not made)
         pts = self._graph_points(n)
         edges = self._edge_list(n, pts)
         if kind == "bearing":
@@ -767,6 +784,15 @@ class Formation(_Strict):
         )
 
         pts = self.target_points(n)
+        if self.sparse:  # neighbour lists: O(N k) memory and work
+            from phalanx.model.formations import sparse_formation
+
+            edges = (None if self.graph == "knn"
+                     else np.asarray(self.edges, dtype=np.int64) - 1)
+            c = _per_robot(self.global_targets, n, "formation.global_targets")
+            return sparse_formation(pts, graph="knn", k=min(self.neighbors, n - 1),
+                                    edges=edges, kappa=self.global_weight, c=c,
+                                    dtype=dtype), pts
         if pts is not None:
             dist = distance_table(pts)
         else:
@@ -1030,7 +1056,8 @@ STREAM_RECORD_BYTES = 24 * 8
 def _pair_count(s: Scenario, n: int) -> int:
     """Pairs the shape metrics compare (the formation's weighted pairs): N (N - 1) / 2 for
     the complete graph, at most N k for ``knn`` and the edges for ``edges``. (A scenario's
-    formation arrays are N x N whatever the graph: its weights mask the pairs.)"""
+    formation arrays are N x N whatever the graph, its weights masking the pairs, unless
+    ``formation.sparse``.)"""
     f = s.formation
     if f.graph == "knn":
         return n * min(n - 1, f.neighbors)
@@ -1102,8 +1129,10 @@ def estimate(s: Scenario, controller=None, record_every: int | None = None,
     copies = 8  # RK4: state, four stages, temporaries
     segments = 1 + len(s.formation.schedule or [])  # each with its N x N formation arrays
     pairs = _pair_count(s, n)
+    # formation arrays per robot: N, or with formation.sparse the padded neighbour lists
+    width = min(n, 2 * max(1, pairs // max(n, 1))) if s.formation.sparse else n
     simulation = item * (copies * (n * (5 + per_robot) + per_pair * n * n)
-                         + (6 + 3 * segments) * n * n)
+                         + (6 + 3 * segments) * n * width)
     held = records  # in memory at once: all, or a streamed run's chunk and kept records
     if s.outputs.stream:
         chunk = max(1, STREAM_CHUNK_BYTES // (STREAM_RECORD_BYTES * n))
@@ -1111,7 +1140,7 @@ def estimate(s: Scenario, controller=None, record_every: int | None = None,
     # the records on the device and their host copies; the metrics' per-pair series
     recorded = held * n * _RECORD_FLOATS * (item + 3 * 8) + 48 * held * pairs
     stages = 4 * (sim.substeps if sim.loop == "sampled" else 1)
-    flops = steps * stages * (30 * n * n + 40 * per_pair * n * n + 20 * n * (per_robot + 10))
+    flops = steps * stages * (30 * n * width + 40 * per_pair * n * n + 20 * n * (per_robot + 10))
     seconds = flops / _FLOPS + steps * _STEP_S + 10 * records * pairs / _FLOPS
     return {
         "memory_bytes": simulation + recorded, "seconds": seconds, "records": records,
@@ -1191,8 +1220,8 @@ def check_resources(s: Scenario, controller=None, *, limit_bytes: int | None = N
     raise ScenarioError(
         f"{head}: lower robots.count (at most about {lo} fit, with simulation.record_every = "
         f"{steps}), shorten simulation.duration or raise simulation.dt; a scenario file's "
-        "formation is dense (N x N pairs): for larger swarms build a sparse one in Python "
-        "(phalanx.model.formations.sparse_formation)"
+        "formation is dense (N x N pairs) unless formation.sparse = true with a knn or edges "
+        "graph"
     )
 
 

@@ -577,19 +577,30 @@ def plot_distances(ds, ax=None, title: str | None = None):
     with style():
         t = ds["time"].values
         z = ds["z"].values
-        td = ds["target_distance"].values
         n = z.shape[1]
-        i, j = np.triu_indices(n, k=1)
-        if len(i) > 300:  # many robots: a random sample of pairs keeps the figure readable
+        if n * (n - 1) // 2 <= 300:
+            i, j = np.triu_indices(n, k=1)
+        elif n <= 2000:  # many robots: a random sample of pairs keeps the figure readable
+            i, j = np.triu_indices(n, k=1)
             pick = np.random.default_rng(0).choice(len(i), 300, replace=False)
             i, j = i[pick], j[pick]
+        else:  # the sample drawn without listing the N^2 pairs
+            rng = np.random.default_rng(0)
+            a, b = rng.integers(0, n, 400), rng.integers(0, n - 1, 400)
+            b = b + (b >= a)
+            i, j = np.minimum(a, b)[:300], np.maximum(a, b)[:300]
+        if "target_distance" in ds:
+            td_pairs = ds["target_distance"].values[i, j]
+        else:  # a large swarm's dataset has its target points only
+            tp = ds["target_points"].values
+            td_pairs = np.linalg.norm(tp[i] - tp[j], axis=-1)
         d_all = np.linalg.norm(z[:, i] - z[:, j], axis=-1)
         zoom = time_zoom(t, d_all) if ax is None else None
         if ax is None:
             fig, axes = _time_panels(1, zoom, 3.8)
         else:
             fig, axes = ax.figure, np.array([[ax]])
-        targets = np.round(td[i, j], 9)
+        targets = np.round(td_pairs, 9)
         levels = np.unique(targets)
         cmap = plt.get_cmap("viridis")
         for a in axes[0]:

@@ -8,8 +8,8 @@ Layout of ``result.nc`` (dimensions ``time``, ``robot`` numbered from 1, ``axis`
 - ``u_cmd``, ``u``, ``d`` (time, robot, input): commands, inputs after the actuators, disturbances;
 - ``potential``, ``shape_error`` (time): F(z) and the RMS shape error [m];
 - ``ctrl_*``: the controller's recorded diagnostics;
-- ``target_points`` (robot, axis), ``target_distance`` (robot, robot_j), ``fail_time`` (robot),
-  ``L`` (robot);
+- ``target_points`` (robot, axis), ``target_distance`` (robot, robot_j; up to 2000 robots),
+  ``fail_time`` (robot), ``L`` (robot);
 - attributes: ``scenario`` (JSON), ``phalanx_version``, ``format_version``, ``metrics`` (JSON),
   ``status``, ``scene`` (JSON of :meth:`phalanx.model.scene.Scene.to_json`: body radii,
   obstacles, arena [m]; absent from files of earlier versions), and the simulation settings.
@@ -214,6 +214,10 @@ def load_result(path: str | Path) -> Result:
     return Result(ds, metrics)
 
 
+#: swarms up to this size carry the (N, N) ``target_distance`` table in their dataset
+TARGET_TABLE_MAX_N = 2000
+
+
 def trajectory_to_dataset(
     traj, built, metrics: dict, extra_attrs: dict | None = None
 ) -> xr.Dataset:
@@ -293,14 +297,13 @@ def trajectory_to_dataset(
             {"units": "m", "long_name": "RMS shape error"},
         ),
         "target_points": (("robot", "axis"), np.asarray(tp), {"units": "m"}),
-        "target_distance": (
-            ("robot", "robot_j"),
-            np.asarray(built.system.formation.target_distance),
-            {"units": "m"},
-        ),
         "fail_time": (("robot",), np.asarray(built.system.failures.fail_time), {"units": "s"}),
         "L": (("robot",), L, {"units": "m"}),
     }
+    if n <= TARGET_TABLE_MAX_N:  # the N x N table of target distances, for small swarms
+        data["target_distance"] = (("robot", "robot_j"),
+                                   np.asarray(built.system.formation.target_distance),
+                                   {"units": "m"})
     for k, a in traj.aux.items():
         a = np.asarray(a)[:nv]
         dims = ("time", "robot") + tuple(f"ctrl_{k}_{i}" for i in range(a.ndim - 2))
