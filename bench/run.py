@@ -1022,7 +1022,9 @@ def bench_stream(args):
             rows[name] = row
             put(f"stream_{name}_peak_rss_mb", row["peak_rss_mb"], "MB",
                 f"N = {n}, {dur:g} s simulated, {row['records']} records "
-                f"({row['file_mb']:.0f} MB file), {mode}, {row['wall_s']:.1f} s wall")
+                f"({row['file_mb']:.0f} MB file), {mode}, {row['wall_s']:.1f} s wall"
+                + (", DIVERGED (the file holds the records up to it)" if row["diverged"]
+                   else ""))
             log(f"  {name}: N = {n}, {dur:g} s, {mode}: peak {row['peak_rss_mb']:.0f} MB, "
                 f"{row['wall_s']:.1f} s, file {row['file_mb']:.0f} MB")
     finally:

@@ -1,7 +1,7 @@
 """One long or large run in a process of its own, for ``python bench/run.py --only stream``.
 
 ``python bench/stream_case.py CASE N DURATION RECORD_EVERY MODE OUT`` runs N robots
-(a lattice of 1 m spacing, each tied to its 6 nearest targets, feedback linearization,
+(a lattice of 1 m spacing, jittered, each tied to its 6 nearest targets, feedback linearization,
 dt = 0.01 s; from 1000 robots on the formation's sparse form, ``formation.sparse``) for
 DURATION simulated seconds, recording every RECORD_EVERY-th step, and
 prints one JSON line: wall seconds, records, the size of result.nc and the process's peak
@@ -25,8 +25,10 @@ def scenario(n: int, duration: float, record_every: int):
     import phalanx
     from phalanx.model.formations import lattice_points
 
-    pts = lattice_points(n)
     rng = np.random.default_rng(0)
+    # a lattice with its points moved a little: no ties among a point's nearest (with ties
+    # some robots get many neighbours, a stiff potential, and RK4 at 0.01 s diverges)
+    pts = lattice_points(n) + rng.uniform(-0.05, 0.05, (n, 2))
     poses = np.concatenate([pts + rng.uniform(-0.1, 0.1, (n, 2)),
                             rng.uniform(-np.pi, np.pi, (n, 1))], 1)
     return phalanx.scenario_from_dict({
@@ -64,6 +66,7 @@ def main(argv):
         "file_mb": os.path.getsize(out) / 2**20,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "settled": r.metrics["settling_time_s"] is not None,
+        "diverged": bool(r.metrics["diverged"]),
     }))
 
 
