@@ -58,3 +58,25 @@ def test_sparse_refuses_what_has_no_sparse_form(over, word):
         phalanx.scenario_from_dict({"robots": {"count": 8, "random": {"seed": 0}},
                                     "formation": f})
     assert word in str(e.value) and "\n" not in str(e.value)
+
+
+def test_distances_figure_without_the_target_table():
+    """A large swarm's dataset has no (N, N) target_distance: the distances figure takes the
+    targets of its pairs from the target points, the same lines as with the table."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from phalanx.io.plotting import plot_distances
+
+    ds = phalanx.run(_lattice(40, True)).dataset
+
+    def target_lines(d):
+        fig = plot_distances(d)
+        ys = sorted({round(float(line.get_ydata()[0]), 6) for ax in fig.axes
+                     for line in ax.get_lines() if len(set(line.get_ydata())) == 1})
+        matplotlib.pyplot.close(fig)
+        return ys
+
+    with_table = target_lines(ds)
+    assert len(with_table) > 3
+    assert target_lines(ds.drop_vars("target_distance")) == with_table
