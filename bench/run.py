@@ -1005,13 +1005,17 @@ def bench_stream(args):
     out = Path(tempfile.mkdtemp(prefix="phalanx-stream-"))
     short, long_ = (60.0, 600.0) if args.quick else (360.0, 3600.0)
     big = 10_000 if args.quick else 100_000
-    cases = [("long_short", 100, short, 10, "stream"), ("long", 100, long_, 10, "stream"),
-             ("long_in_memory", 100, long_, 10, "memory"), ("large", big, 30.0, 100, "stream")]
+    # the large swarm at 5 ms: at 10 ms its stiffest robots (the worst of a random start,
+    # which gets worse with N) put RK4 past its stability limit from about 3 x 10^4 robots
+    cases = [("long_short", 100, short, 10, "stream", 0.01),
+             ("long", 100, long_, 10, "stream", 0.01),
+             ("long_in_memory", 100, long_, 10, "memory", 0.01),
+             ("large", big, 30.0, 200, "stream", 0.005)]
     rows = {}
     try:
-        for name, n, dur, every, mode in cases:
+        for name, n, dur, every, mode, dt in cases:
             r = subprocess.run([sys.executable, str(HERE / "stream_case.py"), name, str(n),
-                                str(dur), str(every), mode, str(out / f"{name}.nc")],
+                                str(dur), str(every), mode, str(out / f"{name}.nc"), str(dt)],
                                capture_output=True, text=True, cwd=ROOT, check=False,
                                env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"})
             if r.returncode:
@@ -1021,7 +1025,7 @@ def bench_stream(args):
             (out / f"{name}.nc").unlink(missing_ok=True)
             rows[name] = row
             put(f"stream_{name}_peak_rss_mb", row["peak_rss_mb"], "MB",
-                f"N = {n}, {dur:g} s simulated, {row['records']} records "
+                f"N = {n}, {dur:g} s simulated at dt {dt:g} s, {row['records']} records "
                 f"({row['file_mb']:.0f} MB file), {mode}, {row['wall_s']:.1f} s wall"
                 + (", DIVERGED (the file holds the records up to it)" if row["diverged"]
                    else ""))
