@@ -4,6 +4,11 @@
 :func:`result_of`, which computes the metrics (:func:`metrics_of`) and the trajectory's
 :class:`~phalanx.io.results.Result`. :mod:`phalanx.io.results` (and xarray with it) is
 imported only by :func:`result_of`, so that a caller can import it while the run compiles.
+
+:func:`chunks` runs a built scenario a chunk of records at a time (one compiled program,
+resumed from its carry); :func:`run_streamed` uses it to append every chunk to a
+result.nc and fold its metrics, in memory independent of the duration (``[outputs]
+stream``).
 """
 
 from __future__ import annotations
@@ -255,10 +260,7 @@ def result_of(built: BuiltRun, traj, wall: float) -> Result:
     return Result(ds, metrics)
 
 
-CHUNK_BYTES = STREAM_CHUNK_BYTES
-
-
-def stream_chunk(built: BuiltRun, max_bytes: int = CHUNK_BYTES) -> int:
+def stream_chunk(built: BuiltRun, max_bytes: int = STREAM_CHUNK_BYTES) -> int:
     """Records per chunk of a streamed run: the largest divisor of the run's record count
     whose records take at most ``max_bytes`` (about ``STREAM_RECORD_BYTES`` per robot and
     record: plant, look-ahead point and velocity, inputs, disturbances, diagnostics, and
@@ -327,9 +329,9 @@ def stream_built(built: BuiltRun, path, *, chunk_records: int | None = None,
 
     form = built.system.formation
     if hasattr(form, "segment_pairs") or hasattr(form, "reference"):
-        raise ScenarioError("outputs.stream = true: a formation whose target changes in time "
-                            "or moves is not streamed (its metrics need the whole run): "
-                            "set outputs.stream = false")
+        raise ScenarioError("a formation whose target changes in time or moves is not "
+                            "streamed (its metrics need the whole run): run it with "
+                            "phalanx.run (outputs.stream = false)")
     cfg = built.cfg
     length = stream_chunk(built) if chunk_records is None else int(chunk_records)
     if length < 1 or cfg.n_records % length:
