@@ -690,7 +690,7 @@ def bench_float32(args):
         "largest difference of the recorded states from the float64 run")
 
 
-def _safe_system(system, n, neighbors=6, range_m=1.5):
+def _safe_system(system, n, neighbors=6, range_m=1.5, dt=DT):
     from phalanx.controllers.safe import SafeController
     from phalanx.model.safety import cbf_filter
 
@@ -698,7 +698,7 @@ def _safe_system(system, n, neighbors=6, range_m=1.5):
     filt = cbf_filter(radius=np.full(n, 0.05), L=np.asarray(rob.L), m=np.asarray(rob.m),
                       J=np.asarray(rob.J), gamma=3.0, margin=0.02, range_m=range_m,
                       neighbors=neighbors)
-    return system._replace(controller=SafeController(system.controller, filt, jnp.asarray(DT)))
+    return system._replace(controller=SafeController(system.controller, filt, jnp.asarray(dt)))
 
 
 def _robotarium_qp(x, dxi, gamma=100.0, safety_radius=0.17, magnitude_limit=0.2):
@@ -745,26 +745,35 @@ def bench_safety(args):
     system100 = _system_for(form, n)
     plant100 = jnp.stack([_start(pts, s, 0.1) for s in range(8)])
     cases.append(("n100", system100, plant100, 8))
-    cfg = sim.SimConfig(dt=DT, n_records=1, record_every=200 if args.quick else 500)
+    secs = 2.0 if args.quick else 5.0
+    loops = (  # (name, control period [s], RK4 sub-steps per period)
+        ("", DT, 1, "continuous"), ("_sampled20hz", 0.05, 5, "sampled"))
     for label, system, plant_b, b in cases:
         nn = plant_b.shape[1]
-        variants = {"plain": _stack(system, b), "cbf": _stack(_safe_system(system, nn), b)}
         keys = jax.random.split(jax.random.PRNGKey(1), b)
-        for sb in variants.values():
-            block(sim.simulate_batch(sb, plant_b, keys, cfg))
-        ts = {k: [] for k in variants}
-        for _ in range(reps):
-            for k, sb in variants.items():
-                t0 = time.perf_counter()
+        for suffix, dt, sub, loop in loops:
+            cfg = sim.SimConfig(dt=dt, n_records=1, record_every=int(round(secs / dt)),
+                                substeps=sub, loop=loop)
+            variants = {"plain": _stack(system, b),
+                        "cbf": _stack(_safe_system(system, nn, dt=dt), b)}
+            for sb in variants.values():
                 block(sim.simulate_batch(sb, plant_b, keys, cfg))
-                ts[k].append((time.perf_counter() - t0) / (b * cfg.n_steps))
-        ratio = [c / p for c, p in zip(ts["cbf"], ts["plain"], strict=True)]
-        put(f"safety_{label}_step_plain_s", ts["plain"], "s",
-            f"per member step, batch {b}, FL controller")
-        put(f"safety_{label}_step_cbf_s", ts["cbf"], "s", "the same with the CBF filter")
-        put(f"safety_{label}_cbf_over_plain", ratio, "x",
-            "goal <= 2 at N = 6, <= 3 at N = 100 (6 nearest neighbours in range)")
-        log(f"  {label}: filtered / plain = {np.median(ratio):.2f}")
+            ts = {k: [] for k in variants}
+            for _ in range(reps):
+                for k, sb in variants.items():
+                    t0 = time.perf_counter()
+                    block(sim.simulate_batch(sb, plant_b, keys, cfg))
+                    ts[k].append((time.perf_counter() - t0) / (b * cfg.n_steps))
+            ratio = [c / p for c, p in zip(ts["cbf"], ts["plain"], strict=True)]
+            how = ("the filter in every RK4 stage, 10 ms step" if loop == "continuous" else
+                   "sampled loop at 20 Hz, 5 RK4 sub-steps per period, one filter call per period")
+            put(f"safety_{label}{suffix}_step_plain_s", ts["plain"], "s",
+                f"per member step, batch {b}, FL controller, {how}")
+            put(f"safety_{label}{suffix}_step_cbf_s", ts["cbf"], "s",
+                "the same with the CBF filter")
+            put(f"safety_{label}{suffix}_cbf_over_plain", ratio, "x",
+                "goal <= 2 at N = 6, <= 3 at N = 100 (6 nearest neighbours in range)")
+            log(f"  {label}{suffix}: filtered / plain = {np.median(ratio):.2f}")
     # --- one filter call per step: the Robotarium's QP (cvxopt) and phalanx's kinematic form
     try:
         import cvxopt  # noqa: F401

@@ -27,17 +27,21 @@ class Safety(_Strict):
     """The safety filter after the controller.
 
     kind: ``none`` (default) or ``cbf`` (control barrier functions: every pair of robots
-    within ``range_m``, every obstacle and the arena walls). form: ``dynamic`` (a second-order
-    (exponential) CBF on the look-ahead point's acceleration, any controller) or ``kinematic``
-    (the single-integrator CBF on the look-ahead velocity command, as the Robotarium's barrier
-    certificates; the ``kinematic`` controller only). gamma [1/s]: class-K gain (the dynamic
-    form puts both roots of its characteristic polynomial at -gamma). margin [m]: extra
-    clearance kept. range_m [m]: pairs farther apart are not constrained. max_neighbors: the
-    nearest robots constrained per robot (a static size for the compiled loop).
+    within ``range_m``, every obstacle and the arena walls). form: ``dynamic`` (a
+    second-order (exponential) CBF on the look-ahead point's acceleration, any controller),
+    ``sampled`` (a discrete-time CBF on the look-ahead velocity at the end of each control
+    period, with the wheels' speed limits and motor envelopes, any controller; the
+    ``sampled`` loop, every robot on speed-limited wheels), ``kinematic`` (the
+    single-integrator CBF on the look-ahead velocity command, as the Robotarium's barrier
+    certificates; the ``kinematic`` controller only) or ``auto`` (the default: ``sampled``
+    where it applies, else ``dynamic``). gamma [1/s]: class-K gain (the dynamic form puts
+    both roots of its characteristic polynomial at -gamma). margin [m]: extra clearance
+    kept. range_m [m]: pairs farther apart are not constrained. max_neighbors: the nearest
+    robots constrained per robot (a static size for the compiled loop).
     """
 
     kind: Literal["none", "cbf"] = "none"
-    form: Literal["dynamic", "kinematic"] = "dynamic"
+    form: Literal["auto", "dynamic", "sampled", "kinematic"] = "auto"
     gamma: PositiveFloat = 3.0
     margin: NonNegFloat = 0.02
     range_m: PositiveFloat = 1.5

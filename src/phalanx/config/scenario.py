@@ -992,7 +992,35 @@ class Scenario(_Strict):
                     f"safety.form = 'kinematic' filters a velocity command: it needs "
                     f"controller.kind = 'kinematic', not {kind!r}; use safety.form = 'dynamic'"
                 )
+        if self.safety.kind == "cbf" and self.safety.form == "sampled":
+            if self.simulation.loop != "sampled":
+                raise ValueError(
+                    "safety.form = 'sampled' plans over the control period of the sampled "
+                    f"loop, not simulation.loop = {self.simulation.loop!r}: set simulation.loop "
+                    "= 'sampled' or use safety.form = 'dynamic'")
+            if not self.held_form_applies():
+                raise ValueError(
+                    "safety.form = 'sampled' needs every robot on wheels with a wheel speed "
+                    "limit: set actuators.wheels = true with robot presets that have one "
+                    "(e.g. 'turtlebot3_burger'), or use safety.form = 'dynamic'")
         return self
+
+    def held_form_applies(self) -> bool:
+        """Whether every robot runs on wheels with a finite wheel speed limit (the sampled
+        safety filter's plant)."""
+        if not self.actuators.wheels:
+            return False
+        return all(p.wheel_radius and p.track and p.max_wheel_speed
+                   and np.isfinite(p.max_wheel_speed) for p in self.robots.presets())
+
+    def safety_form(self) -> str:
+        """The safety filter's form, ``auto`` resolved: ``sampled`` in the sampled loop when
+        every robot runs on speed-limited wheels, else ``dynamic``."""
+        f = self.safety.form
+        if f != "auto":
+            return f
+        return ("sampled" if self.simulation.loop == "sampled" and self.held_form_applies()
+                else "dynamic")
 
     def scene(self):
         """The run's :class:`~phalanx.model.scene.Scene`: body radii, obstacles, arena."""
@@ -1308,7 +1336,7 @@ def _safe(s: Scenario, controller, actuators, m, J, L, dtype):
     filt = cbf_filter(
         radius=scene.radius, L=L, m=m, J=J, circles=scene.circles, polygons=scene.polygons,
         arena=scene.arena, gamma=f.gamma, margin=f.margin, range_m=f.range_m,
-        neighbors=f.max_neighbors, form=f.form, actuators=actuators, dtype=dtype,
+        neighbors=f.max_neighbors, form=s.safety_form(), actuators=actuators, dtype=dtype,
     )
     return SafeController(controller, filt, jnp.asarray(s.simulation.dt, dtype))
 

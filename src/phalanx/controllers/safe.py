@@ -1,11 +1,12 @@
 """A controller followed by the safety filter of :mod:`phalanx.model.safety`.
 
 :class:`SafeController` wraps any controller. Dynamic form: the inner controller's command
-(F, tau) goes through :meth:`~phalanx.model.safety.CBFFilter.filter_input`. Kinematic form
-(the :class:`~phalanx.controllers.kinematic.KinematicLookahead` baseline only): its
-look-ahead velocity command z'_ref = -k_f f is filtered by
-:meth:`~phalanx.model.safety.CBFFilter.filter_velocity` and handed to it as the gradient
-f = -z'_safe / k_f (the baseline reads nothing else of f).
+(F, tau) goes through :meth:`~phalanx.model.safety.CBFFilter.filter_input`. Sampled form:
+the same, through :meth:`~phalanx.model.safety.CBFFilter.filter_held` with the control
+period dt. Kinematic form (the :class:`~phalanx.controllers.kinematic.KinematicLookahead`
+baseline only): its look-ahead velocity command z'_ref = -k_f f is filtered by
+:meth:`~phalanx.model.safety.CBFFilter.filter_velocity` and handed to it as the gradient f =
+-z'_safe / k_f (the baseline reads nothing else of f).
 
 State: :class:`SafeState` ``(inner, infeasible)``, ``infeasible`` (N,) counting the steps in
 which each robot's filter had no feasible input: its rate is ``1 / dt`` while infeasible, so
@@ -56,8 +57,12 @@ class SafeController:
             change = jnp.linalg.norm(zdot - zdot_nom, axis=-1)
         else:
             u_nom, ds, aux = self.inner.step(t, state.inner, meas, signals)
-            u, ok = self.safety.filter_input(meas.z, meas.zdot, meas.theta, meas.v, meas.omega,
-                                             u_nom)
+            if self.safety.form == "sampled":
+                u, ok = self.safety.filter_held(meas.z, meas.zdot, meas.theta, meas.v,
+                                                meas.omega, u_nom, self.dt)
+            else:
+                u, ok = self.safety.filter_input(meas.z, meas.zdot, meas.theta, meas.v,
+                                                 meas.omega, u_nom)
             change = jnp.linalg.norm(u - u_nom, axis=-1)
         bad = (~ok).astype(meas.theta.dtype)
         aux = dict(aux, safety_correction=change, safety_feasible=1.0 - bad)

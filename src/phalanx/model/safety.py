@@ -31,6 +31,36 @@ a too (u = Gamma^{-1} (a - b) is affine in a): |F| <= F_max, |tau| <= tau_max an
 wheel torque inside the motor's speed-torque envelope at the measured wheel speed
 (:mod:`phalanx.model.actuators`).
 
+Sampled form (any controller; robots with wheels and a wheel speed limit, the ``sampled``
+loop). The dynamic form plans a constant z'' over the control period dt, but a held torque
+drives a motor-limited robot's wheels to +-w_max within milliseconds (a Burger's motors give
+about 80 m/s^2), so that plan is not what the plant does. This form plans the look-ahead
+velocity at the END of the hold instead, x = z'(t + dt), and commands the constant (F, tau)
+that ramps (v, omega) linearly to it:
+
+    x = Gamma_m nu+,  Gamma_m = [e(theta_m), L e_perp(theta_m)],  theta_m = theta + omega dt / 2,
+    F = m (e_m . x - v) / dt,   tau = J (e_perp,m . x / L - omega) / dt,
+
+under which the look-ahead point moves by dz = (dt / 2) (q0 + x) + O(dt^3),
+q0 = Gamma_m (v, omega). Each barrier row g . z' >= b of the kinematic form, taken with the
+class-K gain gamma_c = (1 - exp(-gamma dt)) / dt (pairs split in half as there), must hold
+for the hold's mean velocity and for the end velocity:
+
+    g . x >= b + max(0, b - g . q0).
+
+Every h is convex in z (pairs, discs, polygons from outside) or affine (walls), so
+h(z + dz) >= h(z) + grad h . dz, and the mean-velocity row gives the discrete-time CBF
+condition h_{k+1} >= exp(-gamma dt) h_k; the end-velocity row keeps the next period's
+starting velocity admissible (no alternating fast approach). Actuator rows (affine in x):
+|w+| <= w_max for both wheels' end speeds; each wheel torque of the ramp inside the motor's
+envelope at both ends of the ramp (the envelope is concave in w, so both ends bound the
+whole ramp): tau_w <= tau_s min(1, 1 - w / w_max), tau_w >= -tau_s min(1, 1 + w / w_max)
+at w = w0 (a constant bound) and at w = w+ (affine in x); |F| <= F_max, |tau| <= tau_max.
+The nominal end velocity is the controller's intent x0 = q0 + dt a_nom, a_nom = Gamma u_nom + b
+(the dynamic form's cost |a - a_nom|^2 with a the hold's mean z''). When every barrier row
+holds at all four corners of the wheel-speed box (no admissible velocity can break a
+barrier within the period) u_nom passes unchanged.
+
 Kinematic form (the kinematic baseline, whose command is a look-ahead velocity z'): the
 first-order condition h' >= -gamma h, per pair z_ij . z'_i >= -gamma h / 4 (half), as the
 Robotarium's single-integrator barrier certificates (which use gamma h^3).
@@ -57,7 +87,7 @@ from jax import Array
 
 from phalanx.model.actuators import motor_torque_bounds, wheel_speeds
 
-FORMS = ("dynamic", "kinematic")
+FORMS = ("dynamic", "kinematic", "sampled")
 
 
 def solve_qp2(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
@@ -177,15 +207,16 @@ class CBFFilter:
     """The safety filter's data (a pytree; arrays per robot (N,), obstacles, arena).
 
     gamma [1/s], margin [m], range_m [m]: see the module docstring; radius, L, m, J: (N,)
-    body radii [m], look-ahead distances [m], the filter's model mass [kg] and inertia
-    [kg m^2]; circles (K, 3) ``(cx, cy, R)`` [m]; polygons (P, M, 2) counter-clockwise
-    vertices [m]; arena (4,) ``(xmin, xmax, ymin, ymax)`` [m] (+-inf: none); force_limit,
-    torque_limit, wheel_radius, track, wheel_torque_limit, max_wheel_speed: (N,) the actuator
-    limits (:class:`~phalanx.model.actuators.Actuators`; inf: none, wheel_radius 0: no
-    wheels). Static: form, ``dynamic`` or ``kinematic``; neighbors, the robots constrained
-    per robot (the nearest; all others when N - 1 <= neighbors); walls, box_limits,
-    wheel_limits: whether the arena, the F/tau limits and the wheel limits give rows at all
-    (the QP's cost grows as the cube of its rows, so rows that can never act are left out).
+    body radii [m], look-ahead distances [m], the filter's model mass [kg] and inertia [kg
+    m^2]; circles (K, 3) ``(cx, cy, R)`` [m]; polygons (P, M, 2) counter-clockwise vertices
+    [m]; arena (4,) ``(xmin, xmax, ymin, ymax)`` [m] (+-inf: none); force_limit,
+    torque_limit, wheel_radius, track, wheel_torque_limit, max_wheel_speed: (N,) the
+    actuator limits (:class:`~phalanx.model.actuators.Actuators`; inf: none, wheel_radius 0:
+    no wheels). Static: form, ``dynamic``, ``sampled`` or ``kinematic``; neighbors, the
+    robots constrained per robot (the nearest; all others when N - 1 <= neighbors); walls,
+    box_limits, wheel_limits: whether the arena, the F/tau limits and the wheel limits give
+    rows at all (the QP's cost grows as the cube of its rows, so rows that can never act are
+    left out).
     """
 
     gamma: Array
@@ -383,6 +414,69 @@ class CBFFilter:
         ut = (self.J / self.L) * (-s * da[:, 0] + c * da[:, 1])
         return jnp.stack([uf, ut], -1), ok
 
+    def filter_held(self, z, zdot, theta, v, omega, u_nom, dt):
+        """The safe input of the sampled form (see the module docstring).
+
+        z, zdot: (N, 2) measured look-ahead positions [m] and velocities [m/s]; theta, v,
+        omega: (N,) measured headings [rad], speeds [m/s], turn rates [rad/s]; u_nom: (N, 2)
+        the controller's (F, tau); dt [s]: the control period the command is held for.
+        Returns (u (N, 2) the filtered (F, tau), feasible (N,) bool).
+        """
+        dt = jnp.asarray(dt, z.dtype)
+        R, W, L, m, J = self.wheel_radius, self.track, self.L, self.m, self.J
+        wm = self.max_wheel_speed
+        tm = theta + 0.5 * omega * dt
+        e = jnp.stack([jnp.cos(tm), jnp.sin(tm)], -1)
+        ep = jnp.stack([-e[:, 1], e[:, 0]], -1)
+        q0 = v[:, None] * e + (L * omega)[:, None] * ep
+        c0, s0 = jnp.cos(theta), jnp.sin(theta)
+        drift = omega[:, None] * jnp.stack([-zdot[:, 1], zdot[:, 0]], -1)
+        a_nom = jnp.stack([c0 * u_nom[:, 0] / m - L * s0 * u_nom[:, 1] / J,
+                           s0 * u_nom[:, 0] / m + L * c0 * u_nom[:, 1] / J], -1) + drift
+        x0 = q0 + dt * a_nom
+        gam_c = (1.0 - jnp.exp(-self.gamma * dt)) / dt
+        g, bk = dataclasses.replace(self, gamma=gam_c)._barrier_rows(z, jnp.zeros_like(z), False)
+        gq = jnp.sum(g * q0[:, None, :], -1)
+        bb = jnp.where(jnp.isfinite(bk), bk + jnp.maximum(0.0, bk - gq), bk)
+        # end wheel speeds w+ = (pR . x, pL . x); ramp F = rf . x - cf, tau = rt . x - ct
+        pR = (e + (0.5 * W / L)[:, None] * ep) / R[:, None]
+        pL = (e - (0.5 * W / L)[:, None] * ep) / R[:, None]
+        rf, cf = (m / dt)[:, None] * e, m * v / dt
+        rt, ct = (J / (L * dt))[:, None] * ep, J * omega / dt
+        # wheel torques tau_R,L = R F / 2 +- R tau / W = r . x - c
+        rR = 0.5 * R[:, None] * rf + (R / W)[:, None] * rt
+        rL = 0.5 * R[:, None] * rf - (R / W)[:, None] * rt
+        cR, cL = 0.5 * R * cf + R / W * ct, 0.5 * R * cf - R / W * ct
+        lo0, hi0 = motor_torque_bounds(wheel_speeds(v, omega, R, W),
+                                       self.wheel_torque_limit[:, None], wm[:, None])
+        ts = self.wheel_torque_limit
+        fin = jnp.isfinite(ts)  # no stall torque: no envelope rows
+        k = jnp.where(fin, ts / wm, 0.0)[:, None]
+        ts = jnp.where(fin, ts, jnp.inf)
+        ga, ba = [], []
+        for p, r, cc, j in ((pR, rR, cR, 0), (pL, rL, cL, 1)):
+            # |w+| <= w_max; lo(w0) <= tau_w <= hi(w0); -tau_s (1 + w+ / w_max) <= tau_w
+            # <= tau_s (1 - w+ / w_max), with tau_w = r . x - c and w+ = p . x
+            ga += [-p, p, -r, r, -r - k * p, r + k * p]
+            ba += [-wm, -wm, -hi0[:, j] - cc, lo0[:, j] + cc, -ts - cc, cc - ts]
+        if self.box_limits:
+            fl, tl = self.force_limit, self.torque_limit
+            ga += [-rf, rf, -rt, rt]
+            ba += [-fl - cf, -fl + cf, -tl - ct, -tl + ct]
+        x, ok = solve_all(x0, jnp.concatenate([g, jnp.stack(ga, 1)], 1),
+                          jnp.concatenate([bb, jnp.stack(ba, 1)], 1))
+        u = jnp.stack([m * (jnp.sum(e * x, -1) - v) / dt,
+                       J * (jnp.sum(ep * x, -1) / L - omega) / dt], -1)
+        # pass-through: every barrier row holds at the four corners of the wheel-speed box
+        sg = jnp.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]], z.dtype)
+        wc = sg[None] * wm[:, None, None]  # (N, 4, 2)
+        vc = 0.5 * R[:, None] * (wc[..., 0] + wc[..., 1])
+        oc = R[:, None] * (wc[..., 0] - wc[..., 1]) / W[:, None]
+        xc = vc[..., None] * e[:, None] + (L[:, None] * oc)[..., None] * ep[:, None]
+        worst = jnp.min(jnp.einsum("nkd,ncd->nkc", g, xc), -1)
+        free = jnp.all(jnp.where(jnp.isfinite(bb), worst >= bb, True), -1)
+        return jnp.where(free[:, None], u_nom, u), ok | free
+
     def filter_velocity(self, z, zdot_nom):
         """The safe look-ahead velocity of the kinematic form: (zdot (N, 2), feasible (N,)).
 
@@ -425,6 +519,15 @@ jax.tree_util.register_dataclass(
 )
 
 
+def held_form_applies(actuators) -> bool:
+    """Whether the sampled form can filter for these actuators: every robot on wheels with a
+    finite wheel speed limit."""
+    if actuators is None or actuators.max_wheel_speed is None:
+        return False
+    return bool(np.all(np.asarray(actuators.wheel_radius) > 0)
+                and np.all(np.isfinite(np.asarray(actuators.max_wheel_speed))))
+
+
 def cbf_filter(*, radius, L, m, J, circles=(), polygons=(), arena=None, gamma=3.0, margin=0.02,
                range_m=1.5, neighbors=6, form="dynamic", actuators=None,
                dtype=jnp.float64) -> CBFFilter:
@@ -437,6 +540,9 @@ def cbf_filter(*, radius, L, m, J, circles=(), polygons=(), arena=None, gamma=3.
     """
     if form not in FORMS:
         raise ValueError(f"form={form!r}: use one of {FORMS}")
+    if form == "sampled" and not held_form_applies(actuators):
+        raise ValueError("form='sampled' needs every robot on wheels with a finite wheel speed "
+                         "limit ([actuators] wheels = true and a preset with max_wheel_speed)")
     n = len(np.atleast_1d(radius))
 
     def per(x):
