@@ -3,6 +3,7 @@ safe; the scene's bad input."""
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
 
 import jax
@@ -293,3 +294,45 @@ def test_nearest_neighbours_match_top_k():
     ref_vals, ref_idx = jax.lax.top_k(-d, 6)
     np.testing.assert_array_equal(np.asarray(idx), np.asarray(ref_idx))
     np.testing.assert_array_equal(np.asarray(vals), np.asarray(ref_vals))
+
+
+# --- the filter's correction reaches the controller's saturation handling -------------------
+
+
+def _paper_ex2(safety):
+    d = tomllib.loads((Path(__file__).parents[1] / "examples/paper/example2.toml").read_text())
+    d["safety"] = safety
+    return d
+
+
+def test_adaptive_controller_sees_the_filter_correction_as_its_saturation():
+    """Under the filter the adaptive controller's auxiliary system is on and its Delta u is
+    exactly the filter's correction (no actuator limits here): u_safe - u_nom."""
+    from phalanx.controllers.base import Signals
+    from phalanx.model.sensing import true_measurement
+
+    b = build(scenario_from_dict(_paper_ex2({"kind": "cbf"})))
+    ctrl = b.system.controller
+    assert ctrl.inner.saturation_aware
+    plant = np.asarray(b.plant0).copy()
+    plant[1, :2] = plant[0, :2] + [0.33, 0.0]  # robot 2 just beside robot 1 ...
+    plant[:2, 2] = [0.0, np.pi]
+    plant[:2, 3] = 0.5  # ... and the two driving at each other
+    plant = jnp.asarray(plant)
+    meas = true_measurement(plant, b.system.robots.L)
+    f, fdot = b.system.formation.gradient_rate(meas.z, meas.zdot)
+    sig = Signals(f, fdot)
+    state = ctrl.init(meas, sig)
+    u, ds, aux = jax.jit(ctrl.step)(0.0, state, meas, sig)
+    u_nom, _, _ = jax.jit(ctrl.inner.step)(0.0, state.inner, meas, sig)
+    assert float(jnp.max(jnp.abs(u - u_nom))) > 1e-3  # the filter acts
+    np.testing.assert_allclose(np.asarray(aux["du"]), np.asarray(u - u_nom), atol=1e-12)
+    assert float(jnp.max(jnp.abs(ds.inner.chi))) > 0  # and drives the auxiliary system
+
+
+def test_example2_with_the_filter_no_longer_diverges():
+    """Example II with the dynamic filter: without the correction fed to its auxiliary
+    system the adaptation diverged; with it the run settles."""
+    b = build(scenario_from_dict(_paper_ex2({"kind": "cbf"})))
+    m = metrics_of(b, simulate_built(b)[0])
+    assert not m["diverged"] and m["settling_time_s"] is not None

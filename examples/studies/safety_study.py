@@ -7,7 +7,7 @@ runs with a collision and the total contact events, the 5th percentile and the m
 minimum clearance [m], the settle rate, the median settling time of the settled runs [s],
 and the filter's infeasible steps (summed over runs and robots).
 
-Run (about 15 min on 2 cores with 200 starts)::
+Run (about 2 h on 2 cores with 200 starts; ``--starts 50`` about 30 min)::
 
     python examples/studies/safety_study.py --starts 200 --out out/safety_study
 
@@ -29,19 +29,30 @@ ROBOTS = {
     "gritsbot": (0.4, 0.03333333333333333, 4, 30.0),
 }
 CONTROLLERS = ("kinematic", "pd_gradient", "fl_nominal", "fuzzy_smc", "adaptive_fuzzy_hinf")
+# each controller designed for the robot it drives (examples/studies/compare_turtlebot3.toml):
+# limits = the robot's preset, the formation gradient bounded at its speed, and the integral
+# (24) kept from winding up where the controller has one
+DESIGNED = {
+    "pd_gradient": {"gradient_limit": "auto"},
+    "fl_nominal": {"gradient_limit": "auto", "anti_windup": True, "error_start": "zero"},
+    "fuzzy_smc": {"gradient_limit": "auto"},
+    "adaptive_fuzzy_hinf": {"gradient_limit": "auto", "anti_windup": True,
+                            "saturation_aware": True, "error_start": "zero"},
+}
 
 
-def scenario(preset: str, n: int, controller: str, safety: bool, seed: int) -> dict:
-    """The scenario table of one run."""
+def scenario(preset: str, n: int, controller: str, safety: bool, seed: int,
+             form: str = "auto") -> dict:
+    """The scenario table of one run (``form``: the filter's, ``auto`` picks ``sampled`` for
+    these speed-limited wheels in the sampled loop)."""
     from phalanx.studies.compare import BUILTIN_CONTROLLERS
 
     scale, dt, substeps, duration = ROBOTS[preset]
+    duration *= 1.0 if n <= 6 else 2.0  # the larger polygon is farther to drive
     radius = scale * (1.0 if n <= 6 else 3.0)  # the polygon's circumradius: sides about 1 m x scale
     box = scale * (2.0 if n <= 6 else 4.0)
     ctrl = {k: v for k, v in BUILTIN_CONTROLLERS[controller].items() if not k.startswith("_")}
-    if controller == "kinematic":
-        ctrl["limits"] = preset
-    form = "kinematic" if controller == "kinematic" else "dynamic"
+    ctrl.update(DESIGNED.get(controller, {}), limits=preset)
     return {
         "name": f"{preset}_{n}_{controller}_{'cbf' if safety else 'none'}_{seed}",
         "robots": {"count": n, "preset": preset,
@@ -118,8 +129,8 @@ def main(argv=None) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for preset in args.robots.split(","):
-        for n in (int(x) for x in args.sizes.split(",")):
+    for n in (int(x) for x in args.sizes.split(",")):
+        for preset in args.robots.split(","):
             for controller in args.controllers.split(","):
                 for safety in (False, True):
                     r = group(preset, n, controller, safety, args.starts)

@@ -1328,7 +1328,7 @@ def _safe(s: Scenario, controller, actuators, m, J, L, dtype):
     """The controller followed by the scenario's ``[safety]`` filter."""
     import jax.numpy as jnp
 
-    from phalanx.controllers.safe import SafeController
+    from phalanx.controllers.safe import SafeController, feed_correction
     from phalanx.model.safety import cbf_filter
 
     scene = s.scene()
@@ -1338,7 +1338,7 @@ def _safe(s: Scenario, controller, actuators, m, J, L, dtype):
         arena=scene.arena, gamma=f.gamma, margin=f.margin, range_m=f.range_m,
         neighbors=f.max_neighbors, form=s.safety_form(), actuators=actuators, dtype=dtype,
     )
-    return SafeController(controller, filt, jnp.asarray(s.simulation.dt, dtype))
+    return SafeController(feed_correction(controller), filt, jnp.asarray(s.simulation.dt, dtype))
 
 
 def _communicating(s: Scenario, controller, formation, dtype):

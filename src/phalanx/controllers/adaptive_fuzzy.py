@@ -452,8 +452,15 @@ class AdaptiveFuzzy:
         S = jnp.stack([self.m_guess, self.J_guess / self.L], axis=1)
         return jnp.where(self.g_scaling, S, jnp.ones_like(S))
 
-    def step(self, t, state: AdaptiveState, meas: Measurement, signals: Signals):
-        """u of (31) and the rates (43)-(44). See ``Controller.step``."""
+    def step(self, t, state: AdaptiveState, meas: Measurement, signals: Signals, applied=None):
+        """u of (31) and the rates (43)-(44). See ``Controller.step``.
+
+        applied: None, or a function u -> the command that will reach the actuators (the
+        safety filter's output, :class:`~phalanx.controllers.safe.SafeController`); then
+        Delta u = sat(applied(u)) - u, so the auxiliary system and the anti-windup see the
+        filter's correction as they see the saturation (sat the identity without
+        ``saturation``).
+        """
         signals = bounded_gradient(signals, self.gradient_limit)
         e, edot = formation_error(state.error, meas, signals)
         BtP = jnp.asarray(self.P)[jnp.array([1, 3]), :]  # B^T P, (2, 4)
@@ -494,8 +501,12 @@ class AdaptiveFuzzy:
             state.phi_G0, self.input_scale(), chi,
         )
         rate, dchi = signals.f, None
-        if self.saturation is not None and (aware or self.anti_windup_rate is not None):
-            du = saturation_error(u, self.saturation, meas)
+        limited = self.saturation is not None or applied is not None
+        if limited and (aware or self.anti_windup_rate is not None):
+            ua = u if applied is None else applied(u)
+            du = ua - u
+            if self.saturation is not None:
+                du = du + saturation_error(ua, self.saturation, meas)
             da = jnp.einsum("nab,nb->na", aux["Ghat"], du)  # Ghat Delta u [m/s^2]
             if self.anti_windup_rate is not None:
                 rate = integral_rate(signals.f, da, self.k2, self.anti_windup_rate)
@@ -663,10 +674,10 @@ def adaptive_fuzzy(
         raise ValueError(f"eps={eps} must be >= 0 (the nominal start is singular somewhere)")
     if g_start == "zero":
         margin = np.zeros(2)
-    if saturation is None and (saturation_aware or anti_windup_rate is not None):
+    if saturation is None and anti_windup_rate is not None:
         raise ValueError(
-            "saturation_aware and anti_windup_rate need the actuator limits the controller is "
-            "designed for: pass saturation (an Actuators)"
+            "anti_windup_rate needs the actuator limits the controller is designed for: pass "
+            "saturation (an Actuators)"
         )
     if anti_windup_rate is not None and not (np.isfinite(anti_windup_rate)
                                              and anti_windup_rate > 0):

@@ -123,8 +123,12 @@ class FeedbackLinearization:
         """See :meth:`phalanx.controllers.base.Controller.init`."""
         return init_error_state(meas, self.error_start)
 
-    def step(self, t, state: ErrorState, meas: Measurement, signals: Signals):
-        """u of (28); see :meth:`phalanx.controllers.base.Controller.step`."""
+    def step(self, t, state: ErrorState, meas: Measurement, signals: Signals, applied=None):
+        """u of (28); see :meth:`phalanx.controllers.base.Controller.step`.
+
+        applied: None, or a function u -> the command that will reach the actuators (the
+        safety filter's output); with the anti-windup, Delta u = sat(applied(u)) - u.
+        """
         signals = bounded_gradient(signals, self.gradient_limit)
         e, edot = formation_error(state, meas, signals)
         v = -signals.fdot - self.k1 * edot - self.k2 * e
@@ -137,7 +141,8 @@ class FeedbackLinearization:
         aux = {"e": e, "edot": edot, "integral": state.integral}
         rate = signals.f
         if self.saturation is not None and self.anti_windup_rate is not None:
-            du = saturation_error(u, self.saturation, meas)
+            ua = u if applied is None else applied(u)
+            du = ua - u + saturation_error(ua, self.saturation, meas)
             da = acceleration_error(du, meas.theta, self.m_model, self.J_model, self.L)
             rate = integral_rate(signals.f, da, self.k2, self.anti_windup_rate)
             aux["du"] = du

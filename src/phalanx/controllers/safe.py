@@ -19,6 +19,7 @@ integrates the infeasible time in units of dt. Diagnostics (aux): ``safety_corre
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from typing import Any, NamedTuple
 
 import jax
@@ -56,17 +57,47 @@ class SafeController:
             u, ds, aux = self.inner.step(t, state.inner, meas, Signals(-zdot / k_f, signals.fdot))
             change = jnp.linalg.norm(zdot - zdot_nom, axis=-1)
         else:
-            u_nom, ds, aux = self.inner.step(t, state.inner, meas, signals)
-            if self.safety.form == "sampled":
-                u, ok = self.safety.filter_held(meas.z, meas.zdot, meas.theta, meas.v,
-                                                meas.omega, u_nom, self.dt)
+            out = {}
+
+            def applied(u_c):
+                """The filter's output for the inner controller's command u_c."""
+                if self.safety.form == "sampled":
+                    out["u"], out["ok"] = self.safety.filter_held(
+                        meas.z, meas.zdot, meas.theta, meas.v, meas.omega, u_c, self.dt)
+                else:
+                    out["u"], out["ok"] = self.safety.filter_input(
+                        meas.z, meas.zdot, meas.theta, meas.v, meas.omega, u_c)
+                out["of"] = u_c
+                return out["u"]
+
+            if takes_applied(self.inner):
+                u_nom, ds, aux = self.inner.step(t, state.inner, meas, signals, applied=applied)
             else:
-                u, ok = self.safety.filter_input(meas.z, meas.zdot, meas.theta, meas.v,
-                                                 meas.omega, u_nom)
+                u_nom, ds, aux = self.inner.step(t, state.inner, meas, signals)
+            if out.get("of") is not u_nom:  # not asked, or asked of another command
+                applied(u_nom)
+            u, ok = out["u"], out["ok"]
             change = jnp.linalg.norm(u - u_nom, axis=-1)
         bad = (~ok).astype(meas.theta.dtype)
         aux = dict(aux, safety_correction=change, safety_feasible=1.0 - bad)
         return u, SafeState(ds, bad / self.dt), aux
+
+
+def takes_applied(controller) -> bool:
+    """Whether ``controller.step`` takes ``applied`` (a function u -> the command that reaches
+    the actuators), so that its saturation handling sees the filter's correction."""
+    return "applied" in inspect.signature(type(controller).step).parameters
+
+
+def feed_correction(controller):
+    """The controller to wrap, with the adaptive controller's auxiliary system on: its
+    adaptation must not learn the filter's correction as a model error (without it Example
+    II with the filter diverges); other controllers unchanged."""
+    from phalanx.controllers.adaptive_fuzzy import AdaptiveFuzzy
+
+    if isinstance(controller, AdaptiveFuzzy) and not controller.saturation_aware:
+        return dataclasses.replace(controller, saturation_aware=True)
+    return controller
 
 
 jax.tree_util.register_dataclass(SafeController, data_fields=["inner", "safety", "dt"],
