@@ -216,3 +216,16 @@ def test_auto_form_is_dynamic_where_the_sampled_form_does_not_apply():
     d = _burgers("pd_gradient", True, 20.0)
     d["simulation"] = {"loop": "continuous", "dt": 0.01, "duration": 1.0}
     assert build(scenario_from_dict(d)).system.controller.safety.form == "dynamic"
+
+
+def test_the_turtlebot3_example_touches_without_its_filter():
+    """examples/safety/turtlebot3_cbf.toml says its unfiltered run has a contact (the filtered
+    run's claims are in tests/test_example_claims.py)."""
+    from pathlib import Path
+
+    from phalanx.config.scenario import load_scenario
+
+    s = load_scenario(Path(__file__).parents[1] / "examples/safety/turtlebot3_cbf.toml")
+    b = build(s.model_copy(update={"safety": s.safety.model_copy(update={"kind": "none"})}))
+    m = metrics_of(b, simulate_built(b)[0])
+    assert m["collisions"] >= 1 and m["min_clearance"] < -0.1
