@@ -8,7 +8,7 @@ measured alternately in the same process (phalanx and the C loop take turns), so
 load of a shared machine hits both alike. See bench/README.md.
 
 Benchmarks (``--only``): example1, cold, example2, sweep, batch, scaling, numpy, float32,
-safety, live, env, stream.
+safety, qp, live, env, stream.
 """
 
 from __future__ import annotations
@@ -731,6 +731,55 @@ def _robotarium_qp(x, dxi, gamma=100.0, safety_radius=0.17, magnitude_limit=0.2)
     return np.reshape(result, (2, n), order="F")
 
 
+def _qpax_solve(x0, g, b):
+    """min |x - x0|^2 s.t. g x >= b by qpax (a primal-dual interior-point QP solver in JAX)."""
+    import qpax
+
+    on = jnp.isfinite(b)
+    G = jnp.where(on[:, None], -g, 0.0)
+    h = jnp.where(on, -b, 1.0)  # an inactive row: 0 <= 1
+    return qpax.solve_qp(2.0 * jnp.eye(2), -2.0 * x0, jnp.zeros((0, 2)), jnp.zeros((0,)), G, h)[0]
+
+
+def bench_qp_solvers(args):
+    """The filter's per-robot QP (two variables, K rows): the exact enumeration of
+    model/safety.py against qpax on the same random feasible problems, batch 64 x 6 robots;
+    K = 6 (six neighbours), 12, 24 (the sampled form with walls, a disc, a polygon)."""
+    try:
+        import qpax  # noqa: F401
+    except ImportError:
+        NOTES["safety_qpax"] = "skipped: pip install qpax (the bench extra)"
+        return
+    from phalanx.model.safety import solve_all
+
+    reps = 3 if args.quick else 5
+    ours = jax.jit(jax.vmap(solve_all))
+    theirs = jax.jit(jax.vmap(jax.vmap(_qpax_solve)))
+    for k in (6, 12, 24):
+        rng = np.random.default_rng(k)
+        g = rng.normal(size=(64, 6, k, 2))
+        b = np.einsum("bnkd,bnd->bnk", g, rng.normal(size=(64, 6, 2))) - rng.uniform(
+            0, 1, (64, 6, k))  # feasible by construction
+        x0, g, b = (jnp.asarray(a) for a in (rng.normal(size=(64, 6, 2)) * 3, g, b))
+        xo, _ = block(ours(x0, g, b))
+        xt = block(theirs(x0, g, b))
+        to, tt = [], []
+        for _ in range(reps):
+            for f, acc in ((ours, to), (theirs, tt)):
+                t0 = time.perf_counter()
+                for _ in range(20):
+                    r = f(x0, g, b)
+                block(r)
+                acc.append((time.perf_counter() - t0) / 20 / 64)
+        viol = float(jnp.max(b - jnp.einsum("bnkd,bnd->bnk", g, xt)))
+        put(f"safety_qp_k{k}_enumeration_s", to, "s", "per member (six robots), exact")
+        put(f"safety_qp_k{k}_qpax_s", tt, "s", "per member, qpax interior point")
+        put(f"safety_qp_k{k}_qpax_over_enumeration", [t / o for t, o in zip(tt, to, strict=True)],
+            "x", "> 1: the enumeration is faster")
+        put(f"safety_qp_k{k}_qpax_max_difference", float(jnp.max(jnp.abs(xo - xt))), "",
+            f"largest |x_qpax - x_exact|; qpax's worst row violation {viol:.1e}")
+
+
 def bench_safety(args):
     """Safety filter: step cost against the unfiltered step (N = 6 and 100, batched), and per
     call against the Robotarium's barrier certificate (cvxopt QP) at the same N."""
@@ -1059,6 +1108,7 @@ BENCHES = {
     "numpy": bench_numpy,
     "float32": bench_float32,
     "safety": bench_safety,
+    "qp": bench_qp_solvers,
     "live": bench_live,
     "env": bench_env,
     "stream": bench_stream,
