@@ -25,7 +25,7 @@ import numpy as np
 
 ROBOTS = {
     # preset: (scale of the scene [m], control period [s], RK4 plant sub-steps, duration [s])
-    "turtlebot3_burger": (1.0, 0.05, 5, 40.0),
+    "turtlebot3_burger": (1.0, 0.05, 21, 40.0),  # 2.4 ms: the motor envelope's mode
     "gritsbot": (0.4, 0.03333333333333333, 4, 30.0),
 }
 CONTROLLERS = ("kinematic", "pd_gradient", "fl_nominal", "fuzzy_smc", "adaptive_fuzzy_hinf")

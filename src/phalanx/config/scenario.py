@@ -1013,6 +1013,28 @@ class Scenario(_Strict):
         return all(p.wheel_radius and p.track and p.max_wheel_speed
                    and np.isfinite(p.max_wheel_speed) for p in self.robots.presets())
 
+    def plant_substeps(self) -> int:
+        """RK4 sub-steps per step: ``simulation.substeps``, raised where the robots' motor
+        envelope needs a shorter plant step (:func:`phalanx.model.actuators.envelope_step`:
+        2.4 ms for a TurtleBot3 Burger, whose wheels on the envelope's slope have a mode of
+        1041 1/s)."""
+        from phalanx.model.actuators import envelope_step
+
+        sim = self.simulation
+        if not self.actuators.wheels:
+            return sim.substeps
+        ps = self.robots.presets()
+        m, J, _ = self.robots.parameters()
+
+        def get(f):
+            return np.asarray([getattr(p, f) or 0.0 for p in ps], float)
+
+        speed = np.asarray([p.max_wheel_speed or np.inf for p in ps], float)
+        torque = np.asarray([p.max_wheel_torque or np.inf for p in ps], float)
+        h = envelope_step(m, J, get("wheel_radius"), get("track"), torque, speed)
+        need = int(np.ceil(sim.dt / h - 1e-9)) if np.isfinite(h) else 1
+        return max(sim.substeps, need)
+
     def safety_form(self) -> str:
         """The safety filter's form, ``auto`` resolved: ``sampled`` in the sampled loop when
         every robot runs on speed-limited wheels, else ``dynamic``."""
@@ -1167,7 +1189,7 @@ def estimate(s: Scenario, controller=None, record_every: int | None = None,
         held = min(records, chunk + stream_keep_records(n))
     # the records on the device and their host copies; the metrics' per-pair series
     recorded = held * n * _RECORD_FLOATS * (item + 3 * 8) + 48 * held * pairs
-    stages = 4 * (sim.substeps if sim.loop == "sampled" else 1)
+    stages = 4 * (s.plant_substeps() if sim.loop == "sampled" else 1)
     flops = steps * stages * (30 * n * width + 40 * per_pair * n * n + 20 * n * (per_robot + 10))
     seconds = flops / _FLOPS + steps * _STEP_S + 10 * records * pairs / _FLOPS
     return {
@@ -1469,7 +1491,7 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
     sim = s.simulation
     cfg = SimConfig(
         dt=sim.dt, n_records=sim.n_steps // sim.record_every, record_every=sim.record_every,
-        substeps=sim.substeps, loop=sim.loop, bound=sim.divergence_bound,
+        substeps=s.plant_substeps(), loop=sim.loop, bound=sim.divergence_bound,
     )
     key = prng_key(sim.seed)
     return BuiltRun(s, system, plant0, key, cfg, pts)

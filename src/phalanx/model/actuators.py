@@ -47,6 +47,20 @@ regardless; :func:`hold_wheel_speeds` models that: after every RK4 sub-step of t
 
 the Euclidean projection of the wheel speeds onto the box |w_R|, |w_L| <= w_max (each
 motor on its own, as the torque saturation is).
+
+On the envelope's slope the wheel torque falls with the wheel speed, tau_w = tau_s (1 -+
+w / w_max), so there the wheel speeds obey w' = -(tau_s / w_max) M w + ..., with M the
+matrix of the coupling above, whose eigenvalues are 2 / (m R^2) (both wheels alike) and
+W^2 / (2 J R^2) (turning): a stiff mode of rate
+
+    lambda = (tau_s / w_max) max(2 / (m R^2), W^2 / (2 J R^2))      [1/s]
+
+(a Burger: 1041 1/s; a Waffle Pi 826; an e-puck 58; a GRITSbot 163). Explicit RK4 is
+stable on it only for steps h lambda < 2.78, so the plant's RK4 step must be at most
+``RK4_ENVELOPE_STEP / lambda`` (:func:`envelope_step`; the scenario raises
+``simulation.substeps`` to it): at 10 ms a Burger's wheels on the envelope oscillate and
+the speed hold clips them to the wrong corner (a turning robot told to reverse ends
+spinning instead), so a run's results were the integrator's, not the robot's.
 """
 
 from __future__ import annotations
@@ -199,3 +213,28 @@ def hold_wheel_speeds(plant: Array, a: Actuators) -> Array:
     vel = jnp.stack([0.5 * R * (wc[:, 0] + wc[:, 1]), R * (wc[:, 0] - wc[:, 1]) / W], axis=1)
     over = limited & jnp.any(jnp.abs(w) > w_max, axis=1)
     return plant.at[:, 3:].set(jnp.where(over[:, None], vel, plant[:, 3:]))
+
+
+#: h lambda of the plant's RK4 step on the motor envelope's fastest mode (RK4 is stable
+#: on the negative real axis up to 2.785)
+RK4_ENVELOPE_STEP = 2.5
+
+
+def envelope_rate(m, J, wheel_radius, track, tau_s, w_max) -> np.ndarray:
+    """lambda [1/s] of the module docstring per robot: the rate of the wheel speeds on the
+    motor envelope's slope; 0 where a robot has no wheels, no stall torque or no speed
+    limit (inputs (N,) or scalars: m [kg], J [kg m^2], wheel radius and track [m], stall
+    torque [N m], no-load speed [rad/s])."""
+    m, J, R, W, ts, wm = np.broadcast_arrays(*(np.asarray(x, float) for x in (
+        m, J, wheel_radius, track, tau_s, w_max)))
+    ok = (R > 0) & (W > 0) & np.isfinite(ts) & np.isfinite(wm) & (wm > 0)
+    R1, W1, wm1 = np.where(ok, R, 1.0), np.where(ok, W, 1.0), np.where(ok, wm, 1.0)
+    lam = np.where(ok, ts, 0.0) / wm1 * np.maximum(2.0 / (m * R1**2), W1**2 / (2.0 * J * R1**2))
+    return np.where(ok, lam, 0.0)
+
+
+def envelope_step(m, J, wheel_radius, track, tau_s, w_max) -> float:
+    """The longest RK4 step [s] of the plant that resolves every robot's motor envelope
+    (inf when none has one)."""
+    lam = float(np.max(envelope_rate(m, J, wheel_radius, track, tau_s, w_max), initial=0.0))
+    return np.inf if lam == 0 else RK4_ENVELOPE_STEP / lam
