@@ -289,11 +289,19 @@ def test_a_run_with_weighted_obstacles_writes_its_results(tmp_path, capsys):
 def test_nearest_neighbours_match_top_k():
     from phalanx.model.safety import nearest
 
-    d = jnp.asarray(np.random.default_rng(5).uniform(size=(40, 40)))
-    vals, idx = jax.jit(lambda d: nearest(d, 6))(d)
-    ref_vals, ref_idx = jax.lax.top_k(-d, 6)
-    np.testing.assert_array_equal(np.asarray(idx), np.asarray(ref_idx))
-    np.testing.assert_array_equal(np.asarray(vals), np.asarray(ref_vals))
+    rng = np.random.default_rng(5)
+    d = rng.uniform(size=(40, 40))
+    d[:, 7] = d[:, 3]  # ties: the lower column first, as top_k
+    d[::3, 11] = 0.0
+    np.fill_diagonal(d, np.inf)  # a robot is not its own neighbour
+    d[5, :] = np.inf  # a row with fewer finite entries than k
+    d[5, [2, 9]] = 0.25
+    for dtype in (jnp.float64, jnp.float32):
+        dd = jnp.asarray(d, dtype)
+        vals, idx = jax.jit(lambda x: nearest(x, 6))(dd)
+        ref_vals, ref_idx = jax.lax.top_k(-dd, 6)
+        np.testing.assert_array_equal(np.asarray(idx), np.asarray(ref_idx))
+        np.testing.assert_array_equal(np.asarray(vals), np.asarray(ref_vals))
 
 
 # --- the filter's correction reaches the controller's saturation handling -------------------

@@ -140,17 +140,29 @@ def solve_qp2(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
 
 
 def nearest(d2: Array, k: int) -> tuple[Array, Array]:
-    """The k smallest entries of each row of d2 (N, M): (-values, indices), (N, k) each, as
-    ``jax.lax.top_k(-d2, k)`` gives them; k passes of a row minimum (XLA:CPU's top_k sorts,
-    hundreds of times slower for the few neighbours a robot needs)."""
-    cols = jnp.arange(d2.shape[1])
-    vals, idxs = [], []
+    """The k smallest entries of each row of d2 (N, M) (non-negative, +inf allowed):
+    (-values, indices), (N, k) each, as ``jax.lax.top_k(-d2, k)`` gives them (ties to the
+    lower index).
+
+    XLA:CPU's top_k sorts, hundreds of times slower for the few neighbours a robot needs.
+    Here each entry becomes one integer key, its float's bits (which order non-negative
+    floats as integers) with the lowest bits replaced by its column, and k passes of a row
+    minimum over the keys above the last one found give the columns; the values are then
+    read from d2 (exact)."""
+    n, m = d2.shape
+    itype = jnp.int64 if d2.dtype == jnp.float64 else jnp.int32
+    bits = max(1, int(np.ceil(np.log2(max(m, 2)))))
+    low = (1 << bits) - 1
+    key = jax.lax.bitcast_convert_type(d2, itype)
+    key = (key & ~low) | jnp.arange(m, dtype=itype)[None, :]
+    top = jnp.asarray(np.iinfo(itype).max, itype)
+    prev = jnp.full((n, 1), -1, itype)
+    found = []
     for _ in range(k):
-        i = jnp.argmin(d2, axis=1)
-        vals.append(jnp.min(d2, axis=1))
-        idxs.append(i)
-        d2 = jnp.where(cols[None, :] == i[:, None], jnp.inf, d2)
-    return -jnp.stack(vals, 1), jnp.stack(idxs, 1)
+        prev = jnp.min(jnp.where(key > prev, key, top), axis=1, keepdims=True)
+        found.append(prev[:, 0])
+    idx = (jnp.stack(found, 1) & low).astype(jnp.int32)
+    return -jnp.take_along_axis(d2, idx, axis=1), idx
 
 
 def solve_all(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
