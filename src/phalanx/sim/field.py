@@ -206,7 +206,8 @@ def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
     held within +-max_wheel_speed by projecting (v, omega)
     (:func:`phalanx.model.actuators.hold_wheel_speeds`, as a speed-limited servo does).
     With ``cfg.stages == "looped"`` the sub-steps are a loop over one copy of a sub-step
-    whose stages 2-4 are looped too (the same RK4, compiled once).
+    whose stages 2-4 are looped too (the same RK4, compiled once); with more than
+    ``UNROLLED_SUBSTEPS`` sub-steps they are a loop in either case.
     """
     feats = mode.features
     dt = jnp.asarray(cfg.dt, plant.dtype)
@@ -242,7 +243,8 @@ def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
                 p, _ = rk4_step(pfield, t + i * h, p, h)
             return hold_wheel_speeds(p, system.actuators) if motors else p
 
-        if cfg.stages == "looped":  # one copy of the sub-step for XLA to compile
+        if cfg.stages == "looped" or cfg.substeps > UNROLLED_SUBSTEPS:
+            # one copy of the sub-step for XLA to compile
             plant_n = jax.lax.fori_loop(0, cfg.substeps, substep, plant)
         else:
             plant_n = plant
@@ -251,6 +253,11 @@ def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
     if feats.failures:
         plant_n = zero_failed_velocity(system, t + dt, plant_n)
     return plant_n, cstate_n
+
+
+#: the sampled loop's plant sub-steps are written out up to this many, a loop beyond (a
+#: Burger's 21 or 42 sub-steps written out took XLA:CPU tens of minutes to compile)
+UNROLLED_SUBSTEPS = 8
 
 
 #: the PRNG stream of the messages of a step: ``fold_in(fold_in(key, step), MESSAGE_STREAM)``
