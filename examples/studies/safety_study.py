@@ -7,7 +7,7 @@ runs with a collision and the total contact events, the 5th percentile and the m
 minimum clearance [m], the settle rate, the median settling time of the settled runs [s],
 and the filter's infeasible steps (summed over runs and robots).
 
-Run (about 2 h on 2 cores with 200 starts; ``--starts 50`` about 30 min)::
+Run (about 1 h on 2 cores with 200 starts; ``--starts 50`` about 15 min)::
 
     python examples/studies/safety_study.py --starts 200 --out out/safety_study
 
