@@ -229,3 +229,25 @@ def test_the_turtlebot3_example_touches_without_its_filter():
     b = build(s.model_copy(update={"safety": s.safety.model_copy(update={"kind": "none"})}))
     m = metrics_of(b, simulate_built(b)[0])
     assert m["collisions"] >= 1 and m["min_clearance"] < -0.1
+
+
+def test_the_safety_study_script_runs_and_its_filter_rows_have_no_contact(tmp_path):
+    """examples/studies/safety_study.py, cut to two starts of six Burgers under PD: it writes
+    its table and figures, and (as its README table says) the filtered runs have no contact
+    where the unfiltered ones do."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "examples/studies/safety_study.py"
+    spec = importlib.util.spec_from_file_location("safety_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.main(["--starts", "2", "--robots", "turtlebot3_burger", "--sizes", "6",
+              "--controllers", "pd_gradient", "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "safety_study.json").read_text())
+    table = (tmp_path / "safety_study.md").read_text()
+    assert [r["filter"] for r in rows] == ["none", "cbf"] and "| turtlebot3_burger | 6 |" in table
+    none, cbf = rows
+    assert none["runs_with_collision"] >= 1 and cbf["collisions"] == 0
+    assert cbf["min_clearance_p5"] > 0
