@@ -39,8 +39,9 @@ def scenario(limits="turtlebot3_burger", loop="sampled", dt=0.05, duration=15.0,
 
 @pytest.fixture(scope="module")
 def within_limits():
-    """Commands kept within the Burger's wheel speed limit (no saturation)."""
-    return phalanx.run(scenario())
+    """Commands kept within the Burger's wheel speed limit (no saturation): the controller
+    asks for at most 6 rad/s per wheel, below the motors' 6.67 where their envelope acts."""
+    return phalanx.run(scenario(max_wheel_speed=6.0))
 
 
 @pytest.fixture(scope="module")
