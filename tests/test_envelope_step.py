@@ -57,14 +57,14 @@ def _hold(preset, plant, u, dt, substeps):
     def f(s):
         return jax.vmap(unicycle_dynamics)(s, apply_actuators(u, act, s), m, J)
 
-    s = plant
-    for _ in range(substeps):
+    def sub(s, _):
         k1 = f(s)
         k2 = f(s + 0.5 * h * k1)
         k3 = f(s + 0.5 * h * k2)
         k4 = f(s + h * k3)
-        s = hold_wheel_speeds(s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), act)
-    return np.asarray(s)
+        return hold_wheel_speeds(s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), act), None
+
+    return np.asarray(jax.jit(lambda s: jax.lax.scan(sub, s, None, length=substeps)[0])(plant))
 
 
 def test_a_saturating_hold_at_the_scenarios_substep_matches_a_fine_integration():
