@@ -44,6 +44,25 @@ PAPER_POSES = np.array(
 )
 
 
+SLOW = bool(os.environ.get("PHALANX_SLOW_TESTS"))
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "slow: a further case of a check the default suite already makes; runs with "
+        "PHALANX_SLOW_TESTS=1")
+
+
+def pytest_collection_modifyitems(config, items):
+    if SLOW:
+        return
+    skip = pytest.mark.skip(reason="a further case of a check made by the default suite: set "
+                            "PHALANX_SLOW_TESTS=1")
+    for item in items:
+        if item.get_closest_marker("slow"):
+            item.add_marker(skip)
+
+
 def pytest_unconfigure(config):
     own = os.environ.get("PHALANX_TESTS_OWN_XLA_CACHE")
     if own and not hasattr(config, "workerinput"):  # the session's first process

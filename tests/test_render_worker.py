@@ -59,7 +59,7 @@ def test_figure_names_are_the_plotting_figures():
     assert set(rw.FIGURE_COSTS) == set(FIGURE_NAMES)
 
 
-@pytest.mark.parametrize("size", [1, 2])
+@pytest.mark.parametrize("size", [1, pytest.param(2, marks=pytest.mark.slow)])
 def test_helpers_write_the_same_files(tmp_path, size):
     """Every figure and the report's animation are byte for byte those the main process
     writes alone, with one helper (sharing with the main process) or two (the main

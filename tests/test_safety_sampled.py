@@ -162,7 +162,8 @@ def _burgers(controller: str, safety: bool, hz: float, seed: int = 2):
     }
 
 
-@pytest.mark.parametrize("hz", [10.0, 20.0, 50.0])
+@pytest.mark.parametrize("hz", [pytest.param(10.0, marks=pytest.mark.slow), 20.0,
+                                pytest.param(50.0, marks=pytest.mark.slow)])
 def test_burgers_with_the_filter_never_touch(hz):
     """PD on six Burgers from a start whose unfiltered run has contacts: with the filter
     (``form = "auto"`` resolves to ``sampled``) the discrete barrier condition at every

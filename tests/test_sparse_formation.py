@@ -122,9 +122,15 @@ def _example1(**kw):
     return _system(polynomial_formation(distance_table(regular_polygon(6))), 6, **kw), plant0
 
 
-@pytest.mark.parametrize("loop", ["sampled", "continuous"])
-@pytest.mark.parametrize("case", ["plain", "noise", "disturbance", "failure"])
-def test_specialised_loop_matches_the_general_loop(loop, case):
+# one case of each feature in each loop by default, the others with PHALANX_SLOW_TESTS=1
+_DEFAULT = {("noise", "continuous"), ("disturbance", "sampled"), ("failure", "continuous"),
+            ("failure", "sampled")}
+
+
+@pytest.mark.parametrize("case, loop", [
+    pytest.param(c, lp, marks=() if (c, lp) in _DEFAULT else pytest.mark.slow)
+    for c in ["plain", "noise", "disturbance", "failure"] for lp in ["sampled", "continuous"]])
+def test_specialised_loop_matches_the_general_loop(case, loop):
     n = 6
     kw = {}
     if case == "noise":
