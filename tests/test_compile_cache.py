@@ -1,4 +1,5 @@
-"""The CLI's persistent compilation cache: filled by a first run, used by the next; and
+"""The CLI's persistent compilation cache and executable store: filled by a first run,
+used by the next; and
 the command line's own XLA:CPU options (the tests run with XLA's small-loop threshold,
 tests/conftest.py) give this process's numbers."""
 
@@ -32,15 +33,22 @@ def test_second_run_uses_the_cache_and_gives_the_same_result(tmp_path):
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env.pop("XLA_FLAGS", None)  # the command line sets its own
     first, log1 = _run(tmp_path / "a", env)
-    assert any(cache.iterdir()), "the first run wrote no cache entry"
-    assert "cache hit for 'jit_simulate'" not in log1
+    assert any(cache.glob("jit_simulate-*")), "the first run wrote no cache entry"
+    assert len(list((cache / "executables").glob("*.exe"))) == 1, "no executable stored"
+    assert "Finished tracing simulate" in log1
     second, log2 = _run(tmp_path / "b", env)
-    assert "cache hit for 'jit_simulate'" in log2  # the simulation loop was not compiled again
+    # the simulation loop was neither traced nor compiled again: its executable was loaded
+    assert "tracing simulate" not in log2 and "jit(simulate)" not in log2
+    # without the executables, JAX's cache still spares the compilation
+    for f in (cache / "executables").glob("*.exe"):
+        f.unlink()
+    third, log3 = _run(tmp_path / "c", env)
+    assert "cache hit for 'jit_simulate'" in log3
     import phalanx
 
     here = phalanx.run(phalanx.load_scenario(EXAMPLE)).metrics
     for key in ("final_potential", "shape_error", "settling_time_s", "min_distance"):
-        assert first[key] == second[key], key
+        assert first[key] == second[key] == third[key], key
         assert first[key] == pytest.approx(here[key], rel=1e-9, abs=1e-15), key
 
 

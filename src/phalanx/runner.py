@@ -157,15 +157,15 @@ def simulate_built(built: BuiltRun):
 SERIES = ("t", "plant", "u_cmd", "u", "d", "potential", "aux")
 
 
-@functools.lru_cache(maxsize=16)
-def _chunk_program(cfg, steps: int):
-    """``(system, carry) -> (carry, Trajectory)``: :func:`phalanx.sim.run` of ``steps``
-    steps, compiled."""
+@functools.cache
+def _compiled_loop():
+    """(init, run) of :mod:`phalanx.sim`, jitted with their config and step count static."""
     import jax
 
     from phalanx import sim
 
-    return jax.jit(lambda system, carry: sim.run(system, carry, cfg, steps))
+    return (jax.jit(sim.init, static_argnames="cfg"),
+            jax.jit(sim.run, static_argnames=("cfg", "steps")))
 
 
 def chunks(built: BuiltRun, length: int):
@@ -192,6 +192,7 @@ def chunks(built: BuiltRun, length: int):
     import jax
 
     from phalanx import sim
+    from phalanx.sim._fast import executables
     from phalanx.sim.types import STATUS_OK
 
     cfg = built.cfg
@@ -200,11 +201,12 @@ def chunks(built: BuiltRun, length: int):
     run_cfg = once(cfg)
     if run_cfg.features is None:
         run_cfg = run_cfg._replace(features=sim.system_features(built.system))
-    program = _chunk_program(run_cfg, length * cfg.record_every)
-    carry = jax.jit(sim.init, static_argnames="cfg")(built.system, built.plant0, built.key,
-                                                     cfg=run_cfg)
+    init, run = _compiled_loop()
+    static = {"cfg": run_cfg, "steps": length * cfg.record_every}
+    carry = executables.call("phalanx.sim.init", init, (built.system, built.plant0, built.key),
+                             {"cfg": run_cfg})
     for _ in range(cfg.n_records // length):
-        carry, traj = program(built.system, carry)
+        carry, traj = executables.call("phalanx.sim.run", run, (built.system, carry), static)
         traj = jax.tree.map(np.asarray, traj)
         yield traj._replace(n_valid=np.int32(np.sum(traj.t < traj.t_fail)))
         if int(traj.status) != STATUS_OK:

@@ -2,7 +2,9 @@
 
 The compiled programs of a run depend on the scenario's shapes and the features it uses,
 not on its numbers, so a second run of a scenario (or of an edited one with the same
-robots) finds its program on disk instead of compiling it. The commands turn the cache
+robots) finds its program on disk instead of compiling it. A single run's programs are
+also kept as executables keyed by the scenario's structure (its ``executables/``
+sub-folder), so that a second run skips tracing them as well. The commands turn the cache
 on; the library does not (``phalanx.run`` from Python follows the user's JAX settings).
 
 Where, and whether, is decided from the environment when the command line starts
@@ -24,6 +26,9 @@ from pathlib import Path
 
 #: programs that compile faster than this are not cached [s]
 MIN_COMPILE_TIME_S = 0.2
+#: the sub-folder of the single runs' executables, found before tracing
+#: (:mod:`phalanx.sim._fast.executables`)
+EXECUTABLES = "executables"
 #: the JAX settings :func:`enable` makes, as environment variables
 JAX_VARIABLES = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
 _SET_IN_ENV: list[str] = []  # the JAX variables enable() put into the environment
@@ -114,4 +119,7 @@ def enable(path: Path | None, *, user_set: Collection[str] = ()) -> Path | None:
     else:
         for k, v in settings.items():
             jax.config.update(k, v)
+    from phalanx.sim._fast.executables import configure_executable_store
+
+    configure_executable_store(path / EXECUTABLES)
     return path

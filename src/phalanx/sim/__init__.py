@@ -12,7 +12,8 @@ The public API::
 Modules: ``types`` (System, SimConfig, Carry, Trajectory, Features), ``field`` (the
 closed-loop vector field and one step of one run), ``rk4``, ``loop`` (init, step, run:
 the only time loop), ``batch`` (vmap and lanes layouts of that loop), ``compiled``
-(jit with specialisation), ``_fast`` (XLA:CPU options, jaxpr rewrites, lanes: private).
+(jit with specialisation), ``_fast`` (XLA:CPU options, jaxpr rewrites, lanes, the
+executable store: private).
 
 On CPU, call :func:`configure_xla_cpu` once before any JAX computation for the fast path
 (the command line does); importing phalanx changes no setting.
@@ -24,6 +25,7 @@ import importlib
 # (what the command line does first) stays free of JAX
 _PUBLIC = {
     "configure_xla_cpu": "phalanx.sim._fast.xla",
+    "configure_executable_store": "phalanx.sim._fast.executables",
     "LANES_MIN_BATCH": "phalanx.sim.batch",
     "simulate_batch": "phalanx.sim.compiled",
     "simulate_jit": "phalanx.sim.compiled",

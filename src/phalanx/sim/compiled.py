@@ -14,7 +14,7 @@ import jax
 import numpy as np
 
 from phalanx.sim import batch, loop
-from phalanx.sim._fast import lanes
+from phalanx.sim._fast import executables, lanes
 from phalanx.sim.types import ALL_FEATURES, Features, SimConfig
 
 
@@ -61,7 +61,8 @@ class _Compiled:
     def __call__(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
         cfg = _with_features(cfg, system, features, self._last).check()
         if not self._batched:
-            return self._jit(system, plant0, keys, cfg=cfg)
+            return executables.call(f"phalanx.sim.{self.__name__}", self._jit,
+                                    (system, plant0, keys), {"cfg": cfg})
         if (batch.lanes_supported(cfg.features, cfg)
                 and np.shape(plant0)[0] >= batch.LANES_MIN_BATCH):
             out = self._lanes(system, plant0, keys, cfg)

@@ -1,0 +1,91 @@
+"""The executable store (phalanx.sim._fast.executables): a single run's compiled program
+found on disk before tracing gives the run compiled the usual way, bit for bit; a key
+changes with what changes the program; structures it cannot describe are not stored."""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from phalanx.config.scenario import build, load_scenario, scenario_from_dict
+from phalanx.sim import simulate_jit
+from phalanx.sim._fast import executables
+from phalanx.sim._fast.executables import Store
+
+EXAMPLE1 = "src/phalanx/paper_examples/example1.toml"
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = executables.configure_executable_store(tmp_path / "exe")
+    yield s
+    executables.configure_executable_store(None)
+
+
+def _built(duration=2.0, **sim):
+    s = load_scenario(EXAMPLE1)
+    d = s.model_dump(mode="json", exclude_none=True)
+    d["simulation"].update(duration=duration, **sim)
+    return build(scenario_from_dict(d))
+
+
+def test_a_stored_run_is_the_compiled_run(store, tmp_path):
+    b = _built()
+    plain = simulate_jit(b.system, b.plant0, b.key, b.cfg)  # before: the usual jit path
+    first = simulate_jit(b.system, b.plant0, b.key, b.cfg)  # compiles and stores
+    files = list((tmp_path / "exe").glob("*.exe"))
+    assert len(files) == 1
+    again = Store(tmp_path / "exe")  # a new process's store: loads the file
+    executables._STORE = again
+    loaded = simulate_jit(b.system, b.plant0, b.key, b.cfg)
+    assert len(again._loaded) == 1
+    for a, c, d in zip(jax.tree.leaves(plain), jax.tree.leaves(first), jax.tree.leaves(loaded),
+                       strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(d))
+    # a damaged file is compiled again and replaced, with the same result
+    files[0].write_bytes(b"not an executable")
+    executables._STORE = Store(tmp_path / "exe")
+    redone = simulate_jit(b.system, b.plant0, b.key, b.cfg)
+    np.testing.assert_array_equal(np.asarray(redone.plant), np.asarray(plain.plant))
+    assert files[0].stat().st_size > 1000
+
+
+def test_the_key_follows_what_changes_the_program(tmp_path):
+    s = Store(tmp_path)
+    b = _built()
+    base = s.key("simulate", (b.system, b.plant0, b.key), {"cfg": b.cfg})
+    assert base is not None
+    assert base == s.key("simulate", (b.system, b.plant0, b.key), {"cfg": b.cfg})
+    # other numbers of the same shapes: the same program
+    moved = b.plant0 + 1.0
+    assert s.key("simulate", (b.system, moved, b.key), {"cfg": b.cfg}) == base
+    # another step count, dtype, robot count or program name: another key
+    assert s.key("simulate", (b.system, b.plant0, b.key),
+                 {"cfg": b.cfg._replace(n_records=b.cfg.n_records + 1)}) != base
+    assert s.key("simulate", (b.system, b.plant0.astype(jnp.float32), b.key),
+                 {"cfg": b.cfg}) != base
+    assert s.key("simulate", (b.system, b.plant0[:5], b.key), {"cfg": b.cfg}) != base
+    assert s.key("run", (b.system, b.plant0, b.key), {"cfg": b.cfg}) != base
+    # static data compared by value: a NumPy array in a static argument by its bytes
+    a = np.arange(3.0)
+    k1 = s.key("f", (b.plant0,), {"table": a})
+    assert k1 == s.key("f", (b.plant0,), {"table": a.copy()})
+    assert k1 != s.key("f", (b.plant0,), {"table": a + 1e-12})
+
+
+class Mine(NamedTuple):
+    """A structure from outside phalanx: the key cannot see its code."""
+
+    x: jax.Array
+
+
+def test_foreign_structures_are_not_stored(tmp_path, store):
+    assert Store(tmp_path).key("f", (Mine(jnp.ones(2)),), {}) is None
+    assert Store(tmp_path).key("f", (jnp.ones(2),), {"law": lambda x: x}) is None
+    f = jax.jit(lambda m: m.x * 2)
+    out = executables.call("f", f, (Mine(jnp.ones(2)),))
+    np.testing.assert_array_equal(np.asarray(out), [2.0, 2.0])
+    assert not list((tmp_path / "exe").glob("*.exe"))
