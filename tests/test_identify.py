@@ -78,6 +78,34 @@ def test_a_wheel_held_by_the_controllers_own_limit_is_not_saturation():
     assert ident.max_wheel_speed is None
     assert ident.m.value == pytest.approx(M_TRUE, rel=1e-9)
     assert ident.J.value == pytest.approx(J_TRUE, rel=1e-9)
+    # nor with noisy velocities (2 mm/s, 0.01 rad/s)
+    t, v, w, u = data(res)
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        noisy = identify(t, v + 0.002 * rng.standard_normal(v.shape),
+                         w + 0.01 * rng.standard_normal(w.shape), u, preset="turtlebot3_burger")
+        assert noisy.max_wheel_speed is None, seed
+
+
+@pytest.mark.parametrize("noise_v, noise_w", [(0.002, 0.01), (0.005, 0.03)])
+def test_saturation_shows_through_velocity_noise(saturating, noise_v, noise_w):
+    """Wheels at the motors' no-load speed, velocities noisy: a single interval's shortfall
+    (median 0.03 rad/s here) is hidden in the noise (0.07-0.2 rad/s per wheel), the largest
+    speed seen lies a few noise levels above the limit; the band's mean shortfall still shows
+    the limit in every draw, and leaving its intervals out keeps m and J unbiased (with them
+    kept J came out 2 % high)."""
+    t, v, w, u = data(saturating)
+    draws, errors = 40, []
+    for seed in range(draws):
+        rng = np.random.default_rng(seed)
+        ident = identify(t, v + noise_v * rng.standard_normal(v.shape),
+                         w + noise_w * rng.standard_normal(w.shape), u,
+                         preset="turtlebot3_burger")
+        assert ident.max_wheel_speed == pytest.approx(0.22 / 0.033, rel=0.005), seed
+        errors.append((ident.m.value / M_TRUE - 1, ident.J.value / J_TRUE - 1))
+    errors = np.asarray(errors)
+    mean, se = errors.mean(0), errors.std(0, ddof=1) / math.sqrt(draws)
+    assert np.all(np.abs(mean) < 3 * se), (mean, se)
 
 
 def test_noisy_velocities_unbiased_and_the_intervals_cover_the_truth(within_limits):

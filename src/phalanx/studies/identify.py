@@ -33,6 +33,14 @@ limit follows (9) and does not count). With at least 2 % of the intervals satura
 limit estimate is that largest |w| [rad/s], and the intervals touching 90 % of it are left
 out of the fit.
 
+Noisy velocities: the first fit's residuals give the wheel-speed noise s (a velocity change
+carries two samples' noise: s_v = RMS residual / sqrt 2, s = hypot(s_v, W s_omega / 2) / R).
+Where 6 s exceeds the 1 % band, one interval's shortfall is hidden in the noise and the
+largest |w| seen lies a few s above the limit: the band is then the 6 s below the largest
+|w|, saturation shows when the faster wheel's mean shortfall over the band's intervals has a
+t statistic above 4 (at least 10 intervals), the band's share of the intervals is reported
+as at the limit, and the limit estimate is the median |w| of the band.
+
 The identified values are written as a scenario file (:func:`write_preset`) whose
 ``[robots]`` table has the base preset (its wheel geometry and limits) and the fitted
 ``m`` and ``J``: what scenarios use (``examples/robots/*.toml`` are written the same way).
@@ -52,6 +60,8 @@ SATURATION_SHARE = 0.02
 SATURATION_BAND = 0.01
 EXCLUDE_BAND = 0.1
 SHORTFALL = 1e-4
+NOISE_BAND = 6.0
+SHORTFALL_T = 4.0
 MAX_RESIDUAL = 0.8
 
 
@@ -115,6 +125,11 @@ def _inverse_fit(x: np.ndarray, y: np.ndarray, level: float) -> Fit:
     rms_y = math.sqrt(float(y @ y) / K)
     return Fit(value, low, high, level, int(K), math.sqrt(float(r @ r) / K) / rms_y
                if rms_y > 0 else math.nan)
+
+
+def _rms(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return math.sqrt(float(np.mean(x * x))) if x.size else 0.0
 
 
 def wheel_speeds(v: np.ndarray, w: np.ndarray, R: float, W: float) -> tuple[np.ndarray,
@@ -191,9 +206,27 @@ def identify(t, v, omega, u, *, preset: str = "paper", integration: str = "held"
             pv, pw = v[:-1] + IF / rough_m, omega[:-1] + IT / rough_J
             pR, pL = wheel_speeds(pv, pw, R, W)
             excess = np.maximum(np.abs(pR) - np.abs(wR[1:]), np.abs(pL) - np.abs(wL[1:]))
-            near = wheel[:-1] >= (1 - SATURATION_BAND) * top
-            sat = near & (excess > SHORTFALL * top)
-            share = float(np.mean(sat))
+            # the wheel-speed noise, from the rough fit's residuals: a velocity change
+            # carries the noise of two samples
+            sv = _rms(dv[low] - IF[low] / rough_m) / math.sqrt(2.0)
+            sw = _rms(dw[low] - IT[low] / rough_J) / math.sqrt(2.0)
+            s_wheel = math.hypot(sv, 0.5 * W * sw) / R
+            if NOISE_BAND * s_wheel <= SATURATION_BAND * top:  # (nearly) noise-free records
+                near = wheel[:-1] >= (1 - SATURATION_BAND) * top
+                sat = near & (excess > SHORTFALL * top)
+                share = float(np.mean(sat))
+            else:
+                # the largest speed seen lies a few noise levels above the limit, and one
+                # interval's shortfall is hidden in the noise: the faster wheel's mean
+                # shortfall over the band must stand out of it (a t statistic)
+                near = wheel[:-1] >= top - NOISE_BAND * s_wheel
+                fast = np.abs(wR[:-1]) >= np.abs(wL[:-1])
+                short = np.where(fast, np.abs(pR) - np.abs(wR[1:]), np.abs(pL) - np.abs(wL[1:]))
+                e = short[near]
+                t_stat = (float(np.mean(e)) / (float(np.std(e, ddof=1)) / math.sqrt(e.size))
+                          if e.size >= 10 and np.std(e) > 0 else 0.0)
+                share = float(np.mean(near)) if t_stat > SHORTFALL_T else 0.0
+                top = float(np.median(wheel[:-1][near])) if share else top
             if share >= SATURATION_SHARE:
                 w_max = top
                 # the intervals near the limit follow the motors' envelope, not (9)
