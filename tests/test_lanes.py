@@ -225,3 +225,28 @@ def test_simulate_batch_falls_back_where_lanes_cannot_run(monkeypatch):
     ref = sim.simulate_batch(sb, pb, keys, cfg._replace(lanes=False))
     np.testing.assert_array_equal(np.asarray(out.plant), np.asarray(ref.plant))
     assert np.all(np.asarray(out.status) == sim.STATUS_OK)
+
+
+def test_adaptive_batches_run_with_vmap(monkeypatch):
+    """The adaptive controller's class declines lanes (slower there, bench/README.md): a
+    batch of Example II, bare or behind the safety filter, never reaches the lanes path and
+    gives the vmap path's result."""
+    from phalanx.controllers.safe import SafeController
+
+    built = build(load_scenario(os.path.join(EXAMPLES, "example2.toml")))
+    assert not sim_batch.prefers_lanes(built.system.controller)
+    assert not sim_batch.prefers_lanes(SafeController(built.system.controller, None, 0.01))
+    assert sim_batch.prefers_lanes(_example1_batch(2)[0].controller)
+    B = sim.LANES_MIN_BATCH
+    sb = jax.tree.map(lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)), built.system)
+    pb = jnp.asarray(np.asarray(built.plant0)[None].repeat(B, 0))
+    keys = jax.random.split(jax.random.PRNGKey(0), B)
+    cfg = sim.SimConfig(dt=0.01, n_records=5, record_every=10)
+
+    def no_lanes(*a, **k):
+        raise AssertionError("the lanes path ran")
+
+    monkeypatch.setattr(sim_batch, "lanes_call", no_lanes)
+    out = sim.simulate_batch(sb, pb, keys, cfg)
+    ref = sim.simulate_batch(sb, pb, keys, cfg._replace(lanes=False))
+    np.testing.assert_array_equal(np.asarray(out.plant), np.asarray(ref.plant))

@@ -77,7 +77,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -424,6 +424,10 @@ class AdaptiveFuzzy:
     saturation: Actuators | None = None
     anti_windup_rate: Array | None = None
     saturation_aware: bool = False
+    #: batches of this controller run with vmap, not on the lanes layout of
+    #: :mod:`phalanx.sim.batch`: lanes measured 0.86x at 64 members and 0.46x at 256 on
+    #: Example II (bench/README.md)
+    lanes: ClassVar[bool] = False
 
     @property
     def g_start(self) -> str:

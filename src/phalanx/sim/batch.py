@@ -37,11 +37,22 @@ def simulate_vmap(system: System, plant0: Array, keys: Array, cfg: SimConfig) ->
     return jax.vmap(lambda s, p, k: loop.simulate(s, p, k, cfg))(system, plant0, keys)
 
 
-def lanes_supported(features: Features, cfg: SimConfig) -> bool:
+def lanes_supported(features: Features, cfg: SimConfig, controller=None) -> bool:
     """Whether a batch with these features can run on lanes: random inputs that can be
-    drawn ahead (noise with the known Sensing, random disturbances) or none; on CPU."""
+    drawn ahead (noise with the known Sensing, random disturbances) or none; on CPU; and a
+    controller that runs faster there (:func:`prefers_lanes`)."""
     return (cfg.lanes and (not features.noise or features.noise_draws)
-            and jax.default_backend() == "cpu")
+            and jax.default_backend() == "cpu" and prefers_lanes(controller))
+
+
+def prefers_lanes(controller) -> bool:
+    """False for a controller whose class says ``lanes = False`` (it, or the controller it
+    wraps as ``inner``, measured slower on lanes than with vmap); True otherwise."""
+    while controller is not None:
+        if getattr(type(controller), "lanes", True) is False:
+            return False
+        controller = getattr(controller, "inner", None)
+    return True
 
 
 def lane_flags(system: System) -> tuple[bool, ...] | None:

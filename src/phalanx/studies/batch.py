@@ -208,8 +208,10 @@ def _lanes_executable(stacked: StackedRuns, cfg, features):
     from phalanx.sim import batch as sim_batch
     from phalanx.sim._fast import lanes
 
-    if (features is None or not sim_batch.lanes_supported(features, cfg)
-            or stacked.plant0.shape[0] < sim_batch.LANES_MIN_BATCH):
+    if features is None or stacked.plant0.shape[0] < sim_batch.LANES_MIN_BATCH:
+        return None
+    controller = jax.tree.unflatten(stacked.treedef, stacked.leaves).controller
+    if not sim_batch.lanes_supported(features, cfg, controller):
         return None
     flags = tuple(True for _ in stacked.leaves)
     treedef = stacked.treedef
