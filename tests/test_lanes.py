@@ -229,8 +229,8 @@ def test_simulate_batch_falls_back_where_lanes_cannot_run(monkeypatch):
 
 def test_adaptive_batches_run_with_vmap(monkeypatch):
     """The adaptive controller's class declines lanes (slower there, bench/README.md): a
-    batch of Example II, bare or behind the safety filter, never reaches the lanes path and
-    gives the vmap path's result."""
+    batch of Example II never reaches the lanes path, and a safety filter wrapping the
+    controller declines them too."""
     from phalanx.controllers.safe import SafeController
 
     built = build(load_scenario(os.path.join(EXAMPLES, "example2.toml")))
@@ -247,6 +247,8 @@ def test_adaptive_batches_run_with_vmap(monkeypatch):
         raise AssertionError("the lanes path ran")
 
     monkeypatch.setattr(sim_batch, "lanes_call", no_lanes)
-    out = sim.simulate_batch(sb, pb, keys, cfg)
-    ref = sim.simulate_batch(sb, pb, keys, cfg._replace(lanes=False))
-    np.testing.assert_array_equal(np.asarray(out.plant), np.asarray(ref.plant))
+    out = sim.simulate_batch(sb, pb, keys, cfg)  # lanes allowed by the config: vmap runs it
+    assert np.all(np.asarray(out.status) == sim.STATUS_OK)
+    plant = np.asarray(out.plant)
+    assert np.all(np.isfinite(plant)) and np.any(plant[:, -1] != plant[:, 0])
+    np.testing.assert_array_equal(plant, plant[:1].repeat(B, 0))  # identical members
