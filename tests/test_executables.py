@@ -85,6 +85,24 @@ class Mine(NamedTuple):
 def test_foreign_structures_are_not_stored(tmp_path, store):
     assert Store(tmp_path).key("f", (Mine(jnp.ones(2)),), {}) is None
     assert Store(tmp_path).key("f", (jnp.ones(2),), {"law": lambda x: x}) is None
+    # phalanx's own functions count by name only when the name fixes them: not a closure,
+    # a nested function or a bound method (their captured values are not in the name)
+    from phalanx.model.formations import regular_polygon
+    from phalanx.sim import loop
+
+    assert Store(tmp_path).key("f", (jnp.ones(2),), {"law": regular_polygon}) is not None
+    assert Store(tmp_path).key("f", (jnp.ones(2),), {"law": loop.simulate}) is not None
+    b = _built()
+    assert Store(tmp_path).key("f", (jnp.ones(2),), {"law": b.system.formation.potential}) is None
+
+    def scaled(k):
+        def law(x):
+            return k * x
+        return law
+
+    law = scaled(2.0)
+    law.__module__ = "phalanx.model.formations"  # as if phalanx had made the closure
+    assert Store(tmp_path).key("f", (jnp.ones(2),), {"law": law}) is None
     f = jax.jit(lambda m: m.x * 2)
     out = executables.call("f", f, (Mine(jnp.ones(2)),))
     np.testing.assert_array_equal(np.asarray(out), [2.0, 2.0])

@@ -91,9 +91,21 @@ def _canon(x) -> str:
         fields = ",".join(f"{f.name}={_canon(getattr(x, f.name))}"
                           for f in dataclasses.fields(x))
         return f"dc:{type(x).__module__}.{type(x).__qualname__}({fields})"
-    if callable(x) and getattr(x, "__module__", None) and _own_module(x.__module__):
-        return f"fn:{x.__module__}.{getattr(x, '__qualname__', repr(x))}"
+    if _plain_function(x):
+        return f"fn:{x.__module__}.{x.__qualname__}"
     raise _Foreign(type(x))
+
+
+def _plain_function(x) -> bool:
+    """A module-level function of phalanx, NumPy or JAX: named by its module and qualified
+    name, which with the sources' hash fix its code. Closures, lambdas, nested functions and
+    bound methods carry values that name does not show, so they do not count."""
+    module, qualname = getattr(x, "__module__", None), getattr(x, "__qualname__", None)
+    if not (callable(x) and module and qualname and _own_module(module)):
+        return False
+    if "<" in qualname or getattr(x, "__closure__", None) or hasattr(x, "__self__"):
+        return False
+    return True
 
 
 def _own_module(module: str) -> bool:
