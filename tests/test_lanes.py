@@ -227,28 +227,38 @@ def test_simulate_batch_falls_back_where_lanes_cannot_run(monkeypatch):
     assert np.all(np.asarray(out.status) == sim.STATUS_OK)
 
 
-def test_adaptive_batches_run_with_vmap(monkeypatch):
-    """The adaptive controller's class declines lanes (slower there, bench/README.md): a
-    batch of Example II never reaches the lanes path, and a safety filter wrapping the
-    controller declines them too."""
+def test_adaptive_batches_run_on_lanes_in_chunks(monkeypatch):
+    """The adaptive controller's class holds its lanes programs to 64 members (its state
+    outgrows the caches beyond, bench/README.md), also through a safety filter; a batch
+    larger than a controller's chunk runs chunk by chunk with one compiled program, the last
+    chunk padded, and equals the vmap batch to round-off."""
     from phalanx.controllers.safe import SafeController
 
     built = build(load_scenario(os.path.join(EXAMPLES, "example2.toml")))
-    assert not sim_batch.prefers_lanes(built.system.controller)
-    assert not sim_batch.prefers_lanes(SafeController(built.system.controller, None, 0.01))
-    assert sim_batch.prefers_lanes(_example1_batch(2)[0].controller)
-    B = sim.LANES_MIN_BATCH
-    sb = jax.tree.map(lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)), built.system)
-    pb = jnp.asarray(np.asarray(built.plant0)[None].repeat(B, 0))
-    keys = jax.random.split(jax.random.PRNGKey(0), B)
-    cfg = sim.SimConfig(dt=0.01, n_records=5, record_every=10)
+    ctrl = built.system.controller
+    assert sim_batch.prefers_lanes(ctrl) and sim_batch.lanes_chunk(ctrl) == 64
+    assert sim_batch.lanes_chunk(SafeController(ctrl, None, 0.01)) == 64
+    assert sim_batch.chunk_sizes(64, 64) == (1, 64)
+    assert sim_batch.chunk_sizes(65, 64) == (2, 64)
+    assert sim_batch.chunk_sizes(10, None) == (1, 10)
 
-    def no_lanes(*a, **k):
-        raise AssertionError("the lanes path ran")
+    sb, pb = _example1_batch(10)
+    monkeypatch.setattr(type(sb.controller), "lanes_chunk", 4, raising=False)
+    assert sim_batch.lanes_chunk(sb.controller) == 4
+    calls = []
+    inner = sim_batch._lanes_jit
 
-    monkeypatch.setattr(sim_batch, "lanes_call", no_lanes)
-    out = sim.simulate_batch(sb, pb, keys, cfg)  # lanes allowed by the config: vmap runs it
-    assert np.all(np.asarray(out.status) == sim.STATUS_OK)
-    plant = np.asarray(out.plant)
-    assert np.all(np.isfinite(plant)) and np.any(plant[:, -1] != plant[:, 0])
-    np.testing.assert_array_equal(plant, plant[:1].repeat(B, 0))  # identical members
+    def counted(leaves, tree, plant0, keys, **kw):
+        calls.append(plant0.shape[0])
+        return inner(leaves, tree, plant0, keys, **kw)
+
+    monkeypatch.setattr(sim_batch, "_lanes_jit", counted)
+    cfg = sim.SimConfig(dt=0.005, n_records=8, record_every=25)
+    got, want = _both(sb, pb, cfg)
+    assert calls == [4, 4, 4]  # 10 members: chunks of 4, the last padded with member 9
+    for name in ("plant", "u_cmd", "potential", "status", "n_valid", "t_fail"):
+        g, w = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
+        assert g.shape == w.shape, name
+        np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-11, err_msg=name)
+    pot = np.asarray(got.potential)
+    assert np.all(pot[:, -1] < 0.5 * pot[:, 0])  # the runs did something

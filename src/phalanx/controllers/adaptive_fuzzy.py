@@ -424,10 +424,11 @@ class AdaptiveFuzzy:
     saturation: Actuators | None = None
     anti_windup_rate: Array | None = None
     saturation_aware: bool = False
-    #: batches of this controller run with vmap, not on the lanes layout of
-    #: :mod:`phalanx.sim.batch`: lanes measured 0.86x at 64 members and 0.46x at 256 on
-    #: Example II (bench/README.md)
-    lanes: ClassVar[bool] = False
+    #: batches of this controller run on lanes (:mod:`phalanx.sim.batch`) 64 members at a
+    #: time: its state per robot (the fuzzy parameters) makes the arrays of more members
+    #: outgrow the caches (Example II on lanes: 1.3x vmap at 64 members, 0.6-0.9x at 256;
+    #: bench/README.md)
+    lanes_chunk: ClassVar[int] = 64
 
     @property
     def g_start(self) -> str:

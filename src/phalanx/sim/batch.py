@@ -55,6 +55,20 @@ def prefers_lanes(controller) -> bool:
     return True
 
 
+def lanes_chunk(controller) -> int | None:
+    """The most members one lanes program holds for this controller: the smallest
+    ``lanes_chunk`` its class (or a controller it wraps as ``inner``) declares, None for no
+    limit. A larger batch runs on lanes a chunk at a time (:func:`lanes_call`): with a
+    large controller state, the arrays of more members stop fitting the CPU's caches."""
+    chunk = None
+    while controller is not None:
+        c = getattr(type(controller), "lanes_chunk", None)
+        if c is not None:
+            chunk = int(c) if chunk is None else min(chunk, int(c))
+        controller = getattr(controller, "inner", None)
+    return chunk
+
+
 def lane_flags(system: System) -> tuple[bool, ...] | None:
     """Per leaf of a batched System: does it differ between members? None if traced."""
     flags = []
@@ -145,12 +159,15 @@ def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
         lambda c: step_recorded(c, None if not random else jax.tree.map(
             lambda x: x[0], draw(c, 1)))[1], carry)
     bufs = jax.tree.map(lambda s: jnp.zeros((n_rec + 1,) + s.shape, s.dtype), rec_shapes)
+    # the final state's record after the loop, not as its last trip (record_loop's
+    # ``final``): XLA compiles this loop into one function, and with the record periods'
+    # steps inside a conditional, each step ran 1.4x slower (Example II, bench/README.md)
     carry, bufs = loop.record_loop(cfg, n_rec, carry, bufs, step_recorded,
                                    lambda c, dr: step_recorded(c, dr)[0],
-                                   draw if random else None, final=not random)
-    if random:  # the final state's record
-        _, rec = step_recorded(carry, jax.tree.map(lambda x: x[0], draw(carry, 1)))
-        bufs = jax.tree.map(lambda b, r: b.at[n_rec].set(r), bufs, rec)
+                                   draw if random else None)
+    _, rec = step_recorded(carry, None if not random else jax.tree.map(
+        lambda x: x[0], draw(carry, 1)))
+    bufs = jax.tree.map(lambda b, r: b.at[n_rec].set(r), bufs, rec)
     t = jnp.broadcast_to(bufs[0], (B,) + bufs[0].shape)
     bufs = (t,) + jax.tree.map(from_lanes, bufs[1:])  # (B, R, ...)
     carry = carry._replace(cstate=jax.tree.map(from_lanes, carry.cstate))
@@ -162,16 +179,55 @@ def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
 _lanes_jit = jax.jit(simulate_lanes, static_argnames=("tree", "cfg", "features", "flags"))
 
 
+def chunk_sizes(B: int, chunk: int | None) -> tuple[int, int]:
+    """(pieces, members per piece) for a batch of B run at most ``chunk`` members at a
+    time: pieces of ``chunk`` members, the last padded with copies of the last member, so
+    that one compiled program runs every batch larger than ``chunk``."""
+    if chunk is None or B <= chunk:
+        return 1, B
+    return -(-B // chunk), chunk
+
+
+def run_in_chunks(fn, batched, B: int, chunk: int | None):
+    """``fn(*pieces)`` over the members in :func:`chunk_sizes` pieces, outputs joined.
+
+    batched: a tuple of trees whose leaves carry a leading batch axis B (None leaves pass
+    as they are); fn returns a tree of arrays with a leading axis of the piece's size.
+    """
+    n, size = chunk_sizes(B, chunk)
+    if n == 1:
+        return fn(*batched)
+
+    def piece(x, a):
+        if x is None or np.ndim(x) == 0:
+            return x
+        x = x[a:a + size]
+        short = size - x.shape[0]
+        return x if not short else jnp.concatenate([x, jnp.repeat(x[-1:], short, axis=0)])
+
+    outs = [fn(*jax.tree.map(lambda x, a=a: piece(x, a), batched)) for a in range(0, B, size)]
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:B], *outs)
+
+
 def lanes_call(system: System, plant0, keys, cfg: SimConfig, features: Features, flags):
     """:func:`simulate_lanes` compiled, split over the CPU devices when there are several
-    (each device runs its share of the members on its own lanes). Raises
+    (each device runs its share of the members on its own lanes), at most
+    :func:`lanes_chunk` members at a time for the system's controller. Raises
     :class:`~phalanx.sim._fast.lanes.NotLaneable` where the step has no lanes rule."""
-    devices = jax.devices()
+    leaves, tree = jax.tree.flatten(system)
     B = int(np.shape(plant0)[0])
-    if len(devices) < 2 or B % len(devices):
-        leaves, tree = jax.tree.flatten(system)
-        return _lanes_jit(leaves, tree, plant0, keys, cfg=cfg, features=features, flags=flags)
-    return _lanes_sharded(cfg, features, flags, len(devices))(system, plant0, keys)
+    batched = [x for x, f in zip(leaves, flags, strict=True) if f]
+
+    def one(b_leaves, p, k):
+        it = iter(b_leaves)
+        lv = [next(it) if f else x for x, f in zip(leaves, flags, strict=True)]
+        devices = jax.devices()
+        if len(devices) < 2 or p.shape[0] % len(devices):
+            return _lanes_jit(lv, tree, p, k, cfg=cfg, features=features, flags=flags)
+        return _lanes_sharded(cfg, features, flags, len(devices))(
+            jax.tree.unflatten(tree, lv), p, k)
+
+    return run_in_chunks(one, (batched, plant0, keys), B, lanes_chunk(system.controller))
 
 
 @functools.lru_cache(maxsize=64)

@@ -35,6 +35,7 @@ float64 scenarios, as :func:`phalanx.run` does.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -215,16 +216,32 @@ def _lanes_executable(stacked: StackedRuns, cfg, features):
         return None
     flags = tuple(True for _ in stacked.leaves)
     treedef = stacked.treedef
+    chunk = sim_batch.lanes_chunk(controller)
+
+    B = stacked.plant0.shape[0]
+    size = sim_batch.chunk_sizes(B, chunk)[1]
 
     def fn(leaves, plant0, keys):
         return sim_batch.simulate_lanes(leaves, treedef, plant0, keys, cfg, features, flags)
 
+    def piece(x):
+        return jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype)
+
     try:
-        exe = jax.jit(fn).lower(stacked.leaves, stacked.plant0, stacked.keys).compile()
+        exe = jax.jit(fn).lower(*jax.tree.map(piece, (stacked.leaves, stacked.plant0,
+                                                       stacked.keys))).compile()
     except lanes.NotLaneable:
         return None
     _STATS["lanes"] += 1
-    return exe
+    if size == B:
+        return exe
+    return functools.partial(_run_chunked, exe, B, chunk)
+
+
+def _run_chunked(exe, B, chunk, leaves, plant0, keys):
+    from phalanx.sim import batch as sim_batch
+
+    return sim_batch.run_in_chunks(exe, (leaves, plant0, keys), B, chunk)
 
 
 def compiled_batch(stacked: StackedRuns, cfg, features=None):
