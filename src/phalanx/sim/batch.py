@@ -161,7 +161,7 @@ def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
     bufs = jax.tree.map(lambda s: jnp.zeros((n_rec + 1,) + s.shape, s.dtype), rec_shapes)
     # the final state's record after the loop, not as its last trip (record_loop's
     # ``final``): XLA compiles this loop into one function, and with the record periods'
-    # steps inside a conditional, each step ran 1.4x slower (Example II, bench/README.md)
+    # steps inside a conditional, each step ran 1.3x slower (Example II, bench/README.md)
     carry, bufs = loop.record_loop(cfg, n_rec, carry, bufs, step_recorded,
                                    lambda c, dr: step_recorded(c, dr)[0],
                                    draw if random else None)
