@@ -241,6 +241,10 @@ def test_adaptive_batches_run_on_lanes_in_chunks(monkeypatch):
     assert sim_batch.chunk_sizes(64, 64) == (1, 64)
     assert sim_batch.chunk_sizes(65, 64) == (2, 64)
     assert sim_batch.chunk_sizes(10, None) == (1, 10)
+    # where the lanes loop records the final state: after the loop for the adaptive
+    # controller, as the last trip for Example I's (each measured faster, bench/README.md)
+    assert sim_batch.final_after_loop(ctrl)
+    assert not sim_batch.final_after_loop(_example1_batch(2)[0].controller)
 
     sb, pb = _example1_batch(10)
     monkeypatch.setattr(type(sb.controller), "lanes_chunk", 4, raising=False)
@@ -256,6 +260,7 @@ def test_adaptive_batches_run_on_lanes_in_chunks(monkeypatch):
     cfg = sim.SimConfig(dt=0.005, n_records=8, record_every=25)
     got, want = _both(sb, pb, cfg)
     assert calls == [4, 4, 4]  # 10 members: chunks of 4, the last padded with member 9
+    assert sim_batch.final_after_loop(sb.controller)  # this path records after the loop
     for name in ("plant", "u_cmd", "potential", "status", "n_valid", "t_fail"):
         g, w = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
         assert g.shape == w.shape, name

@@ -82,7 +82,8 @@ def lane_flags(system: System) -> tuple[bool, ...] | None:
 
 
 def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
-                   features: Features, flags: tuple[bool, ...]) -> Trajectory:
+                   features: Features, flags: tuple[bool, ...],
+                   final_after: bool = False) -> Trajectory:
     """A batch run with the members on the minor axis of every array.
 
     Parameters
@@ -93,6 +94,8 @@ def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
     plant0 : (B, N, 5) initial states.
     keys : (B, ...) one PRNG key per member.
     cfg, features : static settings and the loop's features.
+    final_after : record the final state after the time loop rather than as its last trip
+        (:func:`final_after_loop`; runs with random inputs always record it after).
 
     Returns
     -------
@@ -159,15 +162,14 @@ def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
         lambda c: step_recorded(c, None if not random else jax.tree.map(
             lambda x: x[0], draw(c, 1)))[1], carry)
     bufs = jax.tree.map(lambda s: jnp.zeros((n_rec + 1,) + s.shape, s.dtype), rec_shapes)
-    # the final state's record after the loop, not as its last trip (record_loop's
-    # ``final``): XLA compiles this loop into one function, and with the record periods'
-    # steps inside a conditional, each step ran 1.3x slower (Example II, bench/README.md)
+    after = final_after or random
     carry, bufs = loop.record_loop(cfg, n_rec, carry, bufs, step_recorded,
                                    lambda c, dr: step_recorded(c, dr)[0],
-                                   draw if random else None)
-    _, rec = step_recorded(carry, None if not random else jax.tree.map(
-        lambda x: x[0], draw(carry, 1)))
-    bufs = jax.tree.map(lambda b, r: b.at[n_rec].set(r), bufs, rec)
+                                   draw if random else None, final=not after)
+    if after:  # the final state's record
+        _, rec = step_recorded(carry, None if not random else jax.tree.map(
+            lambda x: x[0], draw(carry, 1)))
+        bufs = jax.tree.map(lambda b, r: b.at[n_rec].set(r), bufs, rec)
     t = jnp.broadcast_to(bufs[0], (B,) + bufs[0].shape)
     bufs = (t,) + jax.tree.map(from_lanes, bufs[1:])  # (B, R, ...)
     carry = carry._replace(cstate=jax.tree.map(from_lanes, carry.cstate))
@@ -176,7 +178,22 @@ def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
     return loop.trajectory(bufs, carry, features, pot)
 
 
-_lanes_jit = jax.jit(simulate_lanes, static_argnames=("tree", "cfg", "features", "flags"))
+_lanes_jit = jax.jit(simulate_lanes,
+                     static_argnames=("tree", "cfg", "features", "flags", "final_after"))
+
+
+def final_after_loop(controller) -> bool:
+    """Where the lanes loop of this controller records the final state: after the time
+    loop (True) or as its last trip (False), as measured faster.
+
+    XLA:CPU compiles the whole loop nest into one function, and the code around the inner
+    loop changes the speed of every step: with the record periods' steps inside the
+    conditional of a last trip, Example II's steps ran 1.3x slower than with the final
+    record after the loop, while Example I's (feedback linearization) ran 1.15-1.45x
+    faster (bench/README.md). Controllers that hold their lanes programs to a chunk
+    (:func:`lanes_chunk`: a large state per robot, as the adaptive one) record after.
+    """
+    return lanes_chunk(controller) is not None
 
 
 def chunk_sizes(B: int, chunk: int | None) -> tuple[int, int]:
@@ -217,21 +234,24 @@ def lanes_call(system: System, plant0, keys, cfg: SimConfig, features: Features,
     leaves, tree = jax.tree.flatten(system)
     B = int(np.shape(plant0)[0])
     batched = [x for x, f in zip(leaves, flags, strict=True) if f]
+    after = final_after_loop(system.controller)
 
     def one(b_leaves, p, k):
         it = iter(b_leaves)
         lv = [next(it) if f else x for x, f in zip(leaves, flags, strict=True)]
         devices = jax.devices()
         if len(devices) < 2 or p.shape[0] % len(devices):
-            return _lanes_jit(lv, tree, p, k, cfg=cfg, features=features, flags=flags)
-        return _lanes_sharded(cfg, features, flags, len(devices))(
+            return _lanes_jit(lv, tree, p, k, cfg=cfg, features=features, flags=flags,
+                              final_after=after)
+        return _lanes_sharded(cfg, features, flags, len(devices), after)(
             jax.tree.unflatten(tree, lv), p, k)
 
     return run_in_chunks(one, (batched, plant0, keys), B, lanes_chunk(system.controller))
 
 
 @functools.lru_cache(maxsize=64)
-def _lanes_sharded(cfg: SimConfig, features: Features, flags, n_devices: int):
+def _lanes_sharded(cfg: SimConfig, features: Features, flags, n_devices: int,
+                   final_after: bool = False):
     """The lanes simulator with the batch split over the first n CPU devices (shard_map)."""
     from jax.sharding import Mesh, PartitionSpec
 
@@ -244,7 +264,7 @@ def _lanes_sharded(cfg: SimConfig, features: Features, flags, n_devices: int):
 
         def part(s, p, k):
             leaves, tr = jax.tree.flatten(s)
-            return simulate_lanes(leaves, tr, p, k, cfg, features, flags)
+            return simulate_lanes(leaves, tr, p, k, cfg, features, flags, final_after)
 
         inner = jax.shard_map(
             part, mesh=mesh, in_specs=(spec, PartitionSpec("batch"), PartitionSpec("batch")),

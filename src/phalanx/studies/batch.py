@@ -221,8 +221,11 @@ def _lanes_executable(stacked: StackedRuns, cfg, features):
     B = stacked.plant0.shape[0]
     size = sim_batch.chunk_sizes(B, chunk)[1]
 
+    after = sim_batch.final_after_loop(controller)
+
     def fn(leaves, plant0, keys):
-        return sim_batch.simulate_lanes(leaves, treedef, plant0, keys, cfg, features, flags)
+        return sim_batch.simulate_lanes(leaves, treedef, plant0, keys, cfg, features, flags,
+                                        after)
 
     def piece(x):
         return jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype)
