@@ -88,9 +88,40 @@ def test_lane_eval_matches_vmap():
                                    atol=1e-13)
 
 
+def _scanning_fn(a, m, k):
+    """Loops lanes evaluates as a scan: a carry that starts shared and becomes per member,
+    one that stays shared, batched xs and ys, a reversed scan, a fori_loop."""
+    def body(c, x):
+        acc, shared, i = c
+        acc = acc * 0.9 + jnp.sin(x) * k + m @ acc
+        return (acc, shared * 1.5, i + 1), (acc[0] + x[1], shared)
+
+    (acc, shared, i), (ys, ss) = jax.lax.scan(body, (jnp.zeros(k.shape), jnp.ones(()), 0),
+                                              a.T, reverse=True)
+    f = jax.lax.fori_loop(0, 4, lambda j, v: jnp.cos(v) + j * k, acc)
+    return acc, shared, i, ys, ss, f
+
+
+def test_lane_eval_scan_matches_vmap():
+    rng = np.random.default_rng(12)
+    B, N = 5, 4
+    a = jnp.asarray(rng.normal(size=(B, N, 3)))
+    m = 0.1 * jnp.asarray(rng.normal(size=(N, N)))
+    k = jnp.asarray(rng.normal(size=(B, N)))
+    want = jax.vmap(_scanning_fn, in_axes=(0, None, 0))(a, m, k)
+    member = (jax.ShapeDtypeStruct((N, 3), a.dtype), jax.ShapeDtypeStruct((N, N), m.dtype),
+              jax.ShapeDtypeStruct((N,), k.dtype))
+    g = lanes.lane_function(_scanning_fn, member, (True, False, True), B)
+    got = jax.jit(g)((jnp.moveaxis(a, 0, -1), m, jnp.moveaxis(k, 0, -1)))
+    for w, o in zip(want, got, strict=True):
+        np.testing.assert_allclose(np.moveaxis(np.asarray(o), -1, 0), np.asarray(w), rtol=1e-13,
+                                   atol=1e-13)
+    assert float(np.abs(np.asarray(want[3])).max()) > 0.1  # the loops did something
+
+
 def test_lane_eval_refuses_what_it_cannot_do():
     def fn(x):
-        return jax.lax.fori_loop(0, 3, lambda i, v: v * 2.0, x)
+        return jax.lax.while_loop(lambda v: v[0] < 10.0, lambda v: v * 2.0, x)
 
     g = lanes.lane_function(fn, (jax.ShapeDtypeStruct((3,), jnp.float64),), (True,), 4)
     with pytest.raises(lanes.NotLaneable):
@@ -131,10 +162,13 @@ def _both(sb, pb, cfg):
     return got, want
 
 
-@pytest.mark.parametrize("loop", ["continuous", "sampled"])
-def test_lanes_batch_matches_vmap(loop):
+@pytest.mark.parametrize("loop, stages", [("continuous", "unrolled"), ("sampled", "unrolled"),
+                                          ("continuous", "looped")])
+def test_lanes_batch_matches_vmap(loop, stages):
+    # stages = "looped": the RK4 stages as a scan (as sweeps compile them), on lanes too
     sb, pb = _example1_batch(6)
-    cfg = sim.SimConfig(dt=0.005, n_records=20, record_every=25, loop=loop)  # 2.5 s
+    cfg = sim.SimConfig(dt=0.005, n_records=20, record_every=25, loop=loop,
+                        stages=stages)  # 2.5 s
     got, want = _both(sb, pb, cfg)
     assert sum(_lane_flags_true(sb)) >= 2  # the varied gains and masses are batched
     for name in ("t", "plant", "u_cmd", "u", "d", "potential", "status", "n_valid"):
@@ -241,6 +275,11 @@ def test_adaptive_batches_run_on_lanes_in_chunks(monkeypatch):
     assert sim_batch.chunk_sizes(64, 64) == (1, 64)
     assert sim_batch.chunk_sizes(65, 64) == (2, 64)
     assert sim_batch.chunk_sizes(10, None) == (1, 10)
+    # lanes programs run multiples of LANE_WIDTH members, never more than the chunk
+    assert sim_batch.chunk_sizes(10, None, 8) == (1, 16)
+    assert sim_batch.chunk_sizes(19, 64, 8) == (1, 24)
+    assert sim_batch.chunk_sizes(70, 64, 8) == (2, 64)
+    assert sim_batch.chunk_sizes(10, 4, 8) == (3, 4)
     # where the lanes loop records the final state: after the loop for the adaptive
     # controller, as the last trip for Example I's (each measured faster, bench/README.md)
     assert sim_batch.final_after_loop(ctrl)
@@ -261,6 +300,16 @@ def test_adaptive_batches_run_on_lanes_in_chunks(monkeypatch):
     got, want = _both(sb, pb, cfg)
     assert calls == [4, 4, 4]  # 10 members: chunks of 4, the last padded with member 9
     assert sim_batch.final_after_loop(sb.controller)  # this path records after the loop
+    _assert_same_runs(got, want)
+    # without a chunk the 10 members run as one program of 16 (LANE_WIDTH), cut back to 10
+    monkeypatch.setattr(type(sb.controller), "lanes_chunk", None, raising=False)
+    calls.clear()
+    got16 = _both(sb, pb, cfg)[0]
+    assert calls == [16]
+    _assert_same_runs(got16, want)
+
+
+def _assert_same_runs(got, want):
     for name in ("plant", "u_cmd", "potential", "status", "n_valid", "t_fail"):
         g, w = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
         assert g.shape == w.shape, name

@@ -136,6 +136,22 @@ def test_plan_size_ids_and_groups():
     assert sum(len(t["runs"]) for t in make_tasks(p2, 4, done)) == p2.size - 2
 
 
+def test_auto_batch_size_fills_lanes():
+    """Tasks hold a multiple of the lanes width (8) between 8 and 32 runs, about eight per
+    worker, within the memory bound."""
+    from phalanx.sim.batch import LANE_WIDTH
+    from phalanx.studies.sweep.plan import BATCH_MEMORY_BYTES, auto_batch_size
+
+    assert LANE_WIDTH == 8
+    assert auto_batch_size(420, 2) == 32  # 27 runs per task rounded up to 32
+    assert auto_batch_size(42, 2) == 8
+    assert auto_batch_size(10, 1) == 8
+    assert auto_batch_size(200, 2) == 16  # 13 -> 16
+    assert auto_batch_size(10**6, 4) == 32
+    assert auto_batch_size(420, 2, BATCH_MEMORY_BYTES // 5) == 5  # memory bound first
+    assert auto_batch_size(420, 2, BATCH_MEMORY_BYTES // 19) == 16  # in whole lane widths
+
+
 def test_axis_forms_and_multi_field_axis():
     p = plan_sweep(sweep_dict(seeds=[7], axes=[
         {"field": "controller.k1", "linspace": [10.0, 20.0, 3]},

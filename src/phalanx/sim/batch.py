@@ -30,6 +30,10 @@ from phalanx.sim.types import Features, SimConfig, System, Trajectory
 
 # below this many members a batch runs with vmap: lanes are slower for tiny batches
 LANES_MIN_BATCH = 8
+# lanes programs run a multiple of this many members (a batch is padded up to one): XLA:CPU
+# vectorises the lanes axis in groups of 8, and a lanes step of 19 or 20 members cost as
+# much as one of 24 or 32 (bench/README.md)
+LANE_WIDTH = 8
 
 
 def simulate_vmap(system: System, plant0: Array, keys: Array, cfg: SimConfig) -> Trajectory:
@@ -196,23 +200,27 @@ def final_after_loop(controller) -> bool:
     return lanes_chunk(controller) is not None
 
 
-def chunk_sizes(B: int, chunk: int | None) -> tuple[int, int]:
+def chunk_sizes(B: int, chunk: int | None, multiple: int = 1) -> tuple[int, int]:
     """(pieces, members per piece) for a batch of B run at most ``chunk`` members at a
-    time: pieces of ``chunk`` members, the last padded with copies of the last member, so
-    that one compiled program runs every batch larger than ``chunk``."""
-    if chunk is None or B <= chunk:
-        return 1, B
-    return -(-B // chunk), chunk
+    time, each piece a multiple of ``multiple`` members (but at most ``chunk``): pieces of
+    that size, the last padded with copies of the last member, so that one compiled
+    program runs every piece."""
+    size = B if chunk is None or B <= chunk else chunk
+    size = -(-size // multiple) * multiple
+    if chunk is not None:
+        size = min(size, max(int(chunk), 1))
+    return -(-B // size), size
 
 
-def run_in_chunks(fn, batched, B: int, chunk: int | None):
-    """``fn(*pieces)`` over the members in :func:`chunk_sizes` pieces, outputs joined.
+def run_in_chunks(fn, batched, B: int, chunk: int | None, multiple: int = 1):
+    """``fn(*pieces)`` over the members in :func:`chunk_sizes` pieces, outputs joined and
+    cut back to the B members.
 
     batched: a tuple of trees whose leaves carry a leading batch axis B (None leaves pass
     as they are); fn returns a tree of arrays with a leading axis of the piece's size.
     """
-    n, size = chunk_sizes(B, chunk)
-    if n == 1:
+    n, size = chunk_sizes(B, chunk, multiple)
+    if n == 1 and size == B:
         return fn(*batched)
 
     def piece(x, a):
@@ -223,13 +231,16 @@ def run_in_chunks(fn, batched, B: int, chunk: int | None):
         return x if not short else jnp.concatenate([x, jnp.repeat(x[-1:], short, axis=0)])
 
     outs = [fn(*jax.tree.map(lambda x, a=a: piece(x, a), batched)) for a in range(0, B, size)]
+    if n == 1:
+        return jax.tree.map(lambda x: x[:B], outs[0])
     return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:B], *outs)
 
 
 def lanes_call(system: System, plant0, keys, cfg: SimConfig, features: Features, flags):
     """:func:`simulate_lanes` compiled, split over the CPU devices when there are several
     (each device runs its share of the members on its own lanes), at most
-    :func:`lanes_chunk` members at a time for the system's controller. Raises
+    :func:`lanes_chunk` members at a time for the system's controller, each device's
+    share padded up to a multiple of :data:`LANE_WIDTH` members. Raises
     :class:`~phalanx.sim._fast.lanes.NotLaneable` where the step has no lanes rule."""
     leaves, tree = jax.tree.flatten(system)
     B = int(np.shape(plant0)[0])
@@ -246,7 +257,9 @@ def lanes_call(system: System, plant0, keys, cfg: SimConfig, features: Features,
         return _lanes_sharded(cfg, features, flags, len(devices), after)(
             jax.tree.unflatten(tree, lv), p, k)
 
-    return run_in_chunks(one, (batched, plant0, keys), B, lanes_chunk(system.controller))
+    n_dev = len(jax.devices())
+    return run_in_chunks(one, (batched, plant0, keys), B, lanes_chunk(system.controller),
+                         LANE_WIDTH * (n_dev if n_dev > 1 else 1))
 
 
 @functools.lru_cache(maxsize=64)

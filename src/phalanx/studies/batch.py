@@ -219,7 +219,7 @@ def _lanes_executable(stacked: StackedRuns, cfg, features):
     chunk = sim_batch.lanes_chunk(controller)
 
     B = stacked.plant0.shape[0]
-    size = sim_batch.chunk_sizes(B, chunk)[1]
+    size = sim_batch.chunk_sizes(B, chunk, sim_batch.LANE_WIDTH)[1]
 
     after = sim_batch.final_after_loop(controller)
 
@@ -244,7 +244,7 @@ def _lanes_executable(stacked: StackedRuns, cfg, features):
 def _run_chunked(exe, B, chunk, leaves, plant0, keys):
     from phalanx.sim import batch as sim_batch
 
-    return sim_batch.run_in_chunks(exe, (leaves, plant0, keys), B, chunk)
+    return sim_batch.run_in_chunks(exe, (leaves, plant0, keys), B, chunk, sim_batch.LANE_WIDTH)
 
 
 def compiled_batch(stacked: StackedRuns, cfg, features=None):

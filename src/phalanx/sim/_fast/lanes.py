@@ -11,9 +11,10 @@ single run) is traced once to a jaxpr with the shapes of one member, and that ja
 evaluated with every batched value carrying a trailing axis of size B (:func:`lane_eval`).
 Each primitive gets the rule it needs for a trailing batch axis (elementwise: broadcast;
 reductions, slices, transposes, reshapes: the same on the leading axes; small matrix
-products: products and sums); a primitive without a rule raises :class:`NotLaneable`, and
-:func:`phalanx.sim.simulate_batch` falls back to vmap. Values that do not depend on a
-batched input (for instance target distances shared by every member) stay unbatched.
+products: products and sums; ``scan``: its body on lanes); a primitive without a rule
+raises :class:`NotLaneable`, and :func:`phalanx.sim.simulate_batch` falls back to vmap.
+Values that do not depend on a batched input (for instance target distances shared by
+every member) stay unbatched.
 Results agree with vmap to round-off (sums of small products possibly in another order;
 ``tests/test_lanes.py``).
 """
@@ -204,6 +205,8 @@ def _plain(prim, params: dict, vals: list[_V], shape, dtype, B: int) -> list[_V]
 def _apply(eqn, vals: list[_V], B: int) -> list[_V]:
     if eqn.primitive.name in _CALLS:
         return _call(eqn, vals, B)
+    if eqn.primitive.name == "scan":
+        return _scan(eqn, vals, B)
     aval = eqn.outvars[0].aval
     with eqn.ctx.manager:
         return _plain(eqn.primitive, dict(eqn.params), vals, aval.shape, aval.dtype, B)
@@ -226,6 +229,51 @@ def _call(eqn, vals: list[_V], B: int) -> list[_V]:
         jaxpr, consts = inner, ()
     n = len(jaxpr.invars)
     return _eval(jaxpr, [_V(c, False) for c in consts], vals[len(vals) - n:], B)
+
+
+def _scan(eqn, vals: list[_V], B: int) -> list[_V]:
+    """``lax.scan`` (and ``fori_loop`` with static bounds) on lanes: the body evaluated on
+    lanes inside a scan; xs and ys keep the scan axis first and the batch axis last. A carry
+    is batched where its start is or where the body makes it so (found by tracing the body
+    until the carries' flags stop changing)."""
+    p = eqn.params
+    closed = p["jaxpr"]
+    nc, ncar = p["num_consts"], p["num_carry"]
+    consts, carry, xs = vals[:nc], vals[nc:nc + ncar], vals[nc + ncar:]
+    body_consts = [_V(c, False) for c in closed.consts]
+    avals = [v.aval for v in closed.jaxpr.invars[nc:nc + ncar]]
+    member = [a.shape for a in avals]
+    xb = [v.b for v in xs]
+
+    def make_body(cb, seen: dict):
+        def body(c, x):
+            outs = _eval(closed.jaxpr, body_consts,
+                         consts + [_V(a, f) for a, f in zip(c, cb, strict=True)]
+                         + [_V(a, f) for a, f in zip(x, xb, strict=True)], B)
+            seen["carry"] = [o.b for o in outs[:ncar]]
+            seen["ys"] = [o.b for o in outs[ncar:]]
+            new = [_full(o, m, B) if f else o.x
+                   for o, m, f in zip(outs[:ncar], member, cb, strict=True)]
+            return new, [o.x for o in outs[ncar:]]
+        return body
+
+    def start(cb):
+        return [_full(v, a.shape, B).astype(a.dtype) if f else jnp.asarray(v.x, a.dtype)
+                for v, a, f in zip(carry, avals, cb, strict=True)]
+
+    cb = [v.b for v in carry]
+    seen: dict = {}
+    for _ in range(ncar + 1):  # each round batches at least one more carry, or stops
+        jax.eval_shape(make_body(cb, seen), start(cb),
+                       [jax.ShapeDtypeStruct(np.shape(v.x)[1:], jnp.result_type(v.x)) for v in xs])
+        grown = [a or f for a, f in zip(cb, seen["carry"], strict=True)]
+        if grown == cb:
+            break
+        cb = grown
+    final, ys = jax.lax.scan(make_body(cb, seen), start(cb), [v.x for v in xs],
+                             length=p["length"], reverse=p["reverse"], unroll=p["unroll"])
+    return ([_V(c, f) for c, f in zip(final, cb, strict=True)]
+            + [_V(y, f) for y, f in zip(ys, seen["ys"], strict=True)])
 
 
 def _eval(jaxpr, consts: list[_V], args: list[_V], B: int) -> list[_V]:

@@ -664,11 +664,12 @@ def record_bytes(s) -> int:
 def auto_batch_size(n_runs: int, n_workers: int, bytes_per_run: int = 0) -> int:
     """The default number of runs per task.
 
-    About eight tasks per worker, between 4 and 32 runs, and at most what keeps a batch's
-    records under :data:`BATCH_MEMORY_BYTES`. Each worker compiles once per shape whatever
-    the number of tasks, so tasks need not be large; on CPU a batched run costs about as
-    much as a single one, and more tasks balance the workers, show progress sooner and make
-    resume finer.
+    About eight tasks per worker, a multiple of :data:`phalanx.sim.batch.LANE_WIDTH`
+    between 8 and 32 runs (a lanes batch runs such multiples; one of 19 members cost as
+    much as one of 24 or 32), and at most what keeps a batch's records under
+    :data:`BATCH_MEMORY_BYTES` (rounded down to whole lane widths). Each worker compiles
+    once per shape whatever the number of tasks, so tasks need not be large, and more
+    tasks balance the workers, show progress sooner and make resume finer.
 
     Parameters
     ----------
@@ -684,9 +685,14 @@ def auto_batch_size(n_runs: int, n_workers: int, bytes_per_run: int = 0) -> int:
     int
         Runs per task, at least 1.
     """
-    b = min(32, max(4, math.ceil(n_runs / (8 * max(1, n_workers)))))
+    from phalanx.sim.batch import LANE_WIDTH
+
+    b = math.ceil(n_runs / (8 * max(1, n_workers)))
+    b = min(32, max(LANE_WIDTH, -(-b // LANE_WIDTH) * LANE_WIDTH))
     if bytes_per_run > 0:
-        b = min(b, max(1, BATCH_MEMORY_BYTES // bytes_per_run))
+        fit = max(1, BATCH_MEMORY_BYTES // bytes_per_run)
+        # at most what fits, in whole lane widths where that is at least one
+        b = min(b, fit if fit < LANE_WIDTH else fit // LANE_WIDTH * LANE_WIDTH)
     return int(b)
 
 
