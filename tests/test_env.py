@@ -401,3 +401,37 @@ def test_packed_calls_give_the_plain_calls_states_and_outputs(epuck):
         for x, y in zip(jax.tree.leaves((obs, r, d, info, st)),
                         jax.tree.leaves((pobs, pr, pd, pinfo, unpack_state(pst))), strict=True):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("autoreset", [False, True])
+def test_batches_of_eight_or_more_step_on_lanes_as_vmap_does(fl, autoreset):
+    """A compiled batch of 8 or more environments steps on lanes (the members on the
+    minor axis inside: noise, the white disturbance, the failure and the automatic reset's
+    draws included) with the states and outputs of ``jax.vmap(env.step)`` to round-off; a
+    smaller batch runs with vmap."""
+    env = fl
+    p = env.default_params._replace(start_jitter=jnp.asarray(np.array([0.05, 0.05, 0.2])),
+                                    max_steps=jnp.asarray(3, jnp.int32))
+    B = 8
+    keys = jax.random.split(jax.random.PRNGKey(4), B)
+    reset, step = env.compiled(p, batch=True, autoreset=autoreset)
+    plain = env.step_autoreset if autoreset else env.step
+    ref = jax.jit(jax.vmap(lambda k, s, a: plain(k, s, a, p)))
+    _, st = reset(keys)
+    st_ref = st
+    rng = np.random.default_rng(5)
+    for k in range(5):  # episodes of 3 steps: the automatic reset happens
+        acts = jnp.asarray(rng.uniform(-0.4, 0.4, (B, env.n, 2)) * np.array([1.0, 0.01]))
+        ks = jax.vmap(jax.random.fold_in, (0, None))(keys, k)
+        obs, st, r, d, info = step(ks, st, acts)
+        want = ref(ks, st_ref, acts)
+        st_ref = want[1]
+        for got, exp in zip(jax.tree.leaves((obs, st, r, d, info)), jax.tree.leaves(want),
+                            strict=True):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(exp), rtol=1e-9,
+                                       atol=1e-12)
+    assert step.layout(B) == "lanes"
+    if autoreset:  # the episodes ended at max_steps and started again
+        assert np.asarray(st.carry.step).max() <= 3
+    step(keys[:3], jax.tree.map(lambda x: x[:3], st), acts[:3])
+    assert step.layout(3) == "vmap"

@@ -305,7 +305,9 @@ class FormationEnv:
         The params are constants of the program (XLA folds what they fix), which makes a
         call from Python cheaper than :attr:`jit_step` with params as an argument; the
         functions are cached per params object. batch: over a leading batch axis of keys,
-        states and actions (``jax.vmap``); autoreset: the step is :meth:`step_autoreset`.
+        states and actions (``jax.vmap``; the step a :class:`BatchStep`, which on CPU runs
+        batches of 8 or more on lanes, the same results 1.5x faster); autoreset: the step
+        is :meth:`step_autoreset`.
 
         packed: the state and the step's outputs go in and out as tuples of a few flat
         arrays, one per dtype (:class:`~phalanx.env.packed.Packer`), instead of about 45
@@ -347,8 +349,14 @@ class FormationEnv:
 
             extra = (state_p.unpack, out_p.unpack)
         if batch:
-            reset, step = jax.vmap(reset), jax.vmap(step)
-        cache[key] = (jax.jit(reset), jax.jit(step), *extra, p)  # (p kept: its id stays)
+            k0 = jax.random.PRNGKey(0)
+            member = (jax.ShapeDtypeStruct(k0.shape, k0.dtype),
+                      jax.eval_shape(lambda k: reset(k)[1], k0),
+                      jax.ShapeDtypeStruct((self.n, 2), self.dtype))
+            lanes = self.cfg.lanes and jax.default_backend() == "cpu"
+            cache[key] = (jax.jit(jax.vmap(reset)), BatchStep(step, member, lanes), *extra, p)
+        else:
+            cache[key] = (jax.jit(reset), jax.jit(step), *extra, p)  # (p kept: its id stays)
         return cache[key][:-1]
 
     @property
@@ -508,6 +516,43 @@ class FormationEnv:
         speed = jnp.max(jnp.sqrt(jnp.sum(true.zdot**2, axis=1)))
         return r, {"shape_error": err, "potential": pot, "collision": coll, "effort": effort,
                    "max_speed": speed}
+
+
+class BatchStep:
+    """A batched step, ``jax.vmap(step)`` compiled per batch size: on CPU, batches of
+    :data:`~phalanx.sim.batch.LANES_MIN_BATCH` or more run on lanes
+    (:func:`phalanx.sim.batch.batch_first_lanes`: the members on the minor axis of every
+    array inside, the same leading batch axis outside), the others, and steps with a
+    primitive lanes cannot run, with vmap. The two agree to round-off."""
+
+    def __init__(self, step, member: tuple, lanes: bool):
+        self._step, self._member, self._lanes = step, member, lanes
+        self._vmap = jax.jit(jax.vmap(step))
+        self._by_size: dict[int, Any] = {}
+
+    def layout(self, B: int) -> str | None:
+        """``"lanes"`` or ``"vmap"``: how batches of B members have run (None: not yet)."""
+        fn = self._by_size.get(B)
+        return None if fn is None else ("vmap" if fn is self._vmap else "lanes")
+
+    def __call__(self, key, state, actions):
+        from phalanx.sim import batch as sim_batch
+
+        B = int(np.shape(actions)[0])
+        fn = self._by_size.get(B)
+        if fn is not None:
+            return fn(key, state, actions)
+        if self._lanes and B >= sim_batch.LANES_MIN_BATCH:
+            fn = jax.jit(sim_batch.batch_first_lanes(self._step, self._member, B))
+            try:
+                out = fn(key, state, actions)
+            except sim_batch.NotLaneable:
+                pass
+            else:
+                self._by_size[B] = fn
+                return out
+        self._by_size[B] = self._vmap
+        return self._vmap(key, state, actions)
 
 
 def _others(n: int) -> np.ndarray:

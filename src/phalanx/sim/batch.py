@@ -41,6 +41,28 @@ def simulate_vmap(system: System, plant0: Array, keys: Array, cfg: SimConfig) ->
     return jax.vmap(lambda s, p, k: loop.simulate(s, p, k, cfg))(system, plant0, keys)
 
 
+NotLaneable = lanes.NotLaneable
+
+
+def batch_first_lanes(fn, member_args: tuple, B: int):
+    """``jax.vmap(fn)`` computed on lanes, for B members.
+
+    member_args: fn's positional arguments for one member (ShapeDtypeStructs or arrays).
+    Returns ``h(*args)``: args as vmap takes them (a leading batch axis B on every leaf),
+    fn's outputs with a leading batch axis; inside, every array has the batch as its minor
+    axis (:mod:`phalanx.sim._fast.lanes`). Tracing ``h`` raises :class:`NotLaneable` where
+    fn has a primitive without a lanes rule (then use vmap).
+    """
+    flags = jax.tree.map(lambda _: True, member_args)
+    g = lanes.lane_function(fn, member_args, flags, B)
+
+    def h(*args):
+        out = g(jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), args))
+        return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
+
+    return h
+
+
 def lanes_supported(features: Features, cfg: SimConfig, controller=None) -> bool:
     """Whether a batch with these features can run on lanes: random inputs that can be
     drawn ahead (noise with the known Sensing, random disturbances) or none; on CPU; and a

@@ -11,7 +11,8 @@ single run) is traced once to a jaxpr with the shapes of one member, and that ja
 evaluated with every batched value carrying a trailing axis of size B (:func:`lane_eval`).
 Each primitive gets the rule it needs for a trailing batch axis (elementwise: broadcast;
 reductions, slices, transposes, reshapes: the same on the leading axes; small matrix
-products: products and sums; ``scan``: its body on lanes); a primitive without a rule
+products: products and sums; ``scan`` and ``cond``: their bodies on lanes; PRNG keys and
+draws: vmap's rules over the trailing axis); a primitive without a rule
 raises :class:`NotLaneable`, and :func:`phalanx.sim.simulate_batch` falls back to vmap.
 Values that do not depend on a batched input (for instance target distances shared by
 every member) stay unbatched.
@@ -45,7 +46,7 @@ _ELEMENTWISE = frozenset(
     copy copy_p cos cosh div eq erf erf_inv erfc exp exp2 expm1 floor ge gt imag integer_pow
     is_finite le log log1p logistic lt max min mul ne neg nextafter not or pow real
     reduce_precision rem round rsqrt select_n sign sin sinh sqrt square stop_gradient sub tan
-    tanh xor
+    tanh xor shift_left shift_right_logical shift_right_arithmetic population_count clz
     """.split()
 )
 _SAME_AXES = frozenset(
@@ -128,6 +129,9 @@ def _plain(prim, params: dict, vals: list[_V], shape, dtype, B: int) -> list[_V]
         ans = prim.bind(v.x, **params)
         ans = ans if prim.multiple_results else [ans]
         return [_V(a, True) for a in ans]
+    if name == "bitcast_convert_type" and len(vals) == 1 and (
+            jnp.dtype(params["new_dtype"]).itemsize == jnp.result_type(vals[0].x).itemsize):
+        return [_V(prim.bind(_full(vals[0], shape, B), **params), True)]
     if name == "broadcast_in_dim":
         (v,) = vals[:1]
         if len(vals) > 1:
@@ -199,7 +203,17 @@ def _plain(prim, params: dict, vals: list[_V], shape, dtype, B: int) -> list[_V]
         u = _full(upd, upd.x.shape[:upd.x.ndim - upd.b], B)
         zero = jnp.zeros((), idx[0].x.dtype) if idx else 0
         return [_V(jax.lax.dynamic_update_slice(o, u, [i.x for i in idx] + [zero]), True)]
+    if name in _PER_MEMBER:  # keys and random bits: vmap's rule, over the trailing axis
+        ans = jax.vmap(lambda *xs: prim.bind(*xs, **params),
+                       in_axes=[-1 if v.b else None for v in vals], out_axes=-1)(
+                           *[v.x for v in vals])
+        ans = ans if prim.multiple_results else [ans]
+        return [_V(a, True) for a in ans]
     raise NotLaneable(f"no trailing-batch rule for {name!r}")
+
+
+_PER_MEMBER = frozenset({"random_bits", "random_wrap", "random_unwrap", "random_seed",
+                         "random_fold_in", "random_split", "random_clone", "threefry2x32"})
 
 
 def _apply(eqn, vals: list[_V], B: int) -> list[_V]:
@@ -207,6 +221,8 @@ def _apply(eqn, vals: list[_V], B: int) -> list[_V]:
         return _call(eqn, vals, B)
     if eqn.primitive.name == "scan":
         return _scan(eqn, vals, B)
+    if eqn.primitive.name == "cond":
+        return _cond(eqn, vals, B)
     aval = eqn.outvars[0].aval
     with eqn.ctx.manager:
         return _plain(eqn.primitive, dict(eqn.params), vals, aval.shape, aval.dtype, B)
@@ -274,6 +290,47 @@ def _scan(eqn, vals: list[_V], B: int) -> list[_V]:
                              length=p["length"], reverse=p["reverse"], unroll=p["unroll"])
     return ([_V(c, f) for c, f in zip(final, cb, strict=True)]
             + [_V(y, f) for y, f in zip(ys, seen["ys"], strict=True)])
+
+
+def _cond(eqn, vals: list[_V], B: int) -> list[_V]:
+    """``lax.cond`` / ``switch`` on lanes: with a shared branch index, the branches on lanes
+    inside a cond (an output batched where any branch makes it so); with an index per
+    member, every branch evaluated and each lane's output selected (as vmap does)."""
+    index, ops = vals[0], vals[1:]
+    branches = eqn.params["branches"]
+    avals = [v.aval for v in eqn.outvars]
+
+    def run(closed):
+        return _eval(closed.jaxpr, [_V(c, False) for c in closed.consts], ops, B)
+
+    if index.b:
+        outs = [run(br) for br in branches]
+        idx = index.x if len(branches) > 2 else index.x.astype(bool)
+        res = []
+        for k, a in enumerate(avals):
+            xs = [_full(o[k], a.shape, B) for o in outs]
+            res.append(_V(jax.lax.select_n(jnp.broadcast_to(idx, xs[0].shape), *xs), True))
+        return res
+    flags = [False] * len(avals)
+    for br in branches:
+        seen: dict = {}
+
+        def probe(br=br, seen=seen):
+            outs = run(br)
+            seen["b"] = [o.b for o in outs]
+            return [o.x for o in outs]
+
+        jax.eval_shape(probe)
+        flags = [f or b for f, b in zip(flags, seen["b"], strict=True)]
+
+    def branch(br):
+        def f():
+            return [_full(o, a.shape, B) if fl else jnp.asarray(o.x, a.dtype)
+                    for o, a, fl in zip(run(br), avals, flags, strict=True)]
+        return f
+
+    outs = jax.lax.switch(index.x, [branch(br) for br in branches])
+    return [_V(o, f) for o, f in zip(outs, flags, strict=True)]
 
 
 def _eval(jaxpr, consts: list[_V], args: list[_V], B: int) -> list[_V]:
