@@ -938,6 +938,19 @@ def bench_live(args):
     NOTES["live_tick_s"] = "the issue's figure: one live tick, N = 6 (see live_tick_s_n50)"
 
 
+ENV2_SCRIPT = r"""
+import json, sys
+sys.path.insert(0, {here!r})
+import phalanx.sim as sim
+sim.configure_xla_cpu(devices=2)
+import jax
+import env_vmas as ev
+env = ev.phalanx_env({n!r}, "float32")
+acts = ev.actions({n!r}, {b!r}, {steps!r})
+print(json.dumps([{n!r} * {b!r} * {steps!r} / ev.time_phalanx(env, acts) for _ in range({reps!r})]))
+"""
+
+
 def bench_env(args):
     """phalanx.env beside VMAS: agent-steps/s of a single and a batched environment."""
     import env_vmas as ev
@@ -974,6 +987,25 @@ def bench_env(args):
             "compiled rollout / VMAS per-call steps")
         log(f"  {label} (batch {b}): phalanx {np.median(ours):.3g}, scan {scan:.3g}, "
             f"VMAS {np.median(theirs):.3g} agent-steps/s")
+        if b == 1 or jax.default_backend() != "cpu":
+            continue
+        # the batch split over two CPU devices (one per core, as VMAS's torch uses both), in
+        # a process that has two; VMAS's figure is the one above
+        env2 = dict(os.environ)
+        env2.pop("XLA_FLAGS", None)
+        r = subprocess.run([sys.executable, "-c", ENV2_SCRIPT.format(
+            here=str(HERE), n=n, b=b, steps=steps, reps=reps)], capture_output=True, text=True,
+            env=env2, cwd=ROOT, check=False)
+        if r.returncode != 0:
+            NOTES["env_2dev"] = f"two-device run failed: {r.stderr.strip()[-400:]}"
+            continue
+        two = json.loads(r.stdout.strip().splitlines()[-1])
+        put(f"env_agent_steps_per_s_{label}_2dev", two, "1/s",
+            f"phalanx.env, the batch split over 2 CPU devices; {what}")
+        put(f"env_over_vmas_{label}_2dev", float(np.median(two)) / float(np.median(theirs)),
+            "x", "two-device phalanx / VMAS (torch on both cores); goal >= 10")
+        log(f"  {label} (batch {b}) over 2 CPU devices: phalanx {np.median(two):.3g} "
+            "agent-steps/s")
 
 
 def _sweep_file(tmp: Path, seeds: int | None) -> Path:

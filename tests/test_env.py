@@ -5,6 +5,7 @@ failures, wheels, obstacles and the safety filter), observations hold what the r
 rewards and episode ends follow their definitions, bad input is one clear line, and the
 PettingZoo and Gymnasium forms pass those libraries' API checkers."""
 
+import json
 import os
 import re
 import subprocess
@@ -435,3 +436,45 @@ def test_batches_of_eight_or_more_step_on_lanes_as_vmap_does(fl, autoreset):
         assert np.asarray(st.carry.step).max() <= 3
     step(keys[:3], jax.tree.map(lambda x: x[:3], st), acts[:3])
     assert step.layout(3) == "vmap"
+
+
+TWO_DEVICES = r"""
+import json, sys
+import phalanx.sim as sim
+sim.configure_xla_cpu(devices=2)
+import jax, jax.numpy as jnp, numpy as np
+import phalanx.env as penv
+env = penv.make(sys.argv[1], action="velocity")
+p = env.default_params._replace(start_jitter=jnp.asarray(np.array([0.05, 0.05, 0.2])))
+keys = jax.random.split(jax.random.PRNGKey(3), 16)
+reset, step = env.compiled(p, batch=True)
+ref = jax.jit(jax.vmap(lambda k, s, a: env.step(k, s, a, p)))
+_, st = reset(keys)
+st_ref, err = st, 0.0
+acts = jnp.asarray(np.random.default_rng(1).uniform(-0.05, 0.05, (16, env.n, 2)), env.dtype)
+for _ in range(3):
+    obs, st, r, d, info = step(keys, st, acts)
+    want = ref(keys, st_ref, acts)
+    st_ref = want[1]
+    for g, w in zip(jax.tree.leaves((obs, st, r)), jax.tree.leaves(want[:3])):
+        g, w = np.asarray(g, float), np.asarray(w, float)
+        ok = np.isfinite(w)
+        assert np.array_equal(ok, np.isfinite(g))
+        err = max(err, float(np.max(np.abs(g[ok] - w[ok]), initial=0.0)))
+moved = np.abs(np.asarray(st.carry.plant) - np.asarray(reset(keys)[1].carry.plant)).max()
+print(json.dumps({"devices": len(jax.devices()), "layout": step.layout(16),
+                  "parts": len(obs.sharding.device_set), "err": err, "moved": float(moved)}))
+"""
+
+
+def test_batched_steps_split_over_two_cpu_devices():
+    """In a process with two CPU devices, a batch of 16 environments steps on lanes in two
+    parts of 8, one per device, with vmap's states and outputs to round-off."""
+    r = subprocess.run([sys.executable, "-c", TWO_DEVICES, str(EPUCK)], capture_output=True,
+                       text=True, cwd=ROOT, check=False,
+                       env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["devices"] == 2 and res["layout"] == "lanes" and res["parts"] == 2
+    assert res["err"] < 1e-9
+    assert res["moved"] > 1e-4  # the robots moved

@@ -522,8 +522,9 @@ class BatchStep:
     """A batched step, ``jax.vmap(step)`` compiled per batch size: on CPU, batches of
     :data:`~phalanx.sim.batch.LANES_MIN_BATCH` or more run on lanes
     (:func:`phalanx.sim.batch.batch_first_lanes`: the members on the minor axis of every
-    array inside, the same leading batch axis outside), the others, and steps with a
-    primitive lanes cannot run, with vmap. The two agree to round-off."""
+    array inside, the same leading batch axis outside; split over the CPU devices where
+    there are several and the batch divides into parts of 8 or more), the others, and steps
+    with a primitive lanes cannot run, with vmap. The two agree to round-off."""
 
     def __init__(self, step, member: tuple, lanes: bool):
         self._step, self._member, self._lanes = step, member, lanes
@@ -543,7 +544,9 @@ class BatchStep:
         if fn is not None:
             return fn(key, state, actions)
         if self._lanes and B >= sim_batch.LANES_MIN_BATCH:
-            fn = jax.jit(sim_batch.batch_first_lanes(self._step, self._member, B))
+            n = len(jax.devices())
+            n = n if n > 1 and B % n == 0 and B // n >= sim_batch.LANES_MIN_BATCH else 1
+            fn = jax.jit(sim_batch.batch_first_lanes(self._step, self._member, B, n))
             try:
                 out = fn(key, state, actions)
             except sim_batch.NotLaneable:

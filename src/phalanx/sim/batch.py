@@ -44,23 +44,31 @@ def simulate_vmap(system: System, plant0: Array, keys: Array, cfg: SimConfig) ->
 NotLaneable = lanes.NotLaneable
 
 
-def batch_first_lanes(fn, member_args: tuple, B: int):
+def batch_first_lanes(fn, member_args: tuple, B: int, devices: int = 1):
     """``jax.vmap(fn)`` computed on lanes, for B members.
 
     member_args: fn's positional arguments for one member (ShapeDtypeStructs or arrays).
     Returns ``h(*args)``: args as vmap takes them (a leading batch axis B on every leaf),
     fn's outputs with a leading batch axis; inside, every array has the batch as its minor
-    axis (:mod:`phalanx.sim._fast.lanes`). Tracing ``h`` raises :class:`NotLaneable` where
-    fn has a primitive without a lanes rule (then use vmap).
+    axis (:mod:`phalanx.sim._fast.lanes`). With ``devices`` n > 1 the batch is split over
+    the first n CPU devices (B divisible by n), each running its B / n members on lanes.
+    Tracing ``h`` raises :class:`NotLaneable` where fn has a primitive without a lanes rule
+    (then use vmap).
     """
     flags = jax.tree.map(lambda _: True, member_args)
-    g = lanes.lane_function(fn, member_args, flags, B)
+    g = lanes.lane_function(fn, member_args, flags, B // devices)
 
     def h(*args):
         out = g(jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), args))
         return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
 
-    return h
+    if devices <= 1:
+        return h
+    from jax.sharding import Mesh, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()[:devices]), ("batch",))
+    return jax.shard_map(h, mesh=mesh, in_specs=PartitionSpec("batch"),
+                         out_specs=PartitionSpec("batch"), check_vma=False)
 
 
 def lanes_supported(features: Features, cfg: SimConfig, controller=None) -> bool:
