@@ -404,7 +404,8 @@ def test_packed_calls_give_the_plain_calls_states_and_outputs(epuck):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-@pytest.mark.parametrize("autoreset", [False, True])
+# the plain step on lanes is also checked by the two-device test below (default run)
+@pytest.mark.parametrize("autoreset", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_batches_of_eight_or_more_step_on_lanes_as_vmap_does(fl, autoreset):
     """A compiled batch of 8 or more environments steps on lanes (the members on the
     minor axis inside: noise, the white disturbance, the failure and the automatic reset's

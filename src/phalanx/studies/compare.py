@@ -37,7 +37,7 @@ both loops; the sampled loop also holds the wheel speeds within the limit after 
 sub-step (:func:`phalanx.sim.field.finish_step`); ``wheel_speed_ok`` checks it.
 
 Runs of one controller that share a simulation config and shapes are compiled once and
-run as one ``vmap`` batch (:func:`phalanx.sim.simulate_batch`).
+run as one batch (:func:`phalanx.sim.simulate_batch`: on lanes where it can, else vmap).
 
 Study files and the variant sets are read and validated by :mod:`phalanx.config.compare`
 (re-exported here).
@@ -386,7 +386,7 @@ def _stack(trees):
 
 
 def _run_group(builts: list) -> list[tuple[Any, float]]:
-    """Run runs sharing a config and shapes: one vmap batch (one compilation); (traj, wall)."""
+    """Run runs sharing a config and shapes: one batch (one compilation); (traj, wall)."""
     import jax
 
     from phalanx.sim import simulate_batch, simulate_jit
