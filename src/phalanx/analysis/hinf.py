@@ -109,20 +109,24 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     u_a = -s / cfg.r
 
     phi_H_star, phi_G_star = optimal_parameters(m, J, L, h_basis=ctrl.h_basis, g_basis=ctrl.g_basis)
-    H_star = np.einsum("tnk,nka->tna", zeta_H, phi_H_star)
-    G_star = np.einsum("tnk,nkab->tnab", zeta_G, phi_G_star)
+    # the products as per-robot matrix products (BLAS): np.einsum loops over every index
+    H_star = np.matmul(zeta_H.transpose(1, 0, 2), phi_H_star).transpose(1, 0, 2)
+    nG = phi_G_star.shape[1]
+    G_star = np.matmul(zeta_G.transpose(1, 0, 2), phi_G_star.reshape(n, nG, 4)).transpose(
+        1, 0, 2).reshape(zeta_G.shape[:2] + (2, 2))
     w = (
         edd
         + cfg.k1 * ed
         + cfg.k2 * e
         - u_a
         - (aux["Hhat"] - H_star)
-        + np.einsum("tnab,tnb->tna", aux["Ghat"] - G_star, u_cmd)
+        + np.sum((aux["Ghat"] - G_star) * u_cmd[..., None, :], axis=-1)
     )
 
     fail = np.asarray(built.system.failures.fail_time)
     alive = fail > t[-1]
-    lhs_i = np.array([_trapz(np.einsum("ta,ab,tb->t", E[:, i], Q, E[:, i]), t) for i in range(n)])
+    EQE = np.sum((E @ Q) * E, axis=-1)  # (R, N): E^T Q E
+    lhs_i = np.array([_trapz(EQE[:, i], t) for i in range(n)])
     w2_i = np.array([_trapz(np.sum(w[:, i] ** 2, axis=-1), t) for i in range(n)])
     phi_H0, phi_G0 = (np.asarray(a) for a in ctrl.initial_parameters(n))
     S = np.asarray(ctrl.input_scale())
@@ -137,7 +141,7 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
         if cfg.gamma2 > 0
         else np.zeros(n)
     )
-    e0 = np.einsum("na,ab,nb->n", E[0], P, E[0])
+    e0 = np.sum((E[0] @ P) * E[0], axis=-1)
     lhs = float(np.sum(lhs_i[alive]))
     init = float(np.sum((e0 + tH + tG)[alive]))
     dist = float(cfg.rho**2 * np.sum(w2_i[alive]))
