@@ -306,8 +306,8 @@ class FormationEnv:
         call from Python cheaper than :attr:`jit_step` with params as an argument; the
         functions are cached per params object. batch: over a leading batch axis of keys,
         states and actions (``jax.vmap``; the step a :class:`BatchStep`, which on CPU runs
-        batches of 8 or more on lanes, the same results 1.5x faster); autoreset: the step
-        is :meth:`step_autoreset`.
+        batches of 8 or more on lanes, with the same results); autoreset: the step is
+        :meth:`step_autoreset`.
 
         packed: the state and the step's outputs go in and out as tuples of a few flat
         arrays, one per dtype (:class:`~phalanx.env.packed.Packer`), instead of about 45

@@ -31,8 +31,7 @@ from phalanx.sim.types import Features, SimConfig, System, Trajectory
 # below this many members a batch runs with vmap: lanes are slower for tiny batches
 LANES_MIN_BATCH = 8
 # lanes programs run a multiple of this many members (a batch is padded up to one): XLA:CPU
-# vectorises the lanes axis in groups of 8, and a lanes step of 19 or 20 members cost as
-# much as one of 24 or 32 (bench/README.md)
+# vectorises the lanes axis in groups of 8 (bench/README.md)
 LANE_WIDTH = 8
 
 
