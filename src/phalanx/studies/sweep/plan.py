@@ -666,10 +666,9 @@ def auto_batch_size(n_runs: int, n_workers: int, bytes_per_run: int = 0) -> int:
 
     About eight tasks per worker, a multiple of :data:`phalanx.sim.batch.LANE_WIDTH`
     between 8 and 32 runs (lanes batches run such multiples), and at most what keeps a
-    batch's records under
-    :data:`BATCH_MEMORY_BYTES` (rounded down to whole lane widths). Each worker compiles
-    once per shape whatever the number of tasks, so tasks need not be large, and more
-    tasks balance the workers, show progress sooner and make resume finer.
+    batch's records under :data:`BATCH_MEMORY_BYTES` (rounded down to whole lane widths).
+    Each worker compiles once per shape whatever the number of tasks, so tasks need not be
+    large, and more tasks balance the workers, show progress sooner and make resume finer.
 
     Parameters
     ----------
