@@ -479,3 +479,15 @@ def test_batched_steps_split_over_two_cpu_devices():
     assert res["devices"] == 2 and res["layout"] == "lanes" and res["parts"] == 2
     assert res["err"] < 1e-9
     assert res["moved"] > 1e-4  # the robots moved
+
+
+def test_a_batch_of_wrong_actions_is_one_clear_error(epuck):
+    """Actions of the wrong shape in a compiled batch of 8 get the step's own message
+    (naming the expected shape), not an error from inside the lanes program."""
+    reset, step = epuck.compiled(epuck.default_params, batch=True)
+    keys = jax.random.split(jax.random.PRNGKey(0), 8)
+    _, st = reset(keys)
+    for bad in (jnp.zeros((8, 6, 3)), jnp.zeros((8, 5, 2))):
+        with pytest.raises(ValueError, match=r"give an \(N, 2\) = \(6, 2\) array"):
+            step(keys, st, bad)
+    assert step.layout(8) is None  # nothing was cached for the bad calls

@@ -539,7 +539,9 @@ class BatchStep:
     def __call__(self, key, state, actions):
         from phalanx.sim import batch as sim_batch
 
-        B = int(np.shape(actions)[0])
+        B = int(np.shape(actions)[0]) if np.ndim(actions) else 0
+        if tuple(np.shape(actions)[1:]) != tuple(self._member[2].shape):
+            return self._vmap(key, state, actions)  # the step's own check names the shape
         fn = self._by_size.get(B)
         if fn is not None:
             return fn(key, state, actions)
