@@ -311,3 +311,58 @@ def test_robot_examples_settle_within_the_limits(name):
     w = wheel_speeds(res.dataset["v"].values, res.dataset["omega"].values, p.wheel_radius,
                      p.track)
     assert float(np.max(np.abs(np.asarray(w)))) <= p.max_wheel_speed * (1 + TOL)
+
+
+def test_back_calculation_only_shrinks_the_error():
+    # I' = f + c_e: c_e is the part of c = -(k_aw / k2) Delta a along -e, at most k_aw |e|
+    from phalanx.controllers.limits import integral_rate
+
+    rng = np.random.default_rng(3)
+    f = jnp.asarray(rng.normal(size=(400, 2)))
+    da = jnp.asarray(rng.normal(size=(400, 2)) * rng.choice([0.01, 1.0, 100.0], (400, 1)))
+    e = jnp.asarray(rng.normal(size=(400, 2)) * rng.choice([0.0, 0.01, 1.0], (400, 1)))
+    k2, k_aw = 4.0, 5.0
+    ce = np.asarray(integral_rate(f, da, k2, k_aw, e) - f)
+    e_np = np.asarray(e)
+    c = -(k_aw / k2) * np.asarray(da)
+    n = np.linalg.norm(e_np, axis=1)
+    assert np.all(np.sum(ce * e_np, 1) <= 1e-12)                      # never away from 0
+    assert np.all(np.abs(np.cross(ce, e_np)) <= 1e-9 * (1 + n))       # along e only
+    assert np.all(np.linalg.norm(ce, axis=1) <= k_aw * n * (1 + 1e-12))  # capped
+    np.testing.assert_allclose(ce[n == 0], 0.0)
+    # within the cap it is c's component along e, where c points towards 0
+    eh = e_np / np.where(n > 0, n, 1)[:, None]
+    cp = np.sum(c * eh, 1)
+    inside = (n > 0) & (cp < 0) & (-cp < k_aw * n)
+    np.testing.assert_allclose(ce[inside], cp[inside, None] * eh[inside], rtol=1e-12,
+                               atol=1e-15)
+    # an Euler step of the controller state at k_aw dt <= 1 never takes e past 0
+    dt = 1.0 / k_aw
+    assert np.all(np.sum((e_np + dt * ce) * e_np, 1) >= -1e-12)
+    assert integral_rate(f, None, k2, k_aw, e) is f
+
+
+def test_adaptive_controller_at_10_hz_settles_as_the_kinematic_baseline():
+    # examples/studies/compare_turtlebot3.toml, "10 Hz, start 2": with the whole
+    # back-calculation the adaptive controller took 3.6x the baseline's time (a torque
+    # transient seen through L / J became a metre of position error); now within 1.2x
+    import phalanx
+
+    with open(os.path.join(ROBOTS, "turtlebot3_burger.toml"), "rb") as fh:
+        data = tomllib.load(fh)
+    data["robots"]["poses"] = [[-0.72, -0.60, -0.42], [0.94, -1.22, 1.06], [0.30, 0.69, -0.49],
+                               [-0.94, -1.33, 0.84], [-0.68, 0.47, 2.94], [0.19, -1.05, 1.15]]
+    data["simulation"].update(dt=0.1, substeps=42, record_every=1, duration=20.0)
+    times = {}
+    for kind, extra in (("kinematic", {}),
+                        ("adaptive_fuzzy_hinf", {"gradient_limit": "auto", "anti_windup": True,
+                                                 "saturation_aware": True,
+                                                 "error_start": "zero"})):
+        d = copy.deepcopy(data)
+        d["controller"] = {"kind": kind, "limits": "turtlebot3_burger", **extra}
+        m = phalanx.run(scenario_from_dict(d)).metrics
+        assert m["peak_wheel_speed_ratio"] <= 1.0 + 1e-9
+        assert m["peak_wheel_torque_ratio"] <= 1.0 + 1e-9
+        times[kind] = m["settling_time_s"]
+    assert times["kinematic"] is not None and times["adaptive_fuzzy_hinf"] is not None
+    assert times["adaptive_fuzzy_hinf"] <= 1.2 * times["kinematic"], times

@@ -514,7 +514,7 @@ class AdaptiveFuzzy:
                 du = du + saturation_error(ua, self.saturation, meas)
             da = jnp.einsum("nab,nb->na", aux["Ghat"], du)  # Ghat Delta u [m/s^2]
             if self.anti_windup_rate is not None:
-                rate = integral_rate(signals.f, da, self.k2, self.anti_windup_rate)
+                rate = integral_rate(signals.f, da, self.k2, self.anti_windup_rate, e)
             if aware:  # chi' = A chi + B Delta a, (27) per axis
                 dchi = jnp.stack([
                     chi[:, 1], -self.k2 * chi[:, 0] - self.k1 * chi[:, 1] + da[:, 0],

@@ -144,7 +144,7 @@ class FeedbackLinearization:
             ua = u if applied is None else applied(u)
             du = ua - u + saturation_error(ua, self.saturation, meas)
             da = acceleration_error(du, meas.theta, self.m_model, self.J_model, self.L)
-            rate = integral_rate(signals.f, da, self.k2, self.anti_windup_rate)
+            rate = integral_rate(signals.f, da, self.k2, self.anti_windup_rate, e)
             aux["du"] = du
         dstate = ErrorState(integral=rate, z_ref=jnp.zeros_like(state.z_ref))
         return u, dstate, aux

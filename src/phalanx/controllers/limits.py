@@ -23,18 +23,25 @@ speed, the demands of (28), (31) and the baselines stay within what the wheels c
 (N, 2) [N, N m]. Its effect on the look-ahead point's acceleration, in the controller's
 model of (22), is Delta a = G_hat Delta u [m/s^2].
 
-**Anti-windup of (24), back-calculation.** The integral I = int f dt of (24) is integrated as
+**Anti-windup of (24), back-calculation towards e = 0.** The integral I = int f dt of (24)
+is integrated as
 
-    I' = f - (k_aw / k2) Delta a,      Delta a = G_hat (sat(u) - u),
+    I' = f + c_e,   c = -(k_aw / k2) Delta a,   Delta a = G_hat (sat(u) - u),
+    c_e = -min(max(-c . e_hat, 0), k_aw |e|) e_hat,   e_hat = e / |e|,
 
 (k_aw [1/s] the tracking rate, ``anti_windup_rate``). The demand of (28) / (31) depends on I
-through -k2 e, so the correction moves I towards the value whose demand the actuators can
-deliver, at the rate k_aw: while nothing saturates it is (24) unchanged; under a lasting
-saturation I settles where f = (k_aw / k2) Delta a instead of growing. (Conditional
-integration, I' = 0 while saturated, is not enough here: e = z - z_ref + I also holds the
-positions, and with the paper's start e(0) = z(0) the frozen integral keeps the term -k2 e
-demanding what the wheels cannot give.) In the sampled loop the controller state advances
-by forward Euler: keep k_aw dt <= 1.
+through -k2 e, so the plain back-calculation c moves I towards the value whose demand the
+actuators can deliver: while nothing saturates it is (24) unchanged; under a lasting
+saturation I settles where f = -c_e instead of growing. Only the part of c that shrinks |e|
+is taken, and at most at the rate k_aw: c also answers saturations the position error did
+not cause (a damping or adaptive term's transient demand, or a torque demand seen through
+the large L / J column of G_hat), and taken whole it turns a short excess of acceleration
+into a position error e of Delta a / k2 (metres, for a light robot's torque) that the
+swarm then has to drive off. With the cap, a forward-Euler step of the controller state
+(the sampled loop) moves e at most k_aw dt |e| towards 0, so with k_aw dt <= 1 never past
+it. (Conditional integration, I' = 0 while saturated, is not enough here: e = z - z_ref + I
+also holds the positions, and with the paper's start e(0) = z(0) the frozen integral keeps
+the term -k2 e demanding what the wheels cannot give.)
 """
 
 from __future__ import annotations
@@ -103,6 +110,17 @@ def acceleration_error(du: Array, theta: Array, m: Array, J: Array, L: Array) ->
     return jax.vmap(lambda th, d, mi, Ji, Li: input_matrix(th, mi, Ji, Li) @ d)(theta, du, m, J, L)
 
 
-def integral_rate(f: Array, da: Array | None, k2: Array, rate: Array) -> Array:
-    """I' = f - (rate / k2) Delta a (N, 2), the back-calculated rate of (24); f when da is None."""
-    return f if da is None else f - (rate / k2) * da
+def integral_rate(f: Array, da: Array | None, k2: Array, rate: Array, e: Array) -> Array:
+    """I' = f + c_e (N, 2), the back-calculated rate of (24); f when da is None.
+
+    c = -(rate / k2) Delta a is the plain back-calculation; c_e is its component along -e,
+    capped at ``rate |e|`` (module docstring): it never moves e away from 0 and never past
+    it. da, e: (N, 2) [m/s^2, m].
+    """
+    if da is None:
+        return f
+    c = -(rate / k2) * da
+    n = jnp.sqrt(jnp.sum(e**2, axis=1, keepdims=True))
+    eh = e / jnp.where(n > 0.0, n, 1.0)
+    toward = jnp.clip(-jnp.sum(c * eh, axis=1, keepdims=True), 0.0, rate * n)
+    return f - toward * eh
