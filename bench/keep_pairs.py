@@ -8,7 +8,10 @@ old-new, new-old, old-new, ... (so a drift of the host's speed cancels in the me
 the same benchmark options. Every run's JSON is kept in ``DIR``; the summary prints, for each
 figure both trees report, the ratio new / old of every pair, the median, and whether a
 higher value is better (figures in runs or steps per second, speedups) or a lower one
-(seconds, bytes).
+(seconds, bytes). The host's speed drifts between runs minutes apart, so single pairs are
+noisy; figures that are ratios within one run (``example1_vs_c_ratio_per_pair``,
+``lanes_speedup_vs_vmap``) are the steadier ones. ``--summary`` summarises the runs
+already in DIR.
 """
 
 from __future__ import annotations
@@ -42,21 +45,7 @@ def run_tree(root: Path, only: str, out: Path) -> dict:
     return json.loads(out.read_text())
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("old_root", type=Path)
-    ap.add_argument("--pairs", type=int, default=6)
-    ap.add_argument("--only", default="example1,cold,example2,batch,scaling,numpy,float32")
-    ap.add_argument("--out", type=Path, default=Path("keep_pairs"))
-    args = ap.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    trees = {"old": args.old_root.resolve(), "new": HERE}
-    runs: dict[str, list[dict]] = {"old": [], "new": []}
-    for i in range(args.pairs):
-        order = ("old", "new") if i % 2 == 0 else ("new", "old")
-        print(f"pair {i + 1}", flush=True)
-        for tag in order:
-            runs[tag].append(run_tree(trees[tag], args.only, args.out / f"{tag}_{i + 1}.json"))
+def summarise(runs: dict[str, list[dict]], out: Path) -> None:
     units = {**runs["old"][0].get("units", {}), **runs["new"][0].get("units", {})}
     names = sorted(
         k for k, v in runs["new"][0].items()
@@ -73,7 +62,33 @@ def main(argv=None) -> None:
         med = statistics.median(ratios)
         summary[k] = {"better": better, "median": med, "ratios": ratios}
         print(f"{k:<48} {better:<7} {med:6.3f}  " + " ".join(f"{r:.3f}" for r in ratios))
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("old_root", type=Path)
+    ap.add_argument("--pairs", type=int, default=6)
+    ap.add_argument("--only", default="example1,cold,example2,batch,scaling,numpy,float32")
+    ap.add_argument("--out", type=Path, default=Path("keep_pairs"))
+    ap.add_argument("--summary", action="store_true", help="only summarise the runs in --out")
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs: dict[str, list[dict]] = {"old": [], "new": []}
+    if args.summary:
+        for i in range(1, args.pairs + 1):
+            if (args.out / f"new_{i}.json").exists() and (args.out / f"old_{i}.json").exists():
+                for tag in runs:
+                    runs[tag].append(json.loads((args.out / f"{tag}_{i}.json").read_text()))
+        summarise(runs, args.out)
+        return
+    trees = {"old": args.old_root.resolve(), "new": HERE}
+    for i in range(args.pairs):
+        order = ("old", "new") if i % 2 == 0 else ("new", "old")
+        print(f"pair {i + 1}", flush=True)
+        for tag in order:
+            runs[tag].append(run_tree(trees[tag], args.only, args.out / f"{tag}_{i + 1}.json"))
+    summarise(runs, args.out)
 
 
 if __name__ == "__main__":

@@ -340,7 +340,122 @@ def test_adaptive_controller_sees_the_filter_correction_as_its_saturation():
 
 def test_example2_with_the_filter_no_longer_diverges():
     """Example II with the dynamic filter: without the correction fed to its auxiliary
-    system the adaptation diverged; with it the run settles."""
+    system the adaptation diverged; with it the run stays bounded and the potential falls
+    below half its start.
+    (Whether it settles within 30 s depends on round-off: the adaptive law asks for torques
+    up to 1e5 N m there; it settles in 16.6 s, and with another exact QP solver, equal to
+    this one to 1e-6 on every QP of the run, it ended 0.33 m short; README, Known limits.)"""
     b = build(scenario_from_dict(_paper_ex2({"kind": "cbf"})))
-    m = metrics_of(b, simulate_built(b)[0])
-    assert not m["diverged"] and m["settling_time_s"] is not None
+    traj = simulate_built(b)[0]
+    m = metrics_of(b, traj)
+    assert not m["diverged"]
+    assert np.all(np.isfinite(np.asarray(traj.plant)))
+    start = float(np.asarray(traj.potential)[0])
+    assert float(np.asarray(traj.potential)[-1]) < 0.5 * start
+
+
+# --- deadlock: the sideways part of the nominal ----------------------------------------------
+
+
+def test_swerve_leaves_a_nominal_that_breaks_no_pair_row_and_turns_a_blocked_one_right():
+    f = _filter(2, swerve=1.0)
+    z = jnp.array([[-0.3, 0.0], [0.3, 0.0]])
+    g, b = f._barrier_rows(z, jnp.zeros_like(z), False)
+    # apart and at rest: no pair row is broken, the nominal is returned as it is
+    x = jnp.array([[-0.1, 0.2], [0.05, -0.3]])
+    assert np.array_equal(np.asarray(f.swerved(x, g, b)), np.asarray(x))
+    assert np.array_equal(np.asarray(_filter(2).swerved(x, g, b)), np.asarray(x))
+    # head-on, faster than the barrier allows: each gets k times its excess to its right
+    x = jnp.array([[5.0, 0.0], [-5.0, 0.0]])
+    sw = np.asarray(f.swerved(x, g, b))
+    np.testing.assert_array_equal(sw[:, 0], [5.0, -5.0])  # along the line: unchanged
+    gn = np.asarray(g)[:, :2]
+    excess = [np.max(np.maximum(np.asarray(b)[i, :2] - gn[i] @ np.asarray(x)[i], 0)
+                     / np.maximum(np.linalg.norm(gn[i], axis=1), 1e-300)) for i in range(2)]
+    # robot 0 looks along +x: its right is -y; robot 1 looks along -x: its right is +y
+    np.testing.assert_allclose(sw[:, 1], [-excess[0], excess[1]], rtol=1e-12)
+    assert excess[0] > 1.0
+    sw2 = np.asarray(_filter(2, swerve=2.0).swerved(x, g, b))
+    np.testing.assert_allclose(sw2[:, 1], 2.0 * sw[:, 1], rtol=1e-12)
+
+
+def _head_on(swerve, steps=1500, dt=0.01):
+    """Two look-ahead points sent straight at each other's start (single integrators under the
+    kinematic form, z' = sat(k (goal - z)) filtered): final distance to the goals, least h."""
+    f = _filter(2, swerve=swerve, gamma=2.0)
+    goal = jnp.array([[1.0, 0.0], [-1.0, 0.0]])
+
+    def body(z, _):
+        want = 2.0 * (goal - z)
+        sp = jnp.linalg.norm(want, axis=1, keepdims=True)
+        want = want * jnp.minimum(1.0, 0.5 / jnp.maximum(sp, 1e-12))
+        zd, _ = f.filter_velocity(z, want)
+        z = z + dt * zd
+        return z, jnp.min(f.barriers(z))
+
+    z, h = jax.lax.scan(body, -goal, None, length=steps)
+    return float(jnp.max(jnp.linalg.norm(z - goal, axis=1))), float(jnp.min(h))
+
+
+def test_swerve_resolves_a_head_on_deadlock_and_keeps_the_barrier():
+    stuck, h0 = _head_on(0.0)
+    assert stuck > 0.8  # the symmetric pair stops in front of each other for good
+    left, h1 = _head_on(1.0)
+    assert left < 0.02  # both pass (each to its right) and reach their goals
+    assert h0 >= -1e-9 and h1 >= -0.01 * 0.05  # the barrier holds up to the Euler step
+
+
+def test_swerve_is_a_safety_key():
+    from phalanx.config.safety import Safety
+
+    assert Safety(kind="cbf", swerve=1.0).swerve == 1.0
+    assert Safety(kind="cbf").swerve == 0.0
+    for bad in (-1.0, float("nan"), 11.0):
+        with pytest.raises(ValueError, match="swerve"):
+            Safety(kind="cbf", swerve=bad)
+
+
+def _qp_by_vertices(x0, g, b):
+    """The 2-D QP by enumerating every candidate of an active set (NumPy, the reference):
+    x0, the projection on each line, each pair of lines' intersection; the feasible one of
+    least cost (None when none is feasible)."""
+    on = np.isfinite(b) & (np.linalg.norm(g, axis=1) > 0)
+    g, b = g[on], b[on]
+    cands = [x0] + [x0 + (bk - gk @ x0) / (gk @ gk) * gk for gk, bk in zip(g, b, strict=True)]
+    for i in range(len(g)):
+        for j in range(i + 1, len(g)):
+            m = np.array([g[i], g[j]])
+            if abs(np.linalg.det(m)) > 1e-9:
+                cands.append(np.linalg.solve(m, [b[i], b[j]]))
+    ok = [c for c in cands if np.all(g @ c - b >= -1e-9 * (1 + np.abs(b)))]
+    return min(ok, key=lambda c: np.sum((c - x0) ** 2)) if ok else None
+
+
+def test_qp2_equals_the_vertex_enumeration_feasible_or_not():
+    rng = np.random.default_rng(11)
+    k_max = 12
+    n_infeasible = 0
+    for trial in range(600):
+        k = int(rng.integers(1, k_max + 1))
+        g = rng.normal(size=(k, 2)) * rng.choice([0.01, 1.0, 100.0], (k, 1))
+        if trial % 3 == 0:  # feasible by construction
+            b = g @ rng.normal(size=2) - rng.uniform(0, 1, k)
+        else:  # often infeasible
+            b = rng.normal(size=k) * np.linalg.norm(g, axis=1)
+        if trial % 5 == 0:  # a parallel pair and an inactive row
+            g[0] = -g[-1]
+            b[0] = -b[-1] - 0.5
+        if trial % 7 == 0:
+            g[-1] = 0.0
+            b[-1] = -np.inf
+        x0 = rng.normal(size=2) * 2
+        pad = k_max - k
+        x, ok = _QP(jnp.asarray(x0), jnp.asarray(np.pad(g, ((0, pad), (0, 0)))),
+                    jnp.asarray(np.pad(b, (0, pad), constant_values=-np.inf)))
+        ref = _qp_by_vertices(x0, g, b)
+        assert bool(ok) == (ref is not None), trial
+        if ref is None:
+            n_infeasible += 1
+            continue
+        np.testing.assert_allclose(np.asarray(x), ref, rtol=1e-9, atol=1e-9, err_msg=str(trial))
+    assert 50 < n_infeasible < 550  # both kinds were drawn

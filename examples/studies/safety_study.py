@@ -42,9 +42,9 @@ DESIGNED = {
 
 
 def scenario(preset: str, n: int, controller: str, safety: bool, seed: int,
-             form: str = "auto") -> dict:
+             form: str = "auto", swerve: float = 0.0) -> dict:
     """The scenario table of one run (``form``: the filter's, ``auto`` picks ``sampled`` for
-    these speed-limited wheels in the sampled loop)."""
+    these speed-limited wheels in the sampled loop; ``swerve``: its deadlock gain)."""
     from phalanx.studies.compare import BUILTIN_CONTROLLERS
 
     scale, dt, substeps, duration = ROBOTS[preset]
@@ -67,18 +67,20 @@ def scenario(preset: str, n: int, controller: str, safety: bool, seed: int,
         ],
         "arena": {"x": [-box - 1.5 * scale, box + 1.5 * scale],
                   "y": [-box - 1.5 * scale, box + 1.5 * scale]},
-        "safety": {"kind": "cbf", "form": form} if safety else {"kind": "none"},
+        "safety": ({"kind": "cbf", "form": form, "swerve": swerve} if safety
+                   else {"kind": "none"}),
         "simulation": {"loop": "sampled", "dt": dt, "substeps": substeps,
                        "duration": duration, "record_every": 2},
         "outputs": {"plots": False, "report": False},
     }
 
 
-def group(preset, n, controller, safety, starts) -> dict:
+def group(preset, n, controller, safety, starts, swerve=0.0) -> dict:
     from phalanx.config.scenario import build, scenario_from_dict
     from phalanx.studies.batch import run_batch
 
-    builts = [build(scenario_from_dict(scenario(preset, n, controller, safety, s)))
+    builts = [build(scenario_from_dict(scenario(preset, n, controller, safety, s,
+                                                swerve=swerve)))
               for s in range(starts)]
     t0 = time.perf_counter()
     res = run_batch(builts)
@@ -87,7 +89,8 @@ def group(preset, n, controller, safety, starts) -> dict:
     settled = [m["settling_time_s"] for m in ms if m["settling_time_s"] is not None
                and not m.get("diverged")]
     return {
-        "robot": preset, "n": n, "controller": controller, "filter": "cbf" if safety else "none",
+        "robot": preset, "n": n, "controller": controller,
+        "filter": ("none" if not safety else f"cbf, swerve {swerve:g}" if swerve else "cbf"),
         "runs": len(ms),
         "runs_with_collision": int(sum(m["collisions"] > 0 for m in ms)),
         "collisions": int(sum(m["collisions"] for m in ms)),
@@ -122,6 +125,9 @@ def main(argv=None) -> None:
     ap.add_argument("--robots", default=",".join(ROBOTS), help="presets, comma-separated")
     ap.add_argument("--sizes", default="6,20", help="swarm sizes, comma-separated")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS))
+    ap.add_argument("--swerve", type=float, default=0.0,
+                    help="the filter's deadlock gain ([safety] swerve; 0: off)")
+    ap.add_argument("--filtered-only", action="store_true", help="only the rows with the filter")
     args = ap.parse_args(argv)
     import jax
 
@@ -132,8 +138,8 @@ def main(argv=None) -> None:
     for n in (int(x) for x in args.sizes.split(",")):
         for preset in args.robots.split(","):
             for controller in args.controllers.split(","):
-                for safety in (False, True):
-                    r = group(preset, n, controller, safety, args.starts)
+                for safety in ((True,) if args.filtered_only else (False, True)):
+                    r = group(preset, n, controller, safety, args.starts, args.swerve)
                     rows.append(r)
                     print(table([r]).splitlines()[-1], flush=True)
                     (out / "safety_study.json").write_text(json.dumps(rows, indent=1))

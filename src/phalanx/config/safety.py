@@ -37,7 +37,9 @@ class Safety(_Strict):
     where it applies, else ``dynamic``). gamma [1/s]: class-K gain (the dynamic form puts
     both roots of its characteristic polynomial at -gamma). margin [m]: extra clearance
     kept. range_m [m]: pairs farther apart are not constrained. max_neighbors: the nearest
-    robots constrained per robot (a static size for the compiled loop).
+    robots constrained per robot (a static size for the compiled loop). swerve: the deadlock
+    gain (0, the default: off; about 1: a robot blocked by a neighbour sidesteps to its right
+    as fast as it was blocked; :mod:`phalanx.model.safety`).
     """
 
     kind: Literal["none", "cbf"] = "none"
@@ -46,6 +48,7 @@ class Safety(_Strict):
     margin: NonNegFloat = 0.02
     range_m: PositiveFloat = 1.5
     max_neighbors: Annotated[int, Field(ge=1, le=64, strict=True)] = 6
+    swerve: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False, strict=True)] = 0.0
 
 
 class Obstacle(_Strict):

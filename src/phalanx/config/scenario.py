@@ -1358,7 +1358,8 @@ def _safe(s: Scenario, controller, actuators, m, J, L, dtype):
     filt = cbf_filter(
         radius=scene.radius, L=L, m=m, J=J, circles=scene.circles, polygons=scene.polygons,
         arena=scene.arena, gamma=f.gamma, margin=f.margin, range_m=f.range_m,
-        neighbors=f.max_neighbors, form=s.safety_form(), actuators=actuators, dtype=dtype,
+        neighbors=f.max_neighbors, form=s.safety_form(), actuators=actuators, swerve=f.swerve,
+        dtype=dtype,
     )
     return SafeController(feed_correction(controller), filt, jnp.asarray(s.simulation.dt, dtype))
 

@@ -65,6 +65,23 @@ Kinematic form (the kinematic baseline, whose command is a look-ahead velocity z
 first-order condition h' >= -gamma h, per pair z_ij . z'_i >= -gamma h / 4 (half), as the
 Robotarium's single-integrator barrier certificates (which use gamma h^3).
 
+Deadlock (``swerve`` > 0, off by default). Two robots that drive at each other, or a robot
+that drives at a neighbour standing on its path, can stop each other for good: the least
+change of a nominal that points straight at a neighbour is to stop, and nothing turns the
+robot aside. With ``swerve`` = k the nominal of each robot gets a sideways part before its
+QP is solved: for every pair row the nominal breaks (g . x_nom < b), k times the speed (or
+acceleration) by which it breaks it, directed to the robot's right of the line to the
+neighbour,
+
+    x_nom += k sum_j max(0, b_j - g_j . x_nom) / |g_j| R(-g_j / |g_j|),   R(t) = (t_y, -t_x),
+
+so two robots meeting head-on both sidestep to their right (they pass as traffic does), and
+a robot blocked by a standing one goes round it (the rule of the right hand; perturbing the
+nominal to leave a deadlock is the resolution of Grover, Liu and Sycara, "Deadlock analysis
+and resolution for multi-robot systems", WAFR 2020). A nominal that breaks no pair row is not
+changed (the filter stays minimally invasive where that is safe), and the constraints are
+the same rows: the barriers hold as without it.
+
 The minimally invasive input minimises |a - a_nom|^2 (dynamic) or |z' - z'_nom|^2
 (kinematic) over each robot's half-planes: a QP in two variables, solved exactly by
 enumerating its possible active sets (none, one constraint, two constraints: the optimum of
@@ -225,10 +242,10 @@ class CBFFilter:
     torque_limit, wheel_radius, track, wheel_torque_limit, max_wheel_speed: (N,) the
     actuator limits (:class:`~phalanx.model.actuators.Actuators`; inf: none, wheel_radius 0:
     no wheels). Static: form, ``dynamic``, ``sampled`` or ``kinematic``; neighbors, the
-    robots constrained per robot (the nearest; all others when N - 1 <= neighbors); walls,
-    box_limits, wheel_limits: whether the arena, the F/tau limits and the wheel limits give
-    rows at all (the QP's cost grows as the cube of its rows, so rows that can never act are
-    left out).
+    robots constrained per robot (the nearest; all others when N - 1 <= neighbors); swerve,
+    the deadlock gain of the module docstring (0: off); walls, box_limits, wheel_limits:
+    whether the arena, the F/tau limits and the wheel limits give rows at all (the QP's cost
+    grows as the cube of its rows, so rows that can never act are left out).
     """
 
     gamma: Array
@@ -249,6 +266,7 @@ class CBFFilter:
     max_wheel_speed: Array
     form: str = "dynamic"
     neighbors: int = 6
+    swerve: float = 0.0
     walls: bool = True
     box_limits: bool = True
     wheel_limits: bool = True
@@ -256,6 +274,28 @@ class CBFFilter:
     @property
     def n(self) -> int:
         return self.radius.shape[0]
+
+    @property
+    def pair_rows(self) -> int:
+        """How many of a robot's rows (the first ones) are pair rows."""
+        if self.n < 2:
+            return 0
+        return self.n if self.n - 1 <= self.neighbors else self.neighbors
+
+    def swerved(self, x: Array, g: Array, b: Array) -> Array:
+        """The nominal x (N, 2) with the sideways part of the module docstring (``swerve``);
+        g (N, K, 2), b (N, K) the rows, pair rows first. x itself when ``swerve`` is 0."""
+        kp = self.pair_rows
+        if self.swerve == 0.0 or kp == 0:
+            return x
+        gp, bp = g[:, :kp], b[:, :kp]
+        n = jnp.sqrt(jnp.sum(gp * gp, -1))
+        on = jnp.isfinite(bp) & (n > 0.0)
+        safe_n = jnp.where(on, n, 1.0)
+        short = jnp.where(on, jnp.maximum(bp - jnp.sum(gp * x[:, None, :], -1), 0.0), 0.0)
+        t = -gp / safe_n[..., None]  # towards the neighbour
+        right = jnp.stack([t[..., 1], -t[..., 0]], -1)
+        return x + self.swerve * jnp.sum((short / safe_n)[..., None] * right, 1)
 
     # --- barrier rows shared by both forms -----------------------------------------
 
@@ -420,7 +460,8 @@ class CBFFilter:
         a_nom = jnp.stack([ax, ay], -1) + drift
         g, b = self._barrier_rows(z, zdot, True)
         ga, ba = self._actuator_rows(theta, v, omega, drift)
-        a, ok = solve_all(a_nom, jnp.concatenate([g, ga], 1), jnp.concatenate([b, ba], 1))
+        a, ok = solve_all(self.swerved(a_nom, g, b), jnp.concatenate([g, ga], 1),
+                          jnp.concatenate([b, ba], 1))
         da = a - drift
         uf = self.m * (c * da[:, 0] + s * da[:, 1])
         ut = (self.J / self.L) * (-s * da[:, 0] + c * da[:, 1])
@@ -475,7 +516,7 @@ class CBFFilter:
             fl, tl = self.force_limit, self.torque_limit
             ga += [-rf, rf, -rt, rt]
             ba += [-fl - cf, -fl + cf, -tl - ct, -tl + ct]
-        x, ok = solve_all(x0, jnp.concatenate([g, jnp.stack(ga, 1)], 1),
+        x, ok = solve_all(self.swerved(x0, g, bb), jnp.concatenate([g, jnp.stack(ga, 1)], 1),
                           jnp.concatenate([bb, jnp.stack(ba, 1)], 1))
         u = jnp.stack([m * (jnp.sum(e * x, -1) - v) / dt,
                        J * (jnp.sum(ep * x, -1) / L - omega) / dt], -1)
@@ -496,7 +537,7 @@ class CBFFilter:
         look-ahead velocities [m/s].
         """
         g, b = self._barrier_rows(z, jnp.zeros_like(z), False)
-        return solve_all(zdot_nom, g, b)
+        return solve_all(self.swerved(zdot_nom, g, b), g, b)
 
     def barriers(self, z: Array) -> Array:
         """h of every constrained pair (the nearest ``neighbors`` within range), obstacle and
@@ -527,7 +568,7 @@ jax.tree_util.register_dataclass(
     data_fields=["gamma", "margin", "range_m", "radius", "L", "m", "J", "circles", "polygons",
                  "arena", "force_limit", "torque_limit", "wheel_radius", "track",
                  "wheel_torque_limit", "max_wheel_speed"],
-    meta_fields=["form", "neighbors", "walls", "box_limits", "wheel_limits"],
+    meta_fields=["form", "neighbors", "swerve", "walls", "box_limits", "wheel_limits"],
 )
 
 
@@ -541,12 +582,13 @@ def held_form_applies(actuators) -> bool:
 
 
 def cbf_filter(*, radius, L, m, J, circles=(), polygons=(), arena=None, gamma=3.0, margin=0.02,
-               range_m=1.5, neighbors=6, form="dynamic", actuators=None,
+               range_m=1.5, neighbors=6, form="dynamic", actuators=None, swerve=0.0,
                dtype=jnp.float64) -> CBFFilter:
     """A :class:`CBFFilter` from NumPy data.
 
     radius, L, m, J: (N,) [m, m, kg, kg m^2]; circles: (K, 3); polygons: sequence of (M, 2)
-    counter-clockwise vertices; arena: (4,) or None; actuators: an
+    counter-clockwise vertices; arena: (4,) or None; swerve: the deadlock gain (>= 0, 0: off);
+    actuators: an
     :class:`~phalanx.model.actuators.Actuators` whose limits the filter keeps (None: no
     limits).
     """
@@ -579,7 +621,8 @@ def cbf_filter(*, radius, L, m, J, circles=(), polygons=(), arena=None, gamma=3.
         circles=jnp.asarray(np.asarray(circles, float).reshape(-1, 3), dtype),
         polygons=pad_polygons([np.asarray(p, float) for p in polygons], dtype),
         arena=jnp.asarray(box, dtype), **{k: per(v) for k, v in lim.items()},
-        form=form, neighbors=int(neighbors), walls=bool(np.any(np.isfinite(box))),
+        form=form, neighbors=int(neighbors), swerve=float(swerve),
+        walls=bool(np.any(np.isfinite(box))),
         box_limits=bool(np.any(np.isfinite(lim["force_limit"]))
                         or np.any(np.isfinite(lim["torque_limit"]))),
         wheel_limits=bool(np.any(np.asarray(lim["wheel_radius"]) > 0)
