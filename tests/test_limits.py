@@ -340,6 +340,10 @@ def test_back_calculation_only_shrinks_the_error():
     dt = 1.0 / k_aw
     assert np.all(np.sum((e_np + dt * ce) * e_np, 1) >= -1e-12)
     assert integral_rate(f, None, k2, k_aw, e) is f
+    # differentiable at e = 0 (error_start = "zero" starts there): no NaN in a tuned run
+    grad = jax.grad(lambda ee: jnp.sum(integral_rate(f[:3], da[:3], k2, k_aw, ee)))(
+        jnp.zeros((3, 2)))
+    assert np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_adaptive_controller_at_10_hz_settles_as_the_kinematic_baseline():

@@ -120,7 +120,9 @@ def integral_rate(f: Array, da: Array | None, k2: Array, rate: Array, e: Array) 
     if da is None:
         return f
     c = -(rate / k2) * da
-    n = jnp.sqrt(jnp.sum(e**2, axis=1, keepdims=True))
-    eh = e / jnp.where(n > 0.0, n, 1.0)
+    n2 = jnp.sum(e**2, axis=1, keepdims=True)
+    some = n2 > 0.0
+    n = jnp.where(some, jnp.sqrt(jnp.where(some, n2, 1.0)), 0.0)  # no NaN gradient at e = 0
+    eh = e / jnp.where(some, n, 1.0)
     toward = jnp.clip(-jnp.sum(c * eh, axis=1, keepdims=True), 0.0, rate * n)
     return f - toward * eh
