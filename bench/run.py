@@ -355,12 +355,20 @@ def bench_cold(args):
         return runs
 
     # first run ever: no compilation cache (the CLI's own cache switched off)
-    runs = cli_runs(dict(_cold_env(), PHALANX_COMPILE_CACHE="0"), reps)
-    if runs is None:
-        return
-    put("phalanx_run_cold_s", runs, "s",
-        "`phalanx run examples/paper/example1.toml` in a new process, no compilation cache "
-        "(writes result.nc, metrics, 7 figures, animation preview, report); target < 5")
+    for name, scenario, what in (
+        ("phalanx_run_cold_s", "example1",
+         "`phalanx run examples/paper/example1.toml` in a new process, no compilation cache "
+         "(writes result.nc, metrics, 7 figures, animation preview, report); target < 5"),
+        ("phalanx_run_example2_cold_s", "example2",
+         "the same for examples/paper/example2.toml (the adaptive controller, the H-infinity "
+         "criterion); target < 5"),
+    ):
+        toml = ROOT / "examples" / "paper" / f"{scenario}.toml"
+        runs = cli_runs(dict(_cold_env(), PHALANX_COMPILE_CACHE="0"), reps)
+        if runs is None:
+            return
+        put(name, runs, "s", what)
+    toml = ROOT / "examples" / "paper" / "example1.toml"
     with tempfile.TemporaryDirectory() as cache:
         env = dict(_cold_env(), PHALANX_CACHE_DIR=cache)
         if cli_runs(env, 1) is None:  # fills the CLI's compilation cache

@@ -9,6 +9,7 @@ from phalanx.model.fuzzy import (
     FuzzyBasis,
     RuleGrid,
     basis_matrix,
+    basis_matrix_host,
     basis_vector,
     describe,
     fuzzy_set,
@@ -95,6 +96,34 @@ def test_paper_g_basis_matches_table2_by_hand():
     got = np.asarray(basis_matrix(basis, jnp.asarray(ths)[:, None]))
     want = np.stack([zeta_g_by_hand(t) for t in ths])
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+
+
+def test_host_basis_matches_the_compiled_one():
+    """basis_matrix_host (NumPy, no compilation) against basis_matrix for every built-in
+    kind, the paper's bases (theta far outside (-pi, pi]), an unnormalised basis, and a
+    basis with a custom set (evaluated through JAX)."""
+    rng = np.random.default_rng(3)
+    kinds = (
+        fuzzy_set("a", "x", "sigmoid", 40.0, 0.2), fuzzy_set("b", "x", "gaussian", 0.1, 0.3),
+        fuzzy_set("c", "x", "gaussian_k", -0.2, 9.0), fuzzy_set("d", "y", "bell", 0.5, 2.0, 0.1),
+        fuzzy_set("e", "y", "triangle", -1.0, 0.0, 2.0),
+        fuzzy_set("f", "y", "trapezoid", -1.0, 0.0, 1.0, 3.0),
+    )
+    grid = (RuleGrid(("x", "y"), (("a", "b", "c"), ("d", "e", "f"))),)
+    bump = fuzzy_set("f", "y", "custom", 2.0, fn=lambda x, p: jnp.exp(-p[0] * x**2))
+    custom = kinds[:5] + (bump,)
+    for basis in (paper_h_basis(), paper_g_basis(), paper_h_basis(normalize=False),
+                  FuzzyBasis(("x", "y"), kinds, grid), FuzzyBasis(("x", "y"), custom, grid)):
+        xs = rng.uniform(-3.0, 3.0, (400, len(basis.variables)))
+        if "theta" in basis.variables:
+            xs[:, basis.variables.index("theta")] *= 4.0
+        got = basis_matrix_host(basis, xs)
+        want = np.asarray(basis_matrix(basis, jnp.asarray(xs)))
+        assert got.shape == want.shape == (400, basis.n_rules)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    # far on a sigmoid's flat side, where 1 / (1 + exp(-z)) would overflow
+    big = basis_matrix_host(FuzzyBasis(("x", "y"), kinds, grid), np.array([[-1e3, 0.0]]))
+    assert np.all(np.isfinite(big))
 
 
 def test_partition_of_unity_per_group():

@@ -158,7 +158,7 @@ def _both(sb, pb, cfg):
     shared = jax.tree.unflatten(
         tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags, strict=True)])
     got = sim_batch.lanes_call(shared, pb, keys, cfg, feats, flags)
-    want = sim.simulate_batch._jit(sb, pb, keys, cfg=cfg._replace(features=feats))  # vmap
+    want = sim.simulate_batch._jit(cfg)(sb, pb, keys, cfg=cfg._replace(features=feats))  # vmap
     return got, want
 
 

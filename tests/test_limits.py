@@ -142,7 +142,7 @@ def test_lanes_layout_matches_vmap_with_the_motors():
     shared = jax.tree.unflatten(
         tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags, strict=True)])
     got = sim_batch.lanes_call(shared, pb, keys, cfg, feats, flags)
-    want = sim.simulate_batch._jit(sb, pb, keys, cfg=cfg._replace(features=feats))
+    want = sim.simulate_batch._jit(cfg)(sb, pb, keys, cfg=cfg._replace(features=feats))
     np.testing.assert_allclose(np.asarray(got.plant), np.asarray(want.plant), rtol=1e-9,
                                atol=1e-11)
     assert peak_wheel_speed(np.asarray(got.plant)) <= W_MAX * (1 + TOL)

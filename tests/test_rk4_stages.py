@@ -77,10 +77,38 @@ def test_one_off_runs_compile_the_looped_stages():
     s.simulation.duration = 0.5
     built = build(s)
     traj, _ = simulate_built(built)
-    ref = sim.simulate_jit(built.system, built.plant0, built.key, once(built.cfg))
+    run_cfg = once(built.cfg, 6)
+    assert run_cfg.stages == "looped" and run_cfg.opt_level == 0  # a short run: quick compile
+    ref = sim.simulate_jit(built.system, built.plant0, built.key, run_cfg)
     np.testing.assert_array_equal(traj.plant, ref.plant)  # the same executable
     unrolled = sim.simulate_jit(built.system, built.plant0, built.key, built.cfg)
     assert np.any(np.asarray(unrolled.plant) != np.asarray(traj.plant))  # (round-off apart)
+
+
+def test_quick_compilation_is_for_short_runs_and_agrees_to_round_off():
+    """once(cfg, robots) compiles at XLA's level 0 up to QUICK_COMPILE_WORK robot-steps
+    (weighted by robots / 6), never over a level the config sets; the level-0 run equals
+    the default-level run to round-off (Example II, 2 s: the adaptive controller)."""
+    cfg = sim.SimConfig(dt=0.01, n_records=3000)
+    assert once(cfg).opt_level is None  # no robot count: XLA's default
+    assert once(cfg, 6).opt_level == 0  # 18,000
+    assert once(cfg._replace(n_records=10_000), 6).opt_level == 0  # 60,000: the bound
+    assert once(cfg._replace(n_records=10_001), 6).opt_level is None
+    assert once(cfg, 20).opt_level is None  # 3000 * 20 * 20 / 6 = 200,000
+    assert once(cfg._replace(opt_level=2), 6).opt_level == 2
+    assert once(cfg._replace(substeps=5), 6).opt_level is None  # 90,000
+    with pytest.raises(ValueError, match="opt_level=7"):
+        cfg._replace(opt_level=7).check()
+    s = load_scenario("examples/paper/example2.toml").model_copy(deep=True)
+    s.simulation.duration = 2.0
+    built = build(s)
+    a = sim.simulate_jit(built.system, built.plant0, built.key, once(built.cfg))
+    b = sim.simulate_jit(built.system, built.plant0, built.key, once(built.cfg, 6))
+    assert once(built.cfg, 6).opt_level == 0
+    assert np.any(np.asarray(a.plant) != np.asarray(b.plant))  # two programs ...
+    np.testing.assert_allclose(b.plant, a.plant, rtol=0, atol=1e-12)  # ... one run
+    for x, y in zip(jax.tree.leaves(b.cstate), jax.tree.leaves(a.cstate), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12)
 
 
 def test_unknown_stages_are_refused():

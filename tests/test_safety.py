@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
+from phalanx import sim
 from phalanx.config.scenario import build, scenario_from_dict
 from phalanx.errors import ScenarioError
 from phalanx.model.safety import cbf_filter, polygon_nearest, solve_qp2
 from phalanx.model.scene import obstacle_clearances, pair_clearances, wall_clearances
-from phalanx.runner import metrics_of, simulate_built
+from phalanx.runner import metrics_of, once, simulate_built
 
 
 def _lookahead(plant, L):
@@ -347,9 +348,11 @@ def test_example2_with_the_filter_no_longer_diverges():
     below half its start.
     (Whether it settles within 30 s depends on round-off: the adaptive law asks for torques
     up to 1e5 N m there; it settles in 16.6 s, and with another exact QP solver, equal to
-    this one to 1e-6 on every QP of the run, it ended 0.33 m short; README, Known limits.)"""
+    this one to 1e-6 on every QP of the run, it ended 0.33 m short; compiled at XLA's
+    optimisation level 0, as ``phalanx run`` compiles short runs, it stays bounded but ends
+    above its start; README, Known limits. So this run is pinned to XLA's default level.)"""
     b = build(scenario_from_dict(_paper_ex2({"kind": "cbf"})))
-    traj = simulate_built(b)[0]
+    traj = sim.simulate_jit(b.system, b.plant0, b.key, once(b.cfg))
     m = metrics_of(b, traj)
     assert not m["diverged"]
     assert np.all(np.isfinite(np.asarray(traj.plant)))

@@ -112,13 +112,24 @@ def task_metrics(built: BuiltRun, traj, m: dict) -> dict:
     return out
 
 
-def once(cfg):
-    """The SimConfig of a run compiled to be run once: its RK4 stages looped.
+#: a run made once compiles at XLA's optimisation level 0 (:func:`once`) when its work,
+#: steps x substeps x robots x max(robots, 6) / 6, is at most this: level 0 compiles 2-4x
+#: faster and runs about 5x slower (Example III, 54,000: 3.4 s against 10 s from cold;
+#: bench/README.md)
+QUICK_COMPILE_WORK = 60_000
+
+
+def once(cfg, robots: int | None = None):
+    """The SimConfig of a run compiled to be run once: its RK4 stages looped, and for a
+    short run of ``robots`` robots the quick compilation.
 
     Parameters
     ----------
     cfg : phalanx.sim.SimConfig
         The run's settings.
+    robots : int, optional
+        The number of robots; with it, a run of at most :data:`QUICK_COMPILE_WORK` is
+        compiled at ``opt_level=0`` (unless ``cfg.opt_level`` is set).
 
     Returns
     -------
@@ -127,7 +138,12 @@ def once(cfg):
         the vector field instead of three, and a run made once spends longer compiling
         than running.
     """
-    return cfg._replace(stages="looped")
+    cfg = cfg._replace(stages="looped")
+    if robots is not None and cfg.opt_level is None:
+        work = cfg.n_steps * cfg.substeps * robots * max(robots, 6) / 6
+        if work <= QUICK_COMPILE_WORK:
+            cfg = cfg._replace(opt_level=0)
+    return cfg
 
 
 def simulate_built(built: BuiltRun):
@@ -148,7 +164,7 @@ def simulate_built(built: BuiltRun):
     from phalanx.sim import simulate_jit
 
     t0 = time.perf_counter()
-    traj = simulate_jit(built.system, built.plant0, built.key, once(built.cfg))
+    traj = simulate_jit(built.system, built.plant0, built.key, once(built.cfg, _robots(built)))
     jax.block_until_ready(traj)
     return traj, time.perf_counter() - t0
 
@@ -157,15 +173,22 @@ def simulate_built(built: BuiltRun):
 SERIES = ("t", "plant", "u_cmd", "u", "d", "potential", "aux")
 
 
+def _robots(built: BuiltRun) -> int:
+    return int(built.plant0.shape[0])
+
+
 @functools.cache
-def _compiled_loop():
-    """(init, run) of :mod:`phalanx.sim`, jitted with their config and step count static."""
+def _compiled_loop(opt_level: int | None = None):
+    """(init, run) of :mod:`phalanx.sim`, jitted with their config and step count static
+    (and XLA's optimisation level, :attr:`phalanx.sim.SimConfig.opt_level`)."""
     import jax
 
     from phalanx import sim
+    from phalanx.sim.compiled import compiler_options
 
-    return (jax.jit(sim.init, static_argnames="cfg"),
-            jax.jit(sim.run, static_argnames=("cfg", "steps")))
+    opts = compiler_options(opt_level)
+    return (jax.jit(sim.init, static_argnames="cfg", compiler_options=opts),
+            jax.jit(sim.run, static_argnames=("cfg", "steps"), compiler_options=opts))
 
 
 def chunks(built: BuiltRun, length: int):
@@ -198,10 +221,10 @@ def chunks(built: BuiltRun, length: int):
     cfg = built.cfg
     if length < 1 or cfg.n_records % length:
         raise ValueError(f"length={length}: use a divisor of the run's {cfg.n_records} records")
-    run_cfg = once(cfg)
+    run_cfg = once(cfg, _robots(built))
     if run_cfg.features is None:
         run_cfg = run_cfg._replace(features=sim.system_features(built.system))
-    init, run = _compiled_loop()
+    init, run = _compiled_loop(run_cfg.opt_level if jax.default_backend() == "cpu" else None)
     static = {"cfg": run_cfg, "steps": length * cfg.record_every}
     carry = executables.call("phalanx.sim.init", init, (built.system, built.plant0, built.key),
                              {"cfg": run_cfg})

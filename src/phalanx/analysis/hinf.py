@@ -37,8 +37,21 @@ def _trapz(y: np.ndarray, t: np.ndarray) -> float:
     return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t))) if len(t) > 1 else 0.0
 
 
-@jax.jit
-def _record_terms(formation, m, J, L, h_basis, g_basis, plant, u, d):
+def _record_terms(*args):
+    """:func:`_record_terms_jit`, compiled at XLA's optimisation level 0 on CPU: it runs
+    once per run, and compiles about 2x faster so (the same values to round-off)."""
+    fn = _RECORD_TERMS.get(jax.default_backend())
+    if fn is None:
+        opts = {"xla_backend_optimization_level": 0} if jax.default_backend() == "cpu" else None
+        fn = _RECORD_TERMS[jax.default_backend()] = jax.jit(_record_terms_jit,
+                                                             compiler_options=opts)
+    return fn(*args)
+
+
+_RECORD_TERMS: dict = {}
+
+
+def _record_terms_jit(formation, m, J, L, h_basis, g_basis, plant, u, d):
     """Per record (R,) and robot (N,): the true z, z' (R, N, 2), f, f' of the formation,
     the plant's z'' = Gamma (u + d) + drift (R, N, 2) and the bases zeta_H (R, N, n_H),
     zeta_G (R, N, n_G) at the true state; one compiled call."""

@@ -76,7 +76,6 @@ Table 3b); per robot z, z', e, e', s, u are (2,) (u = (F [N], tau [N m])).
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import ClassVar, NamedTuple
 
 import jax
@@ -97,6 +96,7 @@ from phalanx.model.actuators import Actuators
 from phalanx.model.fuzzy import (
     FuzzyBasis,
     basis_matrix,
+    basis_matrix_host,
     basis_vector,
     h_inputs,
     paper_g_basis,
@@ -215,29 +215,57 @@ def theta_grid(n: int = 360) -> np.ndarray:
     return np.pi - 2.0 * np.pi * np.arange(n) / n
 
 
-@functools.partial(jax.jit, static_argnames=("n_grid",))
 def _column_fits(g_basis: FuzzyBasis, n_grid: int) -> tuple[Array, Array]:
     """Least-squares fits (n_G, 2, 2) of the two columns' theta patterns of Gamma:
-    [[cos, 0], [sin, 0]] (times 1/m) and [[0, -sin], [0, cos]] (times L/J)."""
-    th = jnp.asarray(theta_grid(n_grid))
-    Z = basis_matrix(g_basis, th[:, None])  # (K, n_G)
-    pinv = jnp.linalg.pinv(Z)
-    c, s = jnp.cos(th), jnp.sin(th)
-    zero = jnp.zeros_like(th)
-    col_F = jnp.stack([jnp.stack([c, zero], -1), jnp.stack([s, zero], -1)], -2)  # (K,2,2)
-    col_t = jnp.stack([jnp.stack([zero, -s], -1), jnp.stack([zero, c], -1)], -2)
-    return jnp.einsum("nk,kab->nab", pinv, col_F), jnp.einsum("nk,kab->nab", pinv, col_t)
+    [[cos, 0], [sin, 0]] (times 1/m) and [[0, -sin], [0, cos]] (times L/J).
+
+    On the host (NumPy) and remembered per process for a concrete basis; in JAX for a
+    traced one (a basis passed through ``jit`` as data)."""
+    th = theta_grid(n_grid)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(g_basis)):
+        return _fits(jnp, basis_matrix(g_basis, jnp.asarray(th)[:, None]), th)
+    key = (_tree_key(g_basis), int(n_grid))
+    hit = _COLUMN_FITS.get(key)
+    if hit is None:
+        hit = _fits(np, basis_matrix_host(g_basis, th[:, None]), th)
+        if len(_COLUMN_FITS) >= 64:
+            _COLUMN_FITS.clear()
+        _COLUMN_FITS[key] = hit
+    return hit
+
+
+def _fits(xp, Z, th: np.ndarray):
+    """The two column fits from the basis matrix Z (K, n_G) on the grid th (K,), in xp."""
+    pinv = xp.linalg.pinv(Z)  # (n_G, K)
+    c, s = xp.asarray(np.cos(th)), xp.asarray(np.sin(th))
+    zero = xp.zeros_like(c)
+    col_F = xp.stack([xp.stack([c, zero], -1), xp.stack([s, zero], -1)], -2)  # (K, 2, 2)
+    col_t = xp.stack([xp.stack([zero, -s], -1), xp.stack([zero, c], -1)], -2)
+    return xp.einsum("nk,kab->nab", pinv, col_F), xp.einsum("nk,kab->nab", pinv, col_t)
+
+
+# fits of _column_fits already made in this process
+_COLUMN_FITS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
 
 def nominal_phi_G(g_basis: FuzzyBasis, m: Array, J: Array, L: Array, n_grid: int = 360) -> Array:
     """Least-squares fit of Ghat(theta | phi_G) to Gamma(theta; m, J, L) over a theta grid.
 
     m, J, L: (N,) model values. Returns (N, n_G, 2, 2). Gamma is linear in (1/m, L/J), so
-    the fit is ``(1/m) Phi_F + (L/J) Phi_tau`` with two fixed fits of the columns.
+    the fit is ``(1/m) Phi_F + (L/J) Phi_tau`` with two fixed fits of the columns. NumPy
+    in, NumPy out (as when a controller is built); JAX arrays (traced too) otherwise.
     """
     phi_F, phi_t = _column_fits(g_basis, n_grid)
-    m, J, L = jnp.asarray(m), jnp.asarray(J), jnp.asarray(L)
+    xp = np if all(isinstance(a, (np.ndarray, np.generic, float, int)) for a in (m, J, L)) else jnp
+    m, J, L = xp.asarray(m), xp.asarray(J), xp.asarray(L)
     return (1.0 / m)[:, None, None, None] * phi_F + (L / J)[:, None, None, None] * phi_t
+
+
+def _array_module(*arrays):
+    """NumPy when every array is concrete (a host computation compiles nothing), else JAX."""
+    if any(isinstance(a, jax.core.Tracer) for a in arrays):
+        return jnp
+    return np
 
 
 def _ball_lstsq(X: np.ndarray, Y: np.ndarray, radius: float | None) -> np.ndarray:
@@ -327,14 +355,14 @@ def _optimal_parameters(m, J, L, h_basis, g_basis, samples, n_samples, z_range, 
             rng.uniform(-np.pi, np.pi, (n_samples, 1)),
         ], axis=1)
     samples = np.asarray(samples, float)
-    X = np.asarray(basis_matrix(h_basis, jnp.asarray(samples)))
+    X = basis_matrix_host(h_basis, samples)
     fit_H: dict[float, np.ndarray] = {}
     for Li in L:
         if float(Li) not in fit_H:
             fit_H[float(Li)] = _ball_lstsq(X, true_h(samples[:, 2:4], samples[:, 4], Li), D_H)
     phi_H = np.stack([fit_H[float(Li)] for Li in L])
     th = theta_grid(n_grid)
-    Z = np.asarray(basis_matrix(g_basis, jnp.asarray(th)[:, None]))
+    Z = basis_matrix_host(g_basis, th[:, None])
     c, s = np.cos(th), np.sin(th)
     fit_G: dict[tuple, np.ndarray] = {}
     for mi, Ji, Li in zip(m, J, L, strict=True):
@@ -439,23 +467,29 @@ class AdaptiveFuzzy:
             return "nominal"
 
     def initial_parameters(self, n: int) -> tuple[Array, Array]:
-        """(phi_H(0) (N, n_H, 2), phi_G(0) (N, n_G, 2, 2))."""
-        dtype = jnp.asarray(self.P).dtype
-        phi_H = jnp.zeros((n, self.h_basis.n_rules, 2), dtype)
-        phi_G = nominal_phi_G(self.g_basis, self.m_guess, self.J_guess, self.L).astype(dtype)
-        return phi_H, phi_G * jnp.broadcast_to(self.g_margin, (2,))
+        """(phi_H(0) (N, n_H, 2), phi_G(0) (N, n_G, 2, 2)); NumPy arrays when the controller's
+        fields are concrete (no compilation), JAX arrays when traced."""
+        xp = _array_module(self.P, self.m_guess, self.J_guess, self.L, self.g_margin)
+        dtype = xp.asarray(self.P).dtype
+        m, J, L = (xp.asarray(a) for a in (self.m_guess, self.J_guess, self.L))
+        phi_H = xp.zeros((n, self.h_basis.n_rules, 2), dtype)
+        phi_G = nominal_phi_G(self.g_basis, m, J, L).astype(dtype)
+        return phi_H, phi_G * xp.broadcast_to(xp.asarray(self.g_margin), (2,))
 
     def init(self, meas: Measurement, signals: Signals) -> AdaptiveState:
         """The error state (24) and phi_H(0), phi_G(0) (:meth:`initial_parameters`)."""
         n = meas.z.shape[0]
-        phi_H, phi_G = self.initial_parameters(n)
+        phi_H, phi_G = (jnp.asarray(a) for a in self.initial_parameters(n))
         chi = jnp.zeros((n, 4), phi_G.dtype) if self.saturation_aware else None
         return AdaptiveState(init_error_state(meas, self.error_start), phi_H, phi_G, phi_G, chi)
 
     def input_scale(self) -> Array:
-        """S = diag(m_guess, J_guess / L) per robot, (N, 2); ones when g_scaling is off."""
-        S = jnp.stack([self.m_guess, self.J_guess / self.L], axis=1)
-        return jnp.where(self.g_scaling, S, jnp.ones_like(S))
+        """S = diag(m_guess, J_guess / L) per robot, (N, 2); ones when g_scaling is off
+        (NumPy when the fields are concrete, as :meth:`initial_parameters`)."""
+        xp = _array_module(self.m_guess, self.J_guess, self.L, self.g_scaling)
+        m, J, L = (xp.asarray(a) for a in (self.m_guess, self.J_guess, self.L))
+        S = xp.stack([m, J / L], axis=1)
+        return xp.where(xp.asarray(self.g_scaling), S, xp.ones_like(S))
 
     def step(self, t, state: AdaptiveState, meas: Measurement, signals: Signals, applied=None):
         """u of (31) and the rates (43)-(44). See ``Controller.step``.
@@ -670,7 +704,7 @@ def adaptive_fuzzy(
         S = np.stack([m_guess, J_guess / L], 1) if g_scaling else np.ones((n, 2))
         D_G = 4.0 * float(np.sqrt(np.sum((phi0 * S[:, None, None, :]) ** 2, axis=(1, 2, 3))).max())
     if eps is None:
-        Z = np.asarray(basis_matrix(g_basis, jnp.asarray(theta_grid())[:, None]))
+        Z = basis_matrix_host(g_basis, theta_grid()[:, None])
         G = np.einsum("tk,nkab->ntab", Z, phi0)
         eps = 0.25 * float(np.min(G[..., 0, 0] * G[..., 1, 1] - G[..., 0, 1] * G[..., 1, 0]))
     if not (np.isfinite(D_G) and D_G > 0):

@@ -106,22 +106,25 @@ jax.tree_util.register_dataclass(
 )
 
 
-def membership(kind: str, p: Array, x: Array, fn: Callable | None = None) -> Array:
-    """Evaluate a membership function of the given kind with parameters p at x."""
+def membership(kind: str, p: Array, x: Array, fn: Callable | None = None, xp=jnp) -> Array:
+    """Evaluate a membership function of the given kind with parameters p at x.
+
+    ``xp``: the array module, ``jax.numpy`` (default) or ``numpy`` (the built-in kinds on
+    the host, :func:`basis_matrix_host`)."""
     if kind == "sigmoid":
-        return jax.nn.sigmoid(p[0] * (x - p[1]))
+        return jax.nn.sigmoid(p[0] * (x - p[1])) if xp is jnp else _expit(p[0] * (x - p[1]))
     if kind == "gaussian":
-        return jnp.exp(-0.5 * ((x - p[0]) / p[1]) ** 2)
+        return xp.exp(-0.5 * ((x - p[0]) / p[1]) ** 2)
     if kind == "gaussian_k":
-        return jnp.exp(-p[1] * (x - p[0]) ** 2)
+        return xp.exp(-p[1] * (x - p[0]) ** 2)
     if kind == "bell":
-        return 1.0 / (1.0 + jnp.abs((x - p[2]) / p[0]) ** (2.0 * p[1]))
+        return 1.0 / (1.0 + xp.abs((x - p[2]) / p[0]) ** (2.0 * p[1]))
     if kind == "triangle":
         a, b, c = p[0], p[1], p[2]
-        return jnp.maximum(jnp.minimum((x - a) / (b - a), (c - x) / (c - b)), 0.0)
+        return xp.maximum(xp.minimum((x - a) / (b - a), (c - x) / (c - b)), 0.0)
     if kind == "trapezoid":
         a, b, c, d = p[0], p[1], p[2], p[3]
-        return jnp.maximum(jnp.minimum(jnp.minimum((x - a) / (b - a), 1.0), (d - x) / (d - c)), 0.0)
+        return xp.maximum(xp.minimum(xp.minimum((x - a) / (b - a), 1.0), (d - x) / (d - c)), 0.0)
     if kind == "custom":
         if fn is None:
             raise ValueError("a 'custom' fuzzy set needs fn(x, params)")
@@ -455,6 +458,33 @@ def h_inputs(z: Array, zdot: Array, theta: Array) -> Array:
 def basis_matrix(basis: FuzzyBasis, xs: Array) -> Array:
     """zeta at many inputs: xs (K, n_vars) -> (K, n_rules) (compiled)."""
     return jax.vmap(lambda x: basis_vector(basis, x))(jnp.asarray(xs))
+
+
+def _expit(z: np.ndarray) -> np.ndarray:
+    """1 / (1 + exp(-z)) without overflow."""
+    e = np.exp(-np.abs(z))
+    return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+
+
+def basis_matrix_host(basis: FuzzyBasis, xs) -> np.ndarray:
+    """:func:`basis_matrix` evaluated on the host: xs (K, n_vars) -> (K, n_rules), float64.
+
+    In NumPy for the built-in kinds (no compilation: for fits made once, when a controller
+    is built or a run's criterion evaluated); a basis with a ``custom`` set goes through
+    :func:`basis_matrix`. The same values to round-off.
+    """
+    xs = np.asarray(xs, np.float64)
+    if any(s.kind == "custom" for s in basis.sets):
+        return np.asarray(basis_matrix(basis, jnp.asarray(xs)), np.float64)
+    cols = {v: xs[:, i] for i, v in enumerate(basis.variables)}
+    for a in basis.angles:
+        cols[a] = np.pi - np.mod(np.pi - cols[a], 2.0 * np.pi)  # robots.wrap_angle
+    mu = np.stack([membership(s.kind, np.asarray(s.params, np.float64), cols[s.variable], xp=np)
+                   for s in basis.sets], axis=1)  # (K, n_sets)
+    ws = [np.prod(mu[:, _group_index(basis, g)], axis=2) for g in basis.groups]
+    if basis.normalize:
+        ws = [w / np.maximum(np.sum(w, axis=1, keepdims=True), _TINY) for w in ws]
+    return np.concatenate(ws, axis=1)
 
 
 def describe(basis: FuzzyBasis) -> list[dict[str, Any]]:

@@ -20,6 +20,11 @@ from phalanx.sim._fast import executables, lanes
 from phalanx.sim.types import ALL_FEATURES, Features, SimConfig
 
 
+def compiler_options(opt_level: int | None) -> dict | None:
+    """XLA compiler options for :attr:`SimConfig.opt_level` (None: XLA's defaults)."""
+    return None if opt_level is None else {"xla_backend_optimization_level": int(opt_level)}
+
+
 class _LastFeatures:
     """The features of the last few Systems seen (at most ``size``, least recently used
     dropped): a call with the very same arrays again (JAX arrays are immutable) skips
@@ -61,7 +66,8 @@ class _Compiled:
     """A jitted simulator that specialises on the features of its (concrete) System."""
 
     def __init__(self, fn, doc: str, batched: bool):
-        self._jit = jax.jit(fn, static_argnames=("cfg",))
+        self._fn = fn
+        self._jits: dict = {}
         self._batched = batched
         self._not_laneable: set = set()
         self._last = _LastFeatures()
@@ -71,7 +77,7 @@ class _Compiled:
     def __call__(self, system, plant0, keys, cfg: SimConfig, features: Features | None = None):
         cfg = _with_features(cfg, system, features, self._last).check()
         if not self._batched:
-            return executables.call(f"phalanx.sim.{self.__name__}", self._jit,
+            return executables.call(f"phalanx.sim.{self.__name__}", self._jit(cfg),
                                     (system, plant0, keys), {"cfg": cfg})
         if (batch.lanes_supported(cfg.features, cfg, system.controller)
                 and np.shape(plant0)[0] >= batch.LANES_MIN_BATCH):
@@ -79,7 +85,16 @@ class _Compiled:
             if out is not None:
                 return out
         system, plant0, keys = batch.split_over_devices((system, plant0, keys))
-        return self._jit(system, plant0, keys, cfg=cfg)
+        return self._jit(cfg)(system, plant0, keys, cfg=cfg)
+
+    def _jit(self, cfg: SimConfig):
+        """The jitted loop for ``cfg.opt_level`` (compiler options only on CPU)."""
+        level = cfg.opt_level if jax.default_backend() == "cpu" else None
+        jitted = self._jits.get(level)
+        if jitted is None:
+            jitted = self._jits[level] = jax.jit(
+                self._fn, static_argnames=("cfg",), compiler_options=compiler_options(level))
+        return jitted
 
     def _lanes(self, system, plant0, keys, cfg: SimConfig):
         """The batch on lanes, or None where that path cannot run it."""
@@ -103,7 +118,7 @@ class _Compiled:
         """``jax.jit(...).lower`` of the general loop (or of ``features``/``cfg.features``)."""
         if features is None:
             features = cfg.features or ALL_FEATURES
-        return self._jit.lower(system, plant0, keys, cfg=cfg._replace(features=features))
+        return self._jit(cfg).lower(system, plant0, keys, cfg=cfg._replace(features=features))
 
 
 simulate_jit = _Compiled(

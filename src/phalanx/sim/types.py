@@ -96,6 +96,10 @@ class SimConfig(NamedTuple):
         (:mod:`phalanx.sim._fast.fastmath`, within 1 ulp of libm) instead of libm calls.
     lanes: batches of 8 or more members on CPU run with the members on the minor axis of
         every array (:mod:`phalanx.sim._fast.lanes`) where they can.
+    opt_level: XLA's optimisation level for the compiled CPU code (0-3; None: XLA's
+        default, 2). Level 0 compiles a run's loop about 2-4 times faster and runs it about
+        5 times slower, for short runs made once (:func:`phalanx.runner.once`); results
+        agree to round-off. Other backends ignore it.
     """
 
     dt: float
@@ -110,6 +114,7 @@ class SimConfig(NamedTuple):
     cpu_rewrites: bool = True
     fast_trig: bool = True
     lanes: bool = True
+    opt_level: int | None = None
 
     @property
     def n_steps(self) -> int:
@@ -124,6 +129,8 @@ class SimConfig(NamedTuple):
             raise ValueError(f"stages={self.stages!r}: use one of {STAGES}")
         if not (np.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"dt={self.dt!r}: use a finite step > 0 [s]")
+        if self.opt_level is not None and self.opt_level not in (0, 1, 2, 3):
+            raise ValueError(f"opt_level={self.opt_level!r}: use 0, 1, 2, 3 or None")
         for name in ("record_every", "substeps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}={getattr(self, name)!r}: use an integer >= 1")

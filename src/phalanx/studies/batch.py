@@ -231,8 +231,8 @@ def _lanes_executable(stacked: StackedRuns, cfg, features):
         return jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype)
 
     try:
-        exe = jax.jit(fn).lower(*jax.tree.map(piece, (stacked.leaves, stacked.plant0,
-                                                       stacked.keys))).compile()
+        exe = jax.jit(fn, compiler_options=_compiler_options(cfg)).lower(
+            *jax.tree.map(piece, (stacked.leaves, stacked.plant0, stacked.keys))).compile()
     except lanes.NotLaneable:
         return None
     _STATS["lanes"] += 1
@@ -245,6 +245,15 @@ def _run_chunked(exe, B, chunk, leaves, plant0, keys):
     from phalanx.sim import batch as sim_batch
 
     return sim_batch.run_in_chunks(exe, (leaves, plant0, keys), B, chunk, sim_batch.LANE_WIDTH)
+
+
+def _compiler_options(cfg):
+    """XLA's options for ``cfg.opt_level`` (:attr:`phalanx.sim.SimConfig.opt_level`)."""
+    import jax
+
+    from phalanx.sim.compiled import compiler_options
+
+    return compiler_options(cfg.opt_level if jax.default_backend() == "cpu" else None)
 
 
 def compiled_batch(stacked: StackedRuns, cfg, features=None):
@@ -263,7 +272,8 @@ def compiled_batch(stacked: StackedRuns, cfg, features=None):
     t0 = time.perf_counter()
     exe = _lanes_executable(stacked, cfg, features)
     if exe is None:
-        fn = jax.jit(batched_simulator(stacked.treedef, cfg, features))
+        fn = jax.jit(batched_simulator(stacked.treedef, cfg, features),
+                     compiler_options=_compiler_options(cfg))
         exe = fn.lower(stacked.leaves, stacked.plant0, stacked.keys).compile()
     _EXECUTABLES[key] = exe
     _STATS["compilations"] += 1

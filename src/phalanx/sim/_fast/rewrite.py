@@ -21,6 +21,7 @@ Two things XLA:CPU does badly for the tiny arrays of a swarm's vector field:
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 
 import jax
@@ -33,6 +34,11 @@ except ImportError:  # pragma: no cover - JAX moved it
     from jax.extend.core import Literal
 
 from phalanx.sim._fast import fastmath
+
+try:  # each operation keeps its source line in the compiled program's metadata (profiling)
+    from jax._src import source_info_util as _source_info
+except ImportError:  # pragma: no cover - JAX moved it: the metadata names this module
+    _source_info = None
 
 LAYOUTS = ("single", "vmap", "lanes")
 _SMALL_CONTRACTION = 16
@@ -118,7 +124,7 @@ def _evaluate(jaxpr, consts, args, layout: str, fast_trig: bool):
             inner = eqn.params["jaxpr"]
             ans = _evaluate(inner.jaxpr, inner.consts, invals, layout, fast_trig)
         else:
-            with eqn.ctx.manager:
+            with eqn.ctx.manager, _source_of(eqn):
                 ans = eqn.primitive.bind(*invals, **eqn.primitive.get_bind_params(eqn.params))
         if eqn.primitive.multiple_results or name in ("pjit", "jit"):
             for v, a in zip(eqn.outvars, ans, strict=True):
@@ -126,6 +132,14 @@ def _evaluate(jaxpr, consts, args, layout: str, fast_trig: bool):
         else:
             env[eqn.outvars[0]] = ans
     return [read(v) for v in jaxpr.outvars]
+
+
+def _source_of(eqn):
+    """A context in which an equation's operations carry the source line it was traced at."""
+    if _source_info is None:
+        return contextlib.nullcontext()
+    return _source_info.user_context(eqn.source_info.traceback,
+                                     name_stack=eqn.source_info.name_stack)
 
 
 def _shared(y):
