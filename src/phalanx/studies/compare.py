@@ -386,12 +386,22 @@ def _stack(trees):
 
 
 def _run_group(builts: list) -> list[tuple[Any, float]]:
-    """Run runs sharing a config and shapes: one batch (one compilation); (traj, wall)."""
+    """Run runs sharing a config and shapes: one batch (one compilation); (traj, wall).
+
+    Each program is compiled for this one call, so as :func:`phalanx.runner.once` does: the
+    RK4 stages looped, and a single short run at XLA's optimisation level 0 (a batch keeps
+    the default level: it runs many robot-steps). The results are those of the unrolled
+    loop to round-off."""
     import jax
 
+    from phalanx.runner import once
     from phalanx.sim import simulate_batch, simulate_jit
 
     cfg = builts[0].cfg
+    if len(builts) == 1:
+        cfg = once(cfg, int(builts[0].plant0.shape[0]))
+    else:
+        cfg = once(cfg)
     if len(builts) == 1:
         t0 = time.perf_counter()
         traj = simulate_jit(builts[0].system, builts[0].plant0, builts[0].key, cfg)
