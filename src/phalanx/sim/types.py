@@ -99,7 +99,9 @@ class SimConfig(NamedTuple):
     opt_level: XLA's optimisation level for the compiled CPU code (0-3; None: XLA's
         default, 2). Level 0 compiles a run's loop about 2-4 times faster and runs it about
         5 times slower, for short runs made once (:func:`phalanx.runner.once`); results
-        agree to round-off. Other backends ignore it.
+        agree to round-off. Applied by :func:`phalanx.sim.simulate_jit`, the ``vmap`` path of
+        :func:`phalanx.sim.simulate_batch` and the studies' batch engine; the lanes path of
+        ``simulate_batch`` keeps the default. Other backends ignore it.
     """
 
     dt: float
