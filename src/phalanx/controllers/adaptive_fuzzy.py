@@ -252,11 +252,11 @@ def nominal_phi_G(g_basis: FuzzyBasis, m: Array, J: Array, L: Array, n_grid: int
     """Least-squares fit of Ghat(theta | phi_G) to Gamma(theta; m, J, L) over a theta grid.
 
     m, J, L: (N,) model values. Returns (N, n_G, 2, 2). Gamma is linear in (1/m, L/J), so
-    the fit is ``(1/m) Phi_F + (L/J) Phi_tau`` with two fixed fits of the columns. NumPy
-    in, NumPy out (as when a controller is built); JAX arrays (traced too) otherwise.
+    the fit is ``(1/m) Phi_F + (L/J) Phi_tau`` with two fixed fits of the columns. On the
+    host (NumPy out) for concrete inputs, in JAX for traced ones (:func:`_array_module`).
     """
     phi_F, phi_t = _column_fits(g_basis, n_grid)
-    xp = np if all(isinstance(a, (np.ndarray, np.generic, float, int)) for a in (m, J, L)) else jnp
+    xp = _array_module(m, J, L)
     m, J, L = xp.asarray(m), xp.asarray(J), xp.asarray(L)
     return (1.0 / m)[:, None, None, None] * phi_F + (L / J)[:, None, None, None] * phi_t
 
