@@ -107,3 +107,39 @@ def test_foreign_structures_are_not_stored(tmp_path, store):
     out = executables.call("f", f, (Mine(jnp.ones(2)),))
     np.testing.assert_array_equal(np.asarray(out), [2.0, 2.0])
     assert not list((tmp_path / "exe").glob("*.exe"))
+
+
+_LOAD_IN_A_NEW_PROCESS = """
+import sys
+import jax
+import numpy as np
+from pathlib import Path
+from phalanx.sim._fast.executables import Store
+jax.config.update("jax_enable_x64", True)
+folder = Path(sys.argv[1])
+(file,) = folder.glob("*.exe")
+exe = Store(folder)._load(file.stem)
+assert exe is not None, "nothing loaded"
+np.save(sys.argv[3], np.asarray(exe(jax.numpy.asarray(np.load(sys.argv[2])))))
+"""
+
+
+def test_a_stored_program_that_calls_lapack_runs_in_a_new_process(tmp_path):
+    """A loaded program's LAPACK calls (an SVD here, as the adaptive controller's nominal
+    fit makes inside the loop) need jaxlib's LAPACK set up, which only lowering did: a new
+    process that loaded one died with SIGSEGV on its first call."""
+    import subprocess
+    import sys
+
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(9, 3)), jnp.float64)
+    s = Store(tmp_path / "exe")
+    f = jax.jit(lambda a: jnp.linalg.pinv(a) @ a)
+    here = np.asarray(s.call("pinv", f, (a,), {}))
+    np.testing.assert_allclose(here, np.eye(3), atol=1e-12)
+    assert len(list((tmp_path / "exe").glob("*.exe"))) == 1
+    np.save(tmp_path / "a.npy", np.asarray(a))
+    r = subprocess.run([sys.executable, "-c", _LOAD_IN_A_NEW_PROCESS, str(tmp_path / "exe"),
+                        str(tmp_path / "a.npy"), str(tmp_path / "out.npy")],
+                       capture_output=True, text=True, check=False)
+    assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
+    np.testing.assert_array_equal(np.load(tmp_path / "out.npy"), here)

@@ -192,6 +192,8 @@ class Store:
 
         try:
             payload, in_tree, out_tree = pickle.loads(self._file(key).read_bytes())
+            if b"lapack_" in payload:
+                _initialize_lapack()
             return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
         except Exception:  # absent, truncated or from another build: compile it again
             return None
@@ -210,3 +212,19 @@ class Store:
         except Exception:  # not serializable or not writable: the run goes on without it
             if tmp is not None:
                 Path(tmp).unlink(missing_ok=True)
+
+
+def _initialize_lapack() -> None:
+    """Give jaxlib's LAPACK kernels their routines before a program that calls them runs.
+
+    JAX hands them SciPy's LAPACK routines when it first lowers a linear-algebra operation
+    (an SVD, a solve). A program loaded from disk was never lowered in this process, so
+    without this its first LAPACK call jumps through a null pointer and the process dies
+    (SIGSEGV). The serialized program names its custom-call targets (``lapack_dgesdd_ffi``
+    ...), which is how :meth:`Store._load` sees that it needs them; loading SciPy's LAPACK
+    costs about 0.2 s, so a program without such a call does not pay it.
+    """
+    from jaxlib import lapack
+
+    lapack._lapack.initialize()
+
