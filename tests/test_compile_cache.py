@@ -13,12 +13,21 @@ from pathlib import Path
 
 import pytest
 
-EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper" / "example1.toml"
+EXAMPLE2 = Path(__file__).resolve().parent.parent / "examples" / "paper" / "example2.toml"
 
 
-def _run(out: Path, env: dict) -> tuple[dict, str]:
+def _short_example2(folder: Path) -> Path:
+    """Example II (the adaptive controller, whose loop makes an SVD: a LAPACK call) for 3 s."""
+    text = EXAMPLE2.read_text()
+    assert "duration = 30.0" in text
+    path = folder / "example2_3s.toml"
+    path.write_text(text.replace("duration = 30.0", "duration = 3.0"))
+    return path
+
+
+def _run(scenario: Path, out: Path, env: dict) -> tuple[dict, str]:
     r = subprocess.run(
-        [sys.executable, "-m", "phalanx.cli.app", "run", str(EXAMPLE), "-q", "--json",
+        [sys.executable, "-m", "phalanx.cli.app", "run", str(scenario), "-q", "--json",
          "-o", str(out)],
         capture_output=True, text=True, env=env, check=False,
     )
@@ -27,26 +36,30 @@ def _run(out: Path, env: dict) -> tuple[dict, str]:
 
 
 def test_second_run_uses_the_cache_and_gives_the_same_result(tmp_path):
+    """A second run loads the stored executable. The program calls LAPACK (its nominal G
+    fit's SVD): a loaded program once died there with SIGSEGV, as jaxlib's LAPACK is set up
+    only when a program is lowered."""
+    scenario = _short_example2(tmp_path)
     cache = tmp_path / "cache"
     env = dict(os.environ, PHALANX_COMPILE_CACHE="1", PHALANX_CACHE_DIR=str(cache),
                JAX_LOG_COMPILES="1")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env.pop("XLA_FLAGS", None)  # the command line sets its own
-    first, log1 = _run(tmp_path / "a", env)
+    first, log1 = _run(scenario, tmp_path / "a", env)
     assert any(cache.glob("jit_simulate-*")), "the first run wrote no cache entry"
     assert len(list((cache / "executables").glob("*.exe"))) == 1, "no executable stored"
     assert "Finished tracing simulate" in log1
-    second, log2 = _run(tmp_path / "b", env)
+    second, log2 = _run(scenario, tmp_path / "b", env)
     # the simulation loop was neither traced nor compiled again: its executable was loaded
     assert "tracing simulate" not in log2 and "jit(simulate)" not in log2
     # without the executables, JAX's cache still spares the compilation
     for f in (cache / "executables").glob("*.exe"):
         f.unlink()
-    third, log3 = _run(tmp_path / "c", env)
+    third, log3 = _run(scenario, tmp_path / "c", env)
     assert "cache hit for 'jit_simulate'" in log3
     import phalanx
 
-    here = phalanx.run(phalanx.load_scenario(EXAMPLE)).metrics
+    here = phalanx.run(phalanx.load_scenario(scenario)).metrics
     for key in ("final_potential", "shape_error", "settling_time_s", "min_distance"):
         assert first[key] == second[key] == third[key], key
         assert first[key] == pytest.approx(here[key], rel=1e-9, abs=1e-15), key
