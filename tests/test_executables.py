@@ -143,3 +143,67 @@ def test_a_stored_program_that_calls_lapack_runs_in_a_new_process(tmp_path):
                        capture_output=True, text=True, check=False)
     assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
     np.testing.assert_array_equal(np.load(tmp_path / "out.npy"), here)
+
+
+_CACHED_PROGRAM = """
+import pickle, sys
+from pathlib import Path
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import serialize_executable
+from phalanx.sim._fast.executables import Store
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+store = Store(Path(sys.argv[2]))
+mode = sys.argv[3]
+x = jnp.linspace(0.0, 1.0, 6)
+
+
+def f(x):
+    def body(c, _):
+        return jnp.tanh(c) * 0.5 + jnp.sin(c) * x[0], None
+    return jax.lax.scan(body, x * 2.0, None, length=50)[0]
+
+
+jitted = jax.jit(f)
+if mode == "bad":  # the program from JAX's cache, serialized again, under the store's key
+    exe = jitted.lower(x).compile()
+    key = store.key("f", (x,), {})
+    store.path.mkdir(parents=True, exist_ok=True)
+    (store.path / f"{key}.exe").write_bytes(pickle.dumps(serialize_executable.serialize(exe)))
+else:
+    np.save(sys.argv[4], np.asarray(store.call("f", jitted, (x,), {})))
+"""
+
+
+def test_programs_from_jaxs_cache_are_not_stored_and_a_stored_one_that_fails_is_replaced(
+        tmp_path):
+    """A program that JAX's persistent cache gave, serialized again, fails in the next process
+    ("NOT_FOUND: Function ... not found"): the store keeps none, and a stored file whose
+    program fails on its first call is recompiled (and the call answered) instead."""
+    import subprocess
+    import sys
+
+    cache, exe = tmp_path / "jax", tmp_path / "exe"
+
+    def run(mode, out="out.npy"):
+        r = subprocess.run([sys.executable, "-c", _CACHED_PROGRAM, str(cache), str(exe), mode,
+                            str(tmp_path / out)], capture_output=True, text=True, check=False)
+        assert r.returncode == 0, r.stderr[-2000:]
+
+    run("call", "first.npy")  # compiled: into JAX's cache and the store
+    assert len(list(exe.glob("*.exe"))) == 1
+    for f in exe.glob("*.exe"):
+        f.unlink()
+    run("call", "second.npy")  # from JAX's cache: not stored
+    assert not list(exe.glob("*.exe"))
+    run("bad")  # what the store once kept in that case
+    (bad,) = exe.glob("*.exe")
+    run("call", "third.npy")  # it fails on its first call: the call is answered all the same
+    assert not bad.exists()
+    first = np.load(tmp_path / "first.npy")
+    np.testing.assert_array_equal(np.load(tmp_path / "second.npy"), first)
+    np.testing.assert_array_equal(np.load(tmp_path / "third.npy"), first)

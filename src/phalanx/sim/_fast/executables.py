@@ -14,9 +14,11 @@ keeps the serialized executable (``jax.experimental.serialize_executable``):
 
 A structure with a node or auxiliary value from outside phalanx, NumPy, JAX and the
 built-in types (a user's controller or formation class, whose code the key cannot see) is
-never stored: such a call compiles as usual. A file that cannot be read or loaded is
-recompiled and replaced. Nothing here runs unless :func:`configure_executable_store` is
-called (the command line does, with its compilation cache).
+never stored: such a call compiles as usual. A file that cannot be read or loaded, or whose
+program fails on its first call, is recompiled and replaced. A program that JAX's persistent
+compilation cache gave is not stored (serialized again, it no longer runs: :func:`_compile`).
+Nothing here runs unless :func:`configure_executable_store` is called (the command line
+does, with its compilation cache).
 """
 
 from __future__ import annotations
@@ -174,14 +176,26 @@ class Store:
         return hashlib.sha256(repr((described, _environment())).encode()).hexdigest()
 
     def call(self, name: str, jitted, args: tuple, static: dict):
+        import jax
+
         key = self.key(name, args, static)
         if key is None:
             return jitted(*args, **static)
-        exe = self._loaded.get(key) or self._load(key)
+        exe = self._loaded.get(key)
+        if exe is None and (exe := self._load(key)) is not None:
+            try:  # a loaded program's first call, finished here: one that cannot run is
+                out = jax.block_until_ready(exe(*args))  # replaced, not the run's failure
+            except jax.errors.JaxRuntimeError:
+                self._file(key).unlink(missing_ok=True)
+                exe = None
+            else:
+                self._loaded[key] = exe
+                return out
         if exe is None:
-            exe = jitted.lower(*args, **static).compile()
-            self._save(key, exe)
-        self._loaded[key] = exe
+            exe, fresh = _compile(jitted, args, static)
+            if fresh:
+                self._save(key, exe)
+            self._loaded[key] = exe
         return exe(*args)
 
     def _file(self, key: str) -> Path:
@@ -212,6 +226,27 @@ class Store:
         except Exception:  # not serializable or not writable: the run goes on without it
             if tmp is not None:
                 Path(tmp).unlink(missing_ok=True)
+
+
+def _compile(jitted, args: tuple, static: dict):
+    """``(jitted.lower(*args, **static).compile(), fresh)``: fresh is False when the program
+    came from JAX's persistent compilation cache. Such a program runs, but serialized again
+    it does not: loaded in another process, its first call fails with ``NOT_FOUND: Function
+    ... not found`` (jaxlib 0.10), so :meth:`Store.call` stores only fresh ones."""
+    from jax import monitoring
+
+    hits = []
+
+    def listen(event: str, **kwargs) -> None:
+        if event == "/jax/compilation_cache/cache_hits":
+            hits.append(event)
+
+    monitoring.register_event_listener(listen)
+    try:
+        exe = jitted.lower(*args, **static).compile()
+    finally:
+        monitoring.unregister_event_listener(listen)
+    return exe, not hits
 
 
 def _initialize_lapack() -> None:
