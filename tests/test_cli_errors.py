@@ -155,3 +155,29 @@ def test_every_command_has_help(capsys):
     for name in names:
         code, out, _ = cli(capsys, name, "--help")
         assert code == 0 and "Usage" in out, name
+
+
+@pytest.mark.parametrize("command, written", [
+    ("compare", "comparison.md"), ("adaptation", "adaptation.md"),
+    ("complexity", "complexity.json"), ("animate", None)])
+def test_a_users_file_is_never_replaced_without_overwrite(capsys, tmp_path, command, written):
+    """compare, adaptation, complexity and animate write into folders they do not own: a file
+    of the name they would write that no phalanx command wrote is refused in one line (exit
+    2) before anything runs, and left as it was."""
+    example2 = Path(__file__).resolve().parent.parent / "examples" / "paper" / "example2.toml"
+    out = tmp_path / "out"
+    out.mkdir()
+    if command == "animate":
+        mine = out / "run.gif"
+        args = ["animate", tmp_path / "absent.nc", "--out", mine]
+    else:
+        mine = out / written
+        args = {"compare": ["compare", example2, "--controllers", "kinematic"],
+                "adaptation": ["adaptation", example2],
+                "complexity": ["complexity", "--ns", "2,4"]}[command] + ["--out", out]
+    mine.write_text("my own notes")
+    code, _, err = cli(capsys, *args)
+    assert code == 2, err
+    assert mine.name in err and "--overwrite" in err and "no phalanx command wrote" in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert mine.read_text() == "my own notes"

@@ -194,7 +194,24 @@ def test_plot_redraws_every_figure_from_the_file_without_rerunning(result_file, 
                        "--figure", "potential", "--figure", "trajectory", "--report")
     assert code == 0, err
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == [
-        "potential.png", "report.html", "trajectory.png"]
+        "manifest.json", "potential.png", "report.html", "trajectory.png"]
+    listed = json.loads((tmp_path / "two" / "manifest.json").read_text())["files"]
+    assert listed == ["potential.png", "report.html", "trajectory.png"]
+    # its own files are redrawn without asking; a file no phalanx command wrote is not
+    code, _, err = cli(capsys, "plot", result_file, "--out", tmp_path / "two",
+                       "--figure", "potential")
+    assert code == 0, err
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "potential.png").write_text("my own figure")
+    code, _, err = cli(capsys, "plot", result_file, "--out", tmp_path / "mine",
+                       "--figure", "potential")
+    assert code == 2 and "potential.png" in err and "--overwrite" in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert (tmp_path / "mine" / "potential.png").read_text() == "my own figure"
+    code, _, err = cli(capsys, "plot", result_file, "--out", tmp_path / "mine",
+                       "--figure", "potential", "--overwrite")
+    assert code == 0, err
+    assert (tmp_path / "mine" / "potential.png").read_bytes().startswith(b"\x89PNG")
 
 
 def test_svg_figures_are_reproducible(result, tmp_path):

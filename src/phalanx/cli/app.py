@@ -192,6 +192,22 @@ def _out_dir(out: Path) -> Path:
     return out
 
 
+def _claim(folder: Path, names, overwrite: bool, option: str = "--out") -> None:
+    """Refuse (one line, exit 2) to write ``names`` into ``folder`` where one of them is a
+    file no phalanx command wrote, unless ``overwrite``: a command's own earlier files (in
+    the folder's manifest) are replaced, a user's never without being asked."""
+    from phalanx.io.outputs import unlisted_files
+
+    if overwrite:
+        return
+    clash = unlisted_files(folder, names)
+    if clash:
+        shown = ", ".join(clash[:3]) + (f" and {len(clash) - 3} more" if len(clash) > 3 else "")
+        raise UsageError(
+            f"{option} {folder}: holds {shown}, which no phalanx command wrote: add "
+            "--overwrite to replace it, or choose another folder")
+
+
 _OVERWRITE_HELP = (
     "Replace an earlier run in OUT (its files are removed; files that no run wrote are "
     "never touched: such a folder is refused)."

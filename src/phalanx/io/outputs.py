@@ -467,6 +467,55 @@ def foreign_files(folder: Path) -> list[str] | None:
     return [p for p in present if p not in listed and p != MANIFEST]
 
 
+def _listed(folder: Path) -> set[str] | None:
+    """The files a folder's :data:`MANIFEST` lists (None: no readable manifest)."""
+    try:
+        return set(json.loads((folder / MANIFEST).read_text())["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def unlisted_files(folder: str | Path, names: Iterable[str]) -> list[str]:
+    """Of ``names`` (paths relative to ``folder``), those that exist there and that no phalanx
+    command wrote: not listed in the folder's :data:`MANIFEST` (a run's folder written
+    before manifests counts as phalanx's, as in :func:`foreign_files`). A command that writes
+    files into a folder it does not own checks its names here first, so that it replaces
+    its own earlier files but never a user's."""
+    folder = Path(folder)
+    present = [n for n in names if (folder / n).exists() or (folder / n).is_symlink()]
+    if not present:
+        return []
+    listed = _listed(folder)
+    if listed is None:
+        top = {p for p in _files_below(folder) if "/" not in p} if folder.is_dir() else set()
+        if any(set(marks) <= top for marks in _LEGACY_MARKS):
+            return []
+        return present
+    return [n for n in present if n not in listed]
+
+
+def list_files(folder: str | Path, names: Iterable[str], command: str) -> None:
+    """Add ``names`` (written into ``folder`` by ``command``) to the folder's
+    :data:`MANIFEST`, made when there is none, so that :func:`unlisted_files` and
+    :func:`foreign_files` count them as phalanx's."""
+    from phalanx._version import __version__
+
+    folder = Path(folder)
+    try:
+        manifest = json.loads((folder / MANIFEST).read_text())
+        if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), list):
+            raise ValueError
+    except (OSError, ValueError):
+        earlier = _files_below(folder) if folder.is_dir() else []
+        top = {p for p in earlier if "/" not in p}
+        legacy = any(set(marks) <= top for marks in _LEGACY_MARKS)
+        manifest = {"written_by": "phalanx", "phalanx_version": __version__,
+                    "command": command, "files": earlier if legacy else []}
+    files = set(manifest["files"]) | {Path(n).as_posix() for n in names}
+    manifest["files"] = sorted(files - {MANIFEST})
+    (folder / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+
+
 @contextmanager
 def deferred_interrupt():
     """Hold back SIGINT (Ctrl-C) for the duration of the block: a SIGINT that arrives is

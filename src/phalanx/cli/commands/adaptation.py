@@ -28,6 +28,9 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
             "adaptation"
         ),
+        overwrite: Annotated[bool, typer.Option(
+            help="Replace files in OUT that no phalanx command wrote (this command's own "
+                 "earlier files are replaced without it).")] = False,
     ):
         """What adaptation buys: same start, same wrong m and J, adaptive vs feedback linearization.
         Writes adaptation.png, adaptation.md and adaptation.json."""
@@ -42,8 +45,15 @@ def register(app: typer.Typer) -> None:
             raise ScenarioError(
                 f"{scenario}: controller.kind must be 'adaptive_fuzzy_hinf' for this comparison"
             )
+        from phalanx.cli.app import _claim, _out_dir
+        from phalanx.io.outputs import list_files
+
+        out = _out_dir(out)
+        names = ["adaptation.png", "adaptation.md", "adaptation.json"]
+        _claim(out, names, overwrite)
         jax.config.update("jax_enable_x64", True)
         rows = adaptation_study(s, out)
+        list_files(out, names, "adaptation")
         from phalanx.io.numbers import format_number
 
         for name, r in rows.items():

@@ -62,6 +62,10 @@ def register(app: typer.Typer) -> None:
         quiet: Annotated[
             bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")
         ] = False,
+        overwrite: Annotated[
+            bool, typer.Option(help="Replace FILE when no phalanx command wrote it (an "
+                               "animation phalanx wrote is replaced without it).")
+        ] = False,
     ):
         """Animate a run from its result.nc into a GIF or an MP4.
 
@@ -73,9 +77,19 @@ def register(app: typer.Typer) -> None:
         """
         from phalanx.cli.app import _say, show_progress
         from phalanx.io.animation import animate as make_animation
+        from phalanx.io.outputs import list_files, unlisted_files
         from phalanx.io.results import load_result
 
         target = out if out is not None else result.parent / "animation.gif"
+        if target.is_dir():
+            from phalanx.cli.app import UsageError
+
+            raise UsageError(f"--out {target}: is a folder: give a file, e.g. {target}/run.gif")
+        if not overwrite and unlisted_files(target.parent, [target.name]):
+            from phalanx.cli.app import UsageError
+
+            raise UsageError(f"--out {target}: the file exists and no phalanx command wrote it: "
+                             "add --overwrite to replace it, or choose another name")
         res = load_result(result)
         kw = {
             "fps": fps,
@@ -104,6 +118,7 @@ def register(app: typer.Typer) -> None:
                 )
         else:
             info = make_animation(res, target, **kw)
+        list_files(Path(info.path).parent, [Path(info.path).name], "animate")
         _say(
             f"wrote {info.path} ({info.n_frames} frames at {info.fps:.3g} fps, "
             f"{info.duration_s:.3g} s, "

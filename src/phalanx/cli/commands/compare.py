@@ -32,13 +32,17 @@ def register(app: typer.Typer) -> None:
             help="Nominal model: relative inertia error (see --mass-error).")] = None,
         quiet: Annotated[bool, typer.Option(
             "--quiet", "-q", help="Print nothing but errors.")] = False,
+        overwrite: Annotated[bool, typer.Option(
+            help="Replace files in OUT that no phalanx command wrote (a comparison's own "
+                 "earlier files are replaced without it).")] = False,
     ):
         """Run the same scenario under each controller; write comparison.md/.json/.csv and
         figures."""
         import jax
 
-        from phalanx.cli.app import _out_dir
+        from phalanx.cli.app import _claim, _out_dir
         from phalanx.config.compare import CompareError, Nominal, is_study_file
+        from phalanx.io.outputs import list_files
         from phalanx.studies.compare import compare_scenario, compare_study, write_comparison
 
         if not scenario.exists():
@@ -55,6 +59,7 @@ def register(app: typer.Typer) -> None:
                     raise CompareError(f"{flag} {v}: a relative error must be > -1")
             nominal = Nominal(m_error=mass_error or 0.0, J_error=inertia_error or 0.0)
         out = _out_dir(out)
+        _claim(out, _comparison_files(out), overwrite)
         jax.config.update("jax_enable_x64", True)
 
         def say(msg):
@@ -70,7 +75,19 @@ def register(app: typer.Typer) -> None:
         else:
             comp = compare_scenario(scenario, names, variants=variants, duration=duration,
                                     nominal=nominal, progress=say)
-        write_comparison(comp, out)
+        written = write_comparison(comp, out)
+        list_files(out, [p.relative_to(out) for p in written], "compare")
         if not quiet:
             typer.echo((out / "comparison.md").read_text())
             say(f"wrote {out}/comparison.md, comparison.json, comparison.csv and figures")
+
+
+def _comparison_files(out: Path) -> list[str]:
+    """What a comparison may write into ``out`` (its per-case figures by their suffixes,
+    the cases being known only once it is planned)."""
+    top = ["comparison.md", "comparison.json", "comparison.csv", "shape_error.png",
+           "potential.png", "effort.png", "summary.png"]
+    per_case = [p.relative_to(out).as_posix() for p in sorted((out / "figures").glob("*.png"))
+                if p.name.endswith(("_shape_error.png", "_potential.png", "_effort.png"))]
+    return top + per_case
+

@@ -24,9 +24,13 @@ def register(app: typer.Typer) -> None:
         quiet: Annotated[
             bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")
         ] = False,
+        overwrite: Annotated[bool, typer.Option(
+            help="Replace files in OUT that no phalanx command wrote (this command's own "
+                 "earlier files are replaced without it).")] = False,
     ):
         """Reproduce Fig. 2: complexity.png, complexity.md, complexity.json in OUT."""
-        from phalanx.cli.app import UsageError, _out_dir
+        from phalanx.cli.app import UsageError, _claim, _out_dir
+        from phalanx.io.outputs import list_files
 
         try:
             sizes = [int(x) for x in ns.split(",") if x.strip()]
@@ -41,6 +45,8 @@ def register(app: typer.Typer) -> None:
         if dtype not in ("float64", "float32"):
             raise UsageError(f"--dtype {dtype!r}: use float64 or float32")
         out = _out_dir(out)
+        names = ["complexity.png", "complexity.md", "complexity.json"]
+        _claim(out, names, overwrite)
         from phalanx.studies.complexity import complexity_study, write_complexity
 
         def say(msg):
@@ -49,5 +55,6 @@ def register(app: typer.Typer) -> None:
 
         res = complexity_study(sizes, repeats=repeats, dtype=dtype, progress=say)
         write_complexity(res, out)
+        list_files(out, names, "complexity")
         if not quiet:
             typer.echo((out / "complexity.md").read_text())

@@ -46,13 +46,18 @@ def register(app: typer.Typer) -> None:
         quiet: Annotated[
             bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")
         ] = False,
+        overwrite: Annotated[
+            bool, typer.Option(help="Replace files in OUT that no phalanx command wrote (a "
+                               "run's own figures are replaced without it).")
+        ] = False,
     ):
         """Redraw the figures of a run from its result.nc, without rerunning.
 
         Writes trajectory, potential, shape_error, distances, inputs, speeds and controller
         as NAME.FORMAT into OUT (with --report, report.html too).
         """
-        from phalanx.cli.app import UsageError, _out_dir, _say
+        from phalanx.cli.app import UsageError, _claim, _out_dir, _say
+        from phalanx.io.outputs import list_files
 
         names = list(only or FIGURE_NAMES)
         bad = [n for n in names if n not in FIGURE_NAMES]
@@ -64,6 +69,8 @@ def register(app: typer.Typer) -> None:
 
         res = load_result(result)
         folder = _out_dir(out if out is not None else result.parent)
+        _claim(folder, [f"{n}.{fmt.value}" for n in names] + (["report.html"] if report else []),
+               overwrite)
         from phalanx.io.plotting import write_all_figures
 
         written = write_all_figures(res.dataset, folder, fmt.value, names=names)
@@ -72,6 +79,7 @@ def register(app: typer.Typer) -> None:
 
             figs = written if fmt.value != "pdf" else None
             written["report"] = write_report(res, folder, figures=figs)
+        list_files(folder, [Path(p).relative_to(folder) for p in written.values()], "plot")
         _say(
             f"wrote {len(written)} files into {folder}: "
             + ", ".join(p.name for p in written.values()),
