@@ -31,6 +31,8 @@ def register(app: typer.Typer) -> None:
         overwrite: Annotated[bool, typer.Option(
             help="Replace files in OUT that no phalanx command wrote (this command's own "
                  "earlier files are replaced without it).")] = False,
+        quiet: Annotated[bool, typer.Option(
+            "--quiet", "-q", help="Print nothing but errors.")] = False,
     ):
         """What adaptation buys: same start, same wrong m and J, adaptive vs feedback linearization.
         Writes adaptation.png, adaptation.md and adaptation.json."""
@@ -54,6 +56,8 @@ def register(app: typer.Typer) -> None:
         jax.config.update("jax_enable_x64", True)
         rows = adaptation_study(s, out)
         list_files(out, names, "adaptation")
+        if quiet:
+            return
         from phalanx.io.numbers import format_number
 
         for name, r in rows.items():
