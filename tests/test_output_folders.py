@@ -210,3 +210,21 @@ def test_potential_stiffness_is_the_hessians_radius():
     h = np.array(cols)
     exact = np.max(np.abs(np.linalg.eigvalsh(0.5 * (h + h.T))))
     assert potential_stiffness(f, z) == pytest.approx(exact, rel=5e-3)
+
+
+def test_listed_files_are_phalanxs_and_a_users_manifest_is_left_alone(tmp_path):
+    from phalanx.io.outputs import MANIFEST, list_files, unlisted_files
+
+    (tmp_path / "a.png").write_text("mine")
+    assert unlisted_files(tmp_path, ["a.png", "b.png"]) == ["a.png"]  # b.png: absent
+    list_files(tmp_path, ["b.png", "sub/c.png"], "plot")
+    assert unlisted_files(tmp_path, ["a.png", "b.png", "sub/c.png"]) == ["a.png"]
+    list_files(tmp_path, ["a.png"], "plot")  # now written by phalanx
+    assert unlisted_files(tmp_path, ["a.png"]) == []
+    own = tmp_path / "own"
+    own.mkdir()
+    (own / MANIFEST).write_text('{"files": ["x.png"]}')  # a user's file of that name
+    (own / "x.png").write_text("mine")
+    assert unlisted_files(own, ["x.png"]) == ["x.png"]  # it vouches for nothing
+    list_files(own, ["y.png"], "plot")
+    assert (own / MANIFEST).read_text() == '{"files": ["x.png"]}'

@@ -467,12 +467,23 @@ def foreign_files(folder: Path) -> list[str] | None:
     return [p for p in present if p not in listed and p != MANIFEST]
 
 
-def _listed(folder: Path) -> set[str] | None:
-    """The files a folder's :data:`MANIFEST` lists (None: no readable manifest)."""
+def _manifest(folder: Path) -> dict | None:
+    """The folder's :data:`MANIFEST` when phalanx wrote it (None: none, unreadable, or a
+    file of that name that is not phalanx's)."""
     try:
-        return set(json.loads((folder / MANIFEST).read_text())["files"])
-    except (OSError, ValueError, KeyError, TypeError):
+        manifest = json.loads((folder / MANIFEST).read_text())
+    except (OSError, ValueError):
         return None
+    if (not isinstance(manifest, dict) or manifest.get("written_by") != "phalanx"
+            or not isinstance(manifest.get("files"), list)):
+        return None
+    return manifest
+
+
+def _listed(folder: Path) -> set[str] | None:
+    """The files a folder's phalanx :data:`MANIFEST` lists (None: no such manifest)."""
+    manifest = _manifest(folder)
+    return None if manifest is None else set(map(str, manifest["files"]))
 
 
 def unlisted_files(folder: str | Path, names: Iterable[str]) -> list[str]:
@@ -497,15 +508,15 @@ def unlisted_files(folder: str | Path, names: Iterable[str]) -> list[str]:
 def list_files(folder: str | Path, names: Iterable[str], command: str) -> None:
     """Add ``names`` (written into ``folder`` by ``command``) to the folder's
     :data:`MANIFEST`, made when there is none, so that :func:`unlisted_files` and
-    :func:`foreign_files` count them as phalanx's."""
+    :func:`foreign_files` count them as phalanx's. A ``manifest.json`` that phalanx did not
+    write is left as it is (the names are then not recorded)."""
     from phalanx._version import __version__
 
     folder = Path(folder)
-    try:
-        manifest = json.loads((folder / MANIFEST).read_text())
-        if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), list):
-            raise ValueError
-    except (OSError, ValueError):
+    manifest = _manifest(folder)
+    if manifest is None:
+        if (folder / MANIFEST).exists():
+            return  # a file of that name that is not phalanx's: left as it is
         earlier = _files_below(folder) if folder.is_dir() else []
         top = {p for p in earlier if "/" not in p}
         legacy = any(set(marks) <= top for marks in _LEGACY_MARKS)
