@@ -228,3 +228,17 @@ def test_listed_files_are_phalanxs_and_a_users_manifest_is_left_alone(tmp_path):
     assert unlisted_files(own, ["x.png"]) == ["x.png"]  # it vouches for nothing
     list_files(own, ["y.png"], "plot")
     assert (own / MANIFEST).read_text() == '{"files": ["x.png"]}'
+
+
+def test_a_comparison_written_before_manifests_is_replaced_without_asking(tmp_path):
+    from phalanx.io.outputs import MANIFEST, foreign_files, list_files, unlisted_files
+
+    for name in ("comparison.md", "comparison.json", "comparison.csv", "shape_error.png"):
+        (tmp_path / name).write_text("an earlier comparison")
+    assert unlisted_files(tmp_path, ["comparison.md", "shape_error.png"]) == []
+    list_files(tmp_path, ["comparison.md"], "compare")  # its manifest keeps the earlier files
+    assert foreign_files(tmp_path) == []
+    assert "shape_error.png" in (tmp_path / MANIFEST).read_text()
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "comparison.md").write_text("mine")  # one file is not the mark
+    assert unlisted_files(tmp_path / "other", ["comparison.md"]) == ["comparison.md"]

@@ -394,6 +394,9 @@ def import_writers(pieces: Iterable[Piece]) -> None:
 MANIFEST = "manifest.json"
 #: the files that mark a folder written before manifests (a run's, a ``reproduce``'s)
 _LEGACY_MARKS = (("metrics.json", "result.nc"), ("summary.json", "summary.md"))
+#: the files that mark a folder a study command wrote before it kept a manifest
+_LEGACY_STUDY_MARKS = (("comparison.md", "comparison.json", "comparison.csv"),
+                       ("adaptation.md", "adaptation.json"), ("complexity.md", "complexity.json"))
 
 
 class OutputFolderError(PhalanxError):
@@ -488,8 +491,9 @@ def _listed(folder: Path) -> set[str] | None:
 
 def unlisted_files(folder: str | Path, names: Iterable[str]) -> list[str]:
     """Of ``names`` (paths relative to ``folder``), those that exist there and that no phalanx
-    command wrote: not listed in the folder's :data:`MANIFEST` (a run's folder written
-    before manifests counts as phalanx's, as in :func:`foreign_files`). A command that writes
+    command wrote: not listed in the folder's :data:`MANIFEST` (a folder a run, a
+    comparison, ``adaptation`` or ``complexity`` wrote before they kept manifests counts as
+    phalanx's, by the files that mark it). A command that writes
     files into a folder it does not own checks its names here first, so that it replaces
     its own earlier files but never a user's."""
     folder = Path(folder)
@@ -499,7 +503,7 @@ def unlisted_files(folder: str | Path, names: Iterable[str]) -> list[str]:
     listed = _listed(folder)
     if listed is None:
         top = {p for p in _files_below(folder) if "/" not in p} if folder.is_dir() else set()
-        if any(set(marks) <= top for marks in _LEGACY_MARKS):
+        if any(set(marks) <= top for marks in _LEGACY_MARKS + _LEGACY_STUDY_MARKS):
             return []
         return present
     return [n for n in present if n not in listed]
@@ -519,7 +523,7 @@ def list_files(folder: str | Path, names: Iterable[str], command: str) -> None:
             return  # a file of that name that is not phalanx's: left as it is
         earlier = _files_below(folder) if folder.is_dir() else []
         top = {p for p in earlier if "/" not in p}
-        legacy = any(set(marks) <= top for marks in _LEGACY_MARKS)
+        legacy = any(set(marks) <= top for marks in _LEGACY_MARKS + _LEGACY_STUDY_MARKS)
         manifest = {"written_by": "phalanx", "phalanx_version": __version__,
                     "command": command, "files": earlier if legacy else []}
     files = set(manifest["files"]) | {Path(n).as_posix() for n in names}
