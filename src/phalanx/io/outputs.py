@@ -463,11 +463,14 @@ def foreign_files(folder: Path) -> list[str] | None:
     except (OSError, ValueError, KeyError, TypeError):
         listed = None
     if listed is None:
-        top = {p for p in present if "/" not in p}
-        if any(set(marks) <= top for marks in _LEGACY_MARKS):
-            return []
-        return present
+        return [] if _marked(present, _LEGACY_MARKS) else present
     return [p for p in present if p not in listed and p != MANIFEST]
+
+
+def _marked(files: Iterable[str], marks) -> bool:
+    """Whether the files (relative paths) hold at their top all the files of one of marks."""
+    top = {p for p in files if "/" not in p}
+    return any(set(m) <= top for m in marks)
 
 
 def _manifest(folder: Path) -> dict | None:
@@ -502,10 +505,8 @@ def unlisted_files(folder: str | Path, names: Iterable[str]) -> list[str]:
         return []
     listed = _listed(folder)
     if listed is None:
-        top = {p for p in _files_below(folder) if "/" not in p} if folder.is_dir() else set()
-        if any(set(marks) <= top for marks in _LEGACY_MARKS + _LEGACY_STUDY_MARKS):
-            return []
-        return present
+        earlier = _files_below(folder) if folder.is_dir() else []
+        return [] if _marked(earlier, _LEGACY_MARKS + _LEGACY_STUDY_MARKS) else present
     return [n for n in present if n not in listed]
 
 
@@ -522,8 +523,7 @@ def list_files(folder: str | Path, names: Iterable[str], command: str) -> None:
         if (folder / MANIFEST).exists():
             return  # a file of that name that is not phalanx's: left as it is
         earlier = _files_below(folder) if folder.is_dir() else []
-        top = {p for p in earlier if "/" not in p}
-        legacy = any(set(marks) <= top for marks in _LEGACY_MARKS + _LEGACY_STUDY_MARKS)
+        legacy = _marked(earlier, _LEGACY_MARKS + _LEGACY_STUDY_MARKS)
         manifest = {"written_by": "phalanx", "phalanx_version": __version__,
                     "command": command, "files": earlier if legacy else []}
     files = set(manifest["files"]) | {Path(n).as_posix() for n in names}
