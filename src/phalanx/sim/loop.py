@@ -306,16 +306,18 @@ def _run(system: System, mode: Mode, cfg: SimConfig, carry: Carry, n_rec: int, l
     random = feats.noise or feats.random_disturbance
     dtype = carry.plant.dtype
 
-    def step_recorded(c, drawn):
-        return _step(system, mode, cfg, c, drawn, lazy)
-
     def draw(c, m):
         return field.draw_steps(system, mode, c.key, c.step, c.t, m, cfg.dt, dtype)
 
-    # the records' shapes from the step traced without the CPU rewrites (which keep every
-    # shape and dtype): a third of the tracing time of the step with them
-    plain = mode._replace(rewrites=False)
-    rec_shapes = jax.eval_shape(lambda c: _step(system, plain, cfg, c, None, lazy)[1], carry)
+    # The step is traced once: a jitted function's trace is remembered for its argument
+    # types, so the records' shapes (eval_shape) and every call in the loop below share it
+    # (XLA inlines the call).
+    step_recorded = jax.jit(lambda c, drawn: _step(system, mode, cfg, c, drawn, lazy))
+    drawn0 = None
+    if random:
+        drawn0 = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype),
+                              jax.eval_shape(lambda c: draw(c, 1), carry))
+    rec_shapes = jax.eval_shape(step_recorded, carry, drawn0)[1]
     bufs = jax.tree.map(lambda s: jnp.zeros((n_rec + 1,) + s.shape, s.dtype), rec_shapes)
     carry, bufs = record_loop(cfg, n_rec, carry, bufs, step_recorded,
                               lambda c, dr: step_recorded(c, dr)[0],
