@@ -2,8 +2,8 @@
 
 :func:`run` is :func:`simulate_built` of the built scenario followed by
 :func:`result_of`, which computes the metrics (:func:`metrics_of`) and the trajectory's
-:class:`~phalanx.io.results.Result`. :mod:`phalanx.io.results` (and xarray with it) is
-imported only by :func:`result_of`, so that a caller can import it while the run compiles.
+:class:`~phalanx.io.results.Result` (its records as NumPy arrays; xarray is imported only
+when its ``dataset`` is asked for).
 
 :func:`chunks` runs a built scenario a chunk of records at a time (one compiled program,
 resumed from its carry); :func:`run_streamed` uses it to append every chunk to a
@@ -275,14 +275,14 @@ def result_of(built: BuiltRun, traj, wall: float) -> Result:
     -------
     Result
         Its metrics (:func:`metrics_of`, with ``wall_time_s``) and its dataset
-        (:func:`phalanx.io.results.trajectory_to_dataset`).
+        (:func:`phalanx.io.results.trajectory_records`; ``result.dataset`` makes the
+        xarray Dataset when first asked for).
     """
     metrics = metrics_of(built, traj)
     metrics["wall_time_s"] = wall
-    from phalanx.io.results import Result, trajectory_to_dataset
+    from phalanx.io.results import Result, trajectory_records
 
-    ds = trajectory_to_dataset(traj, built, metrics)
-    return Result(ds, metrics)
+    return Result(trajectory_records(traj, built, metrics), metrics)
 
 
 def stream_chunk(built: BuiltRun, max_bytes: int = STREAM_CHUNK_BYTES) -> int:

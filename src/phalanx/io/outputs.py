@@ -246,7 +246,7 @@ def write_piece(result, piece: Piece, out_dir: Path, done: dict | None = None):
             )
         from phalanx.io.plotting import write_all_figures
 
-        return write_all_figures(result.dataset, out_dir, piece.fmt, names=[piece.name]).get(
+        return write_all_figures(result.records, out_dir, piece.fmt, names=[piece.name]).get(
             piece.name
         )
     if isinstance(piece, Animation):
@@ -372,7 +372,7 @@ def import_writers(pieces: Iterable[Piece]) -> None:
         isinstance(p, Report) and p.figures is None for p in pieces
     )
     try:
-        from phalanx.io import results  # noqa: F401 - xarray
+        from phalanx.io import results  # noqa: F401 - no xarray (Records) until result.nc
 
         if NetCDF in kinds:
             results._import_netcdf_writer()

@@ -102,7 +102,11 @@ def warm_up() -> None:
 
 
 def as_dataset(run):
-    """The :class:`xarray.Dataset` of a run given as a Dataset, a Result, or a result.nc path."""
+    """The records of a run given as a Dataset, a Result, or a result.nc path: an
+    :class:`xarray.Dataset`, or a Result's :class:`~phalanx.io.records.Records` (which
+    answer what the figures read)."""
+    if hasattr(run, "records") and hasattr(run, "metrics"):
+        return run.records
     if hasattr(run, "dataset") and hasattr(run, "metrics"):
         return run.dataset
     if isinstance(run, (str, Path)):

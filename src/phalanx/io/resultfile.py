@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-
-import xarray as xr
+from typing import TYPE_CHECKING
 
 from phalanx._version import __version__
 from phalanx.errors import ResultFileError
+
+if TYPE_CHECKING:
+    import xarray as xr
 
 FORMAT_VERSION = 1
 
@@ -35,6 +37,8 @@ def read_result_file(path: str | Path) -> tuple[xr.Dataset, dict]:
         One line, when the file is missing, unreadable, not a phalanx result or of
         another format version.
     """
+    import xarray as xr
+
     path = Path(path)
     if not path.exists():
         raise ResultFileError(f"{path}: no such file: give the result.nc of a run")

@@ -19,15 +19,18 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import xarray as xr
 
 from phalanx._version import __version__
 from phalanx.io.numbers import format_number  # noqa: F401 - where it was first
+from phalanx.io.records import Records
 from phalanx.io.resultfile import FORMAT_VERSION, read_result_file
+
+if TYPE_CHECKING:
+    import xarray as xr
 
 
 def _clean(obj):
@@ -47,20 +50,51 @@ def _clean(obj):
     return obj
 
 
-@dataclass
 class Result:
     """One run: its dataset and its metrics.
 
     Parameters
     ----------
-    dataset : xarray.Dataset
-        The trajectory (layout in the module docstring).
+    dataset : xarray.Dataset or phalanx.io.records.Records
+        The trajectory (layout in the module docstring). Given as :class:`Records` (as
+        :func:`phalanx.runner.run` makes it), the Dataset is made when first asked for.
     metrics : dict
         Metric name -> value (see :mod:`phalanx.analysis.metrics`).
     """
 
-    dataset: xr.Dataset
-    metrics: dict
+    __slots__ = ("_records", "_dataset", "metrics")
+
+    def __init__(self, dataset, metrics: dict):
+        self._records = dataset if isinstance(dataset, Records) else None
+        self._dataset = None if isinstance(dataset, Records) else dataset
+        self.metrics = metrics
+
+    @property
+    def dataset(self) -> xr.Dataset:
+        """The trajectory as an :class:`xarray.Dataset` (made once, then kept)."""
+        if self._dataset is None:
+            self._dataset = self._records.to_dataset()
+        return self._dataset
+
+    @dataset.setter
+    def dataset(self, ds) -> None:
+        self._records, self._dataset = (ds, None) if isinstance(ds, Records) else (None, ds)
+
+    @property
+    def records(self):
+        """The trajectory as phalanx's writers read it: the Dataset once it exists (it may
+        have been changed), else the :class:`~phalanx.io.records.Records` it is made from
+        (no xarray needed)."""
+        return self._dataset if self._dataset is not None else self._records
+
+    def __getstate__(self):
+        return (self._records, self._dataset, self.metrics)
+
+    def __setstate__(self, state) -> None:
+        self._records, self._dataset, self.metrics = state
+
+    def __repr__(self) -> str:
+        return f"Result(dataset={self.records!r}, metrics=<{len(self.metrics)} metrics>)"
 
     @property
     def diverged(self) -> bool:
@@ -105,12 +139,12 @@ class Result:
     def scene(self):
         """The run's :class:`~phalanx.model.scene.Scene` (the attribute ``scene``), or None
         for a result file written without one."""
-        return scene_of(self.dataset)
+        return scene_of(self.records)
 
     @property
     def scenario(self) -> dict:
         """The scenario of the run, every default filled in (the attribute ``scenario``)."""
-        return json.loads(self.dataset.attrs.get("scenario", "{}"))
+        return json.loads(self.records.attrs.get("scenario", "{}"))
 
     def _repr_html_(self) -> str:
         """How a notebook shows a Result: its metrics (rounded, :func:`format_number`) and
@@ -118,14 +152,14 @@ class Result:
         Agg); a figure that cannot be drawn is replaced by one line saying why."""
         from phalanx.io.report import esc, metrics_table
 
-        title = esc(self.dataset.attrs.get("title", "run"))
+        title = esc(self.records.attrs.get("title", "run"))
         status = " (diverged)" if self.diverged else ""
         parts = [f"<h4>phalanx result: {title}{status}</h4>", metrics_table(self)]
         try:
             from phalanx.io.plotting import plot_trajectory
             from phalanx.io.report import _image, _png_bytes
 
-            png = _png_bytes(plot_trajectory(self.dataset))
+            png = _png_bytes(plot_trajectory(self.records))
             parts.append(
                 "<div>" + _image(png, "image/png", f"trajectory of {title}", "fig") + "</div>"
             )
@@ -178,6 +212,8 @@ def _write_netcdf(ds: xr.Dataset, path: Path) -> None:
 def _variable(dims, data, attrs=None) -> xr.Variable:
     """A Variable of a NumPy array as it is (``fastpath``): the checks xarray would make
     (is it a dask array? a masked array? a pandas object?) import dask.array."""
+    import xarray as xr
+
     data = np.asarray(data)
     if data.dtype.kind in "OMm":  # objects, dates: let xarray convert them
         return xr.Variable(dims, data, attrs)
@@ -221,7 +257,16 @@ TARGET_TABLE_MAX_N = 2000
 def trajectory_to_dataset(
     traj, built, metrics: dict, extra_attrs: dict | None = None
 ) -> xr.Dataset:
-    """The valid records of a trajectory as a Dataset (records after a divergence are dropped).
+    """The valid records of a trajectory as a Dataset (records after a divergence are dropped):
+    :func:`trajectory_records` as an :class:`xarray.Dataset`. Same parameters."""
+    return trajectory_records(traj, built, metrics, extra_attrs).to_dataset()
+
+
+def trajectory_records(
+    traj, built, metrics: dict, extra_attrs: dict | None = None
+) -> Records:
+    """The valid records of a trajectory (records after a divergence are dropped), without
+    xarray: what :func:`trajectory_to_dataset` makes a Dataset of.
 
     Parameters
     ----------
@@ -236,7 +281,7 @@ def trajectory_to_dataset(
 
     Returns
     -------
-    xarray.Dataset
+    phalanx.io.records.Records
         The layout of the module docstring.
     """
     from phalanx.analysis.metrics import lookahead_points, shape_error_series
@@ -310,10 +355,7 @@ def trajectory_to_dataset(
         if a.ndim >= 3 and a.shape[2] == 2 and a.ndim == 3:
             dims = ("time", "robot", "axis")
         data[f"ctrl_{k}"] = (dims, a)
-    ds = xr.Dataset(
-        {k: _variable(*v) for k, v in data.items()},
-        coords={k: _variable((k,), v) for k, v in coords.items()},
-    )
+    ds = Records(data, {k: ((k,), v) for k, v in coords.items()})
     cfg = built.cfg
     ds.attrs.update(
         {

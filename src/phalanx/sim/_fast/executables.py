@@ -29,6 +29,7 @@ import hashlib
 import os
 import pickle
 import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -236,9 +237,10 @@ def _compile(jitted, args: tuple, static: dict):
     from jax import monitoring
 
     hits = []
+    me = threading.get_ident()
 
-    def listen(event: str, **kwargs) -> None:
-        if event == "/jax/compilation_cache/cache_hits":
+    def listen(event: str, **kwargs) -> None:  # this thread's compilations only
+        if event == "/jax/compilation_cache/cache_hits" and threading.get_ident() == me:
             hits.append(event)
 
     monitoring.register_event_listener(listen)
