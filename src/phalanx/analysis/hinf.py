@@ -51,11 +51,9 @@ def _record_terms(*args):
 _RECORD_TERMS: dict = {}
 
 
-def _record_terms_jit(formation, m, J, L, h_basis, g_basis, plant, u, d):
-    """Per record (R,) and robot (N,): the true z, z' (R, N, 2), f, f' of the formation,
-    the plant's z'' = Gamma (u + d) + drift (R, N, 2) and the bases zeta_H (R, N, n_H),
-    zeta_G (R, N, n_G) at the true state; one compiled call."""
-    from phalanx.model.fuzzy import basis_vector, h_inputs
+def _record_terms_jit(formation, m, J, L, plant, u, d):
+    """Per record (R,) and robot (N,): the true z, z' (R, N, 2), f, f' of the formation and
+    the plant's z'' = Gamma (u + d) + drift (R, N, 2); one compiled call."""
     from phalanx.model.lookahead import drift, input_matrix
     from phalanx.model.sensing import true_measurement
 
@@ -66,10 +64,19 @@ def _record_terms_jit(formation, m, J, L, h_basis, g_basis, plant, u, d):
         plant[..., 2], *(jnp.broadcast_to(a, shape) for a in (m, J, L)))
     drift_ = jax.vmap(jax.vmap(drift))(plant, jnp.broadcast_to(L, shape))
     zdd = jnp.einsum("tnab,tnb->tna", Gam, u + d) + drift_
-    zeta_H = jax.vmap(jax.vmap(lambda a, b, c: basis_vector(h_basis, h_inputs(a, b, c))))(
-        meas.z, meas.zdot, meas.theta)
-    zeta_G = jax.vmap(jax.vmap(lambda th: basis_vector(g_basis, th[None])))(meas.theta)
-    return meas.z, meas.zdot, f, fdot, zdd, zeta_H, zeta_G
+    return meas.z, meas.zdot, meas.theta, f, fdot, zdd
+
+
+def _bases(h_basis, g_basis, z, zd, theta) -> tuple[np.ndarray, np.ndarray]:
+    """The bases zeta_H (R, N, n_H) and zeta_G (R, N, n_G) at the true states, on the host
+    (:func:`phalanx.model.fuzzy.basis_matrix_host`: no compilation)."""
+    from phalanx.model.fuzzy import basis_matrix_host
+
+    shape = theta.shape
+    xs = np.concatenate([z, zd, theta[..., None]], axis=-1).reshape(-1, 5)  # h_inputs
+    zeta_H = basis_matrix_host(h_basis, xs).reshape(shape + (-1,))
+    zeta_G = basis_matrix_host(g_basis, theta.reshape(-1, 1)).reshape(shape + (-1,))
+    return zeta_H, zeta_G
 
 
 def hinf_criterion(built, traj, *, series: bool = False) -> dict:
@@ -107,8 +114,9 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     m, J, L = (np.asarray(a) for a in (rob.m, rob.J, rob.L))
     n = m.shape[0]
 
-    z, zd, f, fdot, zdd, zeta_H, zeta_G = (np.asarray(a) for a in _record_terms(
-        built.system.formation, rob.m, rob.J, rob.L, ctrl.h_basis, ctrl.g_basis, plant, u, d))
+    z, zd, theta, f, fdot, zdd = (np.asarray(a) for a in _record_terms(
+        built.system.formation, rob.m, rob.J, rob.L, plant, u, d))
+    zeta_H, zeta_G = _bases(ctrl.h_basis, ctrl.g_basis, z, zd, theta)
     z_ref = np.zeros_like(z[0]) if ctrl.error_start == "paper" else z[0]
     e = z - z_ref + aux["integral"]
     ed = zd + f

@@ -1,6 +1,7 @@
 """Figures of a run, like the paper's Figs 3-5, drawn from its saved result.
 
-Every function takes a run's :class:`xarray.Dataset` (``result.dataset``), a
+Every function takes a run's :class:`xarray.Dataset` (``result.dataset``) or
+:class:`~phalanx.io.records.Records` (``result.records``), a
 :class:`phalanx.io.results.Result`, or the path of a ``result.nc``, so any figure can be
 redrawn from a file without rerunning. The figures share one style (:data:`STYLE`,
 :func:`style`): SI units on every axis label, a legend outside the axes (it covers no

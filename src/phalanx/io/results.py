@@ -1,5 +1,9 @@
 """Results: a run as an :class:`xarray.Dataset`, its metrics, NetCDF in and out.
 
+A :class:`Result` of a run just computed holds its records as NumPy arrays
+(:class:`~phalanx.io.records.Records`, the same layout); the Dataset, and the import of
+xarray, come when ``result.dataset`` is first asked for (writing result.nc does).
+
 Layout of ``result.nc`` (dimensions ``time``, ``robot`` numbered from 1, ``axis`` = x, y,
 ``input`` = F, tau):
 
