@@ -1221,6 +1221,15 @@ def main(argv=None):
     for n in names:
         if n not in BENCHES:
             ap.error(f"unknown benchmark {n!r}: use one of {', '.join(BENCHES)}")
+    if args.out:  # checked before the benchmarks run, so that no figure is lost at the end
+        out = Path(args.out)
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            ap.error(f"--out {out}: cannot create its folder ({e.strerror}): "
+                     "choose a writable path")
+        if out.is_dir() or not os.access(out.parent, os.W_OK):
+            ap.error(f"--out {out}: not a writable file path: choose a file in a writable folder")
     info = machine()
     t0 = time.perf_counter()
     for n in names:
@@ -1232,7 +1241,11 @@ def main(argv=None):
     info["bench_wall_s"] = time.perf_counter() - t0
     result = {**FIGURES, "spread": SPREAD, "units": UNITS, "notes": NOTES, "machine": info}
     if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
+        try:
+            Path(args.out).write_text(json.dumps(result, indent=1))
+        except OSError as e:  # the figures still go to stdout below
+            print(f"error: --out {args.out}: cannot write ({e.strerror})", file=sys.stderr)
+            args.json = True
     if args.json:
         print(json.dumps(result, indent=1))
     else:
