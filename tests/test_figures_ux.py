@@ -115,8 +115,11 @@ def _all_figures(run):
 
 @pytest.fixture(scope="module")
 def figures(fast, failed):
-    figs = {("fast", k): v for k, v in _all_figures(fast).items()}
-    figs |= {("failed", k): v for k, v in _all_figures(failed).items()}
+    # every figure of two runs is held open for this module's tests, on purpose
+    plt.close("all")
+    with plt.rc_context({"figure.max_open_warning": 0}):
+        figs = {("fast", k): v for k, v in _all_figures(fast).items()}
+        figs |= {("failed", k): v for k, v in _all_figures(failed).items()}
     yield figs
     for f in figs.values():
         plt.close(f)

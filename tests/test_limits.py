@@ -327,7 +327,8 @@ def test_back_calculation_only_shrinks_the_error():
     c = -(k_aw / k2) * np.asarray(da)
     n = np.linalg.norm(e_np, axis=1)
     assert np.all(np.sum(ce * e_np, 1) <= 1e-12)                      # never away from 0
-    assert np.all(np.abs(np.cross(ce, e_np)) <= 1e-9 * (1 + n))       # along e only
+    cross = ce[:, 0] * e_np[:, 1] - ce[:, 1] * e_np[:, 0]
+    assert np.all(np.abs(cross) <= 1e-9 * (1 + n))                     # along e only
     assert np.all(np.linalg.norm(ce, axis=1) <= k_aw * n * (1 + 1e-12))  # capped
     np.testing.assert_allclose(ce[n == 0], 0.0)
     # within the cap it is c's component along e, where c points towards 0

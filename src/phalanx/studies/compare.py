@@ -701,8 +701,7 @@ def _summary_heatmap(comp: Comparison, path: Path) -> Path:
     with plt.rc_context({**STYLE, "axes.grid": False}):
         fig, ax = plt.subplots(figsize=(1.2 * len(comp.controllers) + 3.5,
                                         0.32 * len(comp.cases) + 1.8))
-        cmap = plt.get_cmap("viridis_r").copy()
-        cmap.set_bad("0.85")  # diverged: light grey, labelled "div"
+        cmap = plt.get_cmap("viridis_r").with_extremes(bad="0.85")  # diverged: "div"
         im = ax.imshow(vals, aspect="auto", cmap=cmap)
         ax.set_xticks(range(len(comp.controllers)), comp.controllers, rotation=30, ha="right")
         ax.set_yticks(range(len(comp.cases)), comp.cases, fontsize=7)
