@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -66,6 +67,11 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     if args.runs is not None and args.runs < 1:
         ap.error(f"--runs {args.runs}: use at least 1")
+    if shutil.which("valgrind") is None:
+        ap.error("valgrind is not installed: install it (apt-get install valgrind) to count "
+                 "instructions")
+    if not (args.old_root / "bench" / "run.py").is_file():
+        ap.error(f"{args.old_root}: no bench/run.py there: give the root of a phalanx tree")
     runs = args.runs or (200 if args.example == "1" else 20)
     trees = {"old": args.old_root.resolve(), "new": HERE}
     with tempfile.TemporaryDirectory() as tmp:

@@ -22,6 +22,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def xr_variable(dims, data, attrs=None):
+    """An :class:`xarray.Variable` of a NumPy array as it is (``fastpath``): the checks
+    xarray would make (is it a dask array? a masked array? a pandas object?) import
+    dask.array. Objects and dates go through xarray's conversion."""
+    import xarray as xr
+
+    data = np.asarray(data)
+    if data.dtype.kind in "OMm":
+        return xr.Variable(dims, data, attrs)
+    return xr.Variable(dims, data, attrs, fastpath=True)
+
+
 @dataclass(frozen=True)
 class RecordVariable:
     """One variable: a NumPy array, its dimension names and its attributes."""
@@ -137,15 +149,9 @@ class Records(Mapping):
         """The :class:`xarray.Dataset` of these records (the arrays are not copied)."""
         import xarray as xr
 
-        def variable(v: RecordVariable):
-            if v.values.dtype.kind in "OMm":  # objects, dates: let xarray convert them
-                return xr.Variable(v.dims, v.values, v.attrs)
-            # as it is: the checks xarray would make (a dask array? a masked array? a
-            # pandas object?) import dask.array
-            return xr.Variable(v.dims, v.values, v.attrs, fastpath=True)
-
-        ds = xr.Dataset({k: variable(v) for k, v in self._data.items()},
-                        coords={k: variable(v) for k, v in self._coords.items()})
+        ds = xr.Dataset({k: xr_variable(v.dims, v.values, v.attrs) for k, v in self._data.items()},
+                        coords={k: xr_variable(v.dims, v.values, v.attrs)
+                                for k, v in self._coords.items()})
         ds.attrs.update(self.attrs)
         return ds
 

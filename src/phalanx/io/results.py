@@ -30,7 +30,7 @@ import numpy as np
 
 from phalanx._version import __version__
 from phalanx.io.numbers import format_number  # noqa: F401 - where it was first
-from phalanx.io.records import Records
+from phalanx.io.records import Records, xr_variable
 from phalanx.io.resultfile import FORMAT_VERSION, read_result_file
 
 if TYPE_CHECKING:
@@ -213,15 +213,8 @@ def _write_netcdf(ds: xr.Dataset, path: Path) -> None:
     store.close()
 
 
-def _variable(dims, data, attrs=None) -> xr.Variable:
-    """A Variable of a NumPy array as it is (``fastpath``): the checks xarray would make
-    (is it a dask array? a masked array? a pandas object?) import dask.array."""
-    import xarray as xr
-
-    data = np.asarray(data)
-    if data.dtype.kind in "OMm":  # objects, dates: let xarray convert them
-        return xr.Variable(dims, data, attrs)
-    return xr.Variable(dims, data, attrs, fastpath=True)
+#: a Variable of a NumPy array as it is (:func:`phalanx.io.records.xr_variable`)
+_variable = xr_variable
 
 
 def scene_of(ds: xr.Dataset):
