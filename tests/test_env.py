@@ -405,9 +405,10 @@ def test_packed_calls_give_the_plain_calls_states_and_outputs(epuck):
     _, pst = preset(jax.random.PRNGKey(2))
     for x in jax.tree.leaves((pst, pstep(jax.random.PRNGKey(2), pst, a))):
         assert x.size * x.dtype.itemsize <= 512
-    for batch in (False, True):
-        key = jax.random.split(jax.random.PRNGKey(2), 3) if batch else jax.random.PRNGKey(2)
-        acts = jnp.broadcast_to(a, (3, 6, 2)) if batch else a
+    # batched (3 runs with vmap, 8 on lanes), the packed arrays hold the batch last
+    for batch, B in ((False, 0), (True, 3), (True, 8)):
+        key = jax.random.split(jax.random.PRNGKey(2), B) if batch else jax.random.PRNGKey(2)
+        acts = jnp.broadcast_to(a, (B, 6, 2)) if batch else a
         reset, step = epuck.compiled(p, batch=batch)
         preset, pstep, unpack_state, unpack_out = epuck.compiled(p, batch=batch, packed=True)
         _, st = reset(key)
@@ -415,6 +416,9 @@ def test_packed_calls_give_the_plain_calls_states_and_outputs(epuck):
         for _ in range(3):
             obs, st, r, d, info = step(key, st, acts)
             pst, out = pstep(key, pst, acts)
+        if batch:
+            assert all(x.shape[-1] == B for x in jax.tree.leaves((pst, out)))
+            assert pstep.layout(B) == ("lanes" if B >= 8 else "vmap")
         pobs, pr, pd, pinfo = unpack_out(jax.device_get(out))
         for x, y in zip(jax.tree.leaves((obs, r, d, info, st)),
                         jax.tree.leaves((pobs, pr, pd, pinfo, unpack_state(pst))), strict=True):

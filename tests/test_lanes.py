@@ -36,6 +36,24 @@ def test_fast_trig_within_two_ulp_of_libm(fn, ref, scale):
     assert np.max(np.abs(got - want)) <= 2.3e-16
 
 
+@pytest.mark.parametrize("fn,ref", [(fastmath.sin, np.sin), (fastmath.cos, np.cos)])
+def test_float32_fast_trig_within_two_ulp_of_the_exact_value(fn, ref):
+    # float32 x: Cephes' reduction and polynomials, against the float64 value of that x
+    rng = np.random.default_rng(11)
+    x = np.concatenate([rng.uniform(-8.0, 8.0, 200_000), rng.uniform(-8192, 8192, 200_000),
+                        rng.uniform(-1e5, 1e5, 50_000), np.arange(-8, 9) * np.pi / 4,
+                        [0.0, 1e-30, -1e-30, 5e-4]]).astype(np.float32)
+    got = np.asarray(jax.jit(fn)(jnp.asarray(x)))
+    assert got.dtype == np.float32
+    want = ref(x.astype(np.float64))
+    ulp = np.spacing(np.abs(want).astype(np.float32)).astype(np.float64)
+    err = np.abs(got.astype(np.float64) - want)
+    # relative measure away from the zeros, within the exact reduction (|x| < 12868)
+    rel = (np.abs(want) > 1e-3) & (np.abs(x) <= 8192)
+    assert np.max(err[rel] / ulp[rel]) <= 2.0
+    assert np.max(err) <= 1.2e-7  # float32's own spacing at 1 is 1.19e-7
+
+
 def test_fast_trig_identities_and_non_finite():
     x = jnp.asarray(np.random.default_rng(3).uniform(-50, 50, 10_000))
     s, c = fastmath.sin(x), fastmath.cos(x)

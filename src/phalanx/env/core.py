@@ -72,6 +72,7 @@ made.
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import functools
 from pathlib import Path
@@ -90,6 +91,7 @@ from phalanx.model.events import failed_mask
 from phalanx.model.safety import nearest, pad_polygons, polygon_nearest
 from phalanx.model.sensing import Measurement, true_measurement
 from phalanx.sim import held
+from phalanx.sim._fast.rewrite import rewritten
 from phalanx.sim.field import formation_terms, mask_failed, zero_failed_velocity
 from phalanx.sim.loop import accept, system_features
 from phalanx.sim.types import STATUS_OK, Carry, SimConfig, System
@@ -98,6 +100,8 @@ OWN = 12  # columns of the own part of an observation
 PER_NEIGHBOR = 4
 ACTION_NAMES = {"force": ("F [N]", "tau [N m]"), "velocity": ("v [m/s]", "omega [rad/s]"),
                 "wheels": ("w_R [rad/s]", "w_L [rad/s]")}
+# True while a BatchStep traces its member step for lanes: the step's mode is then "lanes"
+_LANES = contextvars.ContextVar("phalanx_env_lanes", default=False)
 _START = 0x7FFFFFFF  # fold_in tag of the start-pose draw (steps count from 0 upwards)
 _RESET = 0x7FFFFFFE  # fold_in tag of an automatic reset's key
 
@@ -317,6 +321,9 @@ class FormationEnv:
         turning the packed tuples (JAX or NumPy arrays, batched or not) back into the
         EnvState and ``(obs, rewards, dones, info)``. A single environment's call costs
         about half (bench/README.md); the Gymnasium and PettingZoo forms step this way.
+        With batch, the packed arrays of the state and outputs hold the batch on their
+        *last* axis (the layout of the lanes program, which then transposes nothing); the
+        unpack functions give batch-first leaves (views, for NumPy arrays).
         """
         p = self.default_params if params is None else params
         cache = self.__dict__.setdefault("_compiled", {})
@@ -368,13 +375,22 @@ class FormationEnv:
                 return obs, r, d, info
 
             extra = (state_p.unpack, unpack_outputs)
+            if batch:  # the packed arrays hold the batch on their last axis (BatchStep)
+                extra = (functools.partial(state_p.unpack, batch_last=True),
+                         functools.partial(out_p.unpack, batch_last=True))
         if batch:
             k0 = jax.random.PRNGKey(0)
             member = (jax.ShapeDtypeStruct(k0.shape, k0.dtype),
                       jax.eval_shape(lambda k: reset(k)[1], k0),
                       jax.ShapeDtypeStruct((self.n, 2), self.dtype))
             lanes = self.cfg.lanes and jax.default_backend() == "cpu"
-            cache[key] = (jax.jit(jax.vmap(reset)), BatchStep(step, member, lanes), *extra, p)
+            if packed:
+                def reset_b(keys):
+                    obs, state = jax.vmap(reset)(keys)
+                    return obs, tuple(jnp.moveaxis(x, 0, -1) for x in state)
+            else:
+                reset_b = jax.vmap(reset)
+            cache[key] = (jax.jit(reset_b), BatchStep(step, member, lanes, packed), *extra, p)
         else:
             cache[key] = (jax.jit(reset), jax.jit(step), *extra, p)  # (p kept: its id stays)
         return cache[key][:-1]
@@ -407,10 +423,23 @@ class FormationEnv:
         return a.astype(self.dtype)
 
     def _mode(self, x):
-        return held.mode_for(self.cfg, self.cfg.features, x)
+        mode = held.mode_for(self.cfg, self.cfg.features, x)
+        if _LANES.get() and mode.layout == "single":  # traced for lanes (BatchStep)
+            return mode._replace(layout="lanes")
+        return mode
+
+    def _fast(self, fn, x):
+        """fn with the simulator's CPU rewrites for the layout x is traced in (sin and cos
+        as polynomials computed once: about half of a batched step's time otherwise,
+        bench/README.md), as the loop's vector field has them."""
+        mode = self._mode(x)
+        return rewritten(fn, mode.layout, mode.fast_trig) if mode.rewrites else fn
 
     def observe(self, state: EnvState, rows: slice | None = None) -> Array:
         """The observations (N, D) of a state (rows: those robots' rows only)."""
+        return self._fast(self._observe, state.carry.plant)(state, rows)
+
+    def _observe(self, state: EnvState, rows: slice | None) -> Array:
         m, sg = state.meas, state.signals
         r = slice(None) if rows is None else rows
         own = jnp.concatenate([m.z[r], m.zdot[r], jnp.cos(m.theta[r])[:, None],
@@ -430,6 +459,9 @@ class FormationEnv:
         return jnp.concatenate([own, nb], axis=1)
 
     def _measure(self, params: EnvParams, key, c: Carry) -> tuple[Measurement, Signals]:
+        return self._fast(self._measure_now, c.plant)(params, key, c)
+
+    def _measure_now(self, params: EnvParams, key, c: Carry) -> tuple[Measurement, Signals]:
         mode = self._mode(c.plant)
         meas = held.measured(params.system, mode, key, c.step, c.t, c.plant)
         f, fdot = formation_terms(params.system.formation, meas.z, meas.zdot, "single", c.t)
@@ -444,9 +476,10 @@ class FormationEnv:
         """
         p = self.default_params if params is None else params
         plant0 = p.plant0
-        u01 = jax.random.uniform(jax.random.fold_in(key, _START), (self.n, 3), plant0.dtype,
-                                 -1.0, 1.0)
-        plant0 = plant0.at[:, :3].add(u01 * p.start_jitter)
+        if not _known_zero(p.start_jitter):
+            u01 = jax.random.uniform(jax.random.fold_in(key, _START), (self.n, 3),
+                                     plant0.dtype, -1.0, 1.0)
+            plant0 = plant0.at[:, :3].add(u01 * p.start_jitter)
         dtype = plant0.dtype
         zero = jnp.zeros((), dtype)
         if self.cfg.features.failures:
@@ -463,6 +496,10 @@ class FormationEnv:
                 ) -> tuple[Array, Array]:
         """(u_cmd (N, 2) = (F, tau) held over the period, the low-level loop's integrals
         after it) for actions (N, 2) already clipped."""
+        return self._fast(self._command, state.carry.plant)(state, actions, params)
+
+    def _command(self, state: EnvState, actions: Array, params: EnvParams
+                 ) -> tuple[Array, Array]:
         c = state.carry
         if self.action == "force":
             return actions, c.cstate
@@ -526,6 +563,9 @@ class FormationEnv:
 
     def rewards(self, state: EnvState, params: EnvParams) -> tuple[Array, dict]:
         """(rewards (N,), their terms) of a state; see the module docstring."""
+        return self._fast(self._rewards, state.carry.plant)(state, params)
+
+    def _rewards(self, state: EnvState, params: EnvParams) -> tuple[Array, dict]:
         p = params
         plant = state.carry.plant
         true = true_measurement(plant, p.system.robots.L)
@@ -546,12 +586,34 @@ class BatchStep:
     (:func:`phalanx.sim.batch.batch_first_lanes`: the members on the minor axis of every
     array inside, the same leading batch axis outside; split over the CPU devices where
     there are several and the batch divides into parts of 8 or more), the others, and steps
-    with a primitive lanes cannot run, with vmap. The two agree to round-off."""
+    with a primitive lanes cannot run, with vmap. The two agree to round-off.
 
-    def __init__(self, step, member: tuple, lanes: bool):
+    batch_last: the step's state and its outputs are tuples of packed arrays
+    (:class:`~phalanx.env.packed.Packer`) that hold the batch on their last axis, the lanes
+    program's own layout, so that they go in and out without a transpose (the keys and
+    actions stay batch-first)."""
+
+    def __init__(self, step, member: tuple, lanes: bool, batch_last: bool = False):
         self._step, self._member, self._lanes = step, member, lanes
-        self._vmap = jax.jit(jax.vmap(step))
+        self._last = batch_last
+        if batch_last:  # packed: the state and outputs tuples hold the batch last
+            def vmapped(k, state, actions):
+                st, out = jax.vmap(step)(k, tuple(jnp.moveaxis(x, -1, 0) for x in state),
+                                         actions)
+                return (tuple(jnp.moveaxis(x, 0, -1) for x in st),
+                        tuple(jnp.moveaxis(x, 0, -1) for x in out))
+            self._vmap = jax.jit(vmapped)
+        else:
+            self._vmap = jax.jit(jax.vmap(step))
         self._by_size: dict[int, Any] = {}
+
+    def _lanes_step(self, *args):
+        """The member step, traced in the lanes layout (as the loop's lanes batches are)."""
+        token = _LANES.set(True)
+        try:
+            return self._step(*args)
+        finally:
+            _LANES.reset(token)
 
     def layout(self, B: int) -> str | None:
         """``"lanes"`` or ``"vmap"``: how batches of B members have run (None: not yet)."""
@@ -570,7 +632,10 @@ class BatchStep:
         if self._lanes and B >= sim_batch.LANES_MIN_BATCH:
             n = len(jax.devices())
             n = n if n > 1 and B % n == 0 and B // n >= sim_batch.LANES_MIN_BATCH else 1
-            fn = jax.jit(sim_batch.batch_first_lanes(self._step, self._member, B, n))
+            io = dict(last_in=(1,), last_out=(0, 1)) if self._last else {}
+            h = sim_batch.batch_first_lanes(self._lanes_step, self._member, B, n, **io)
+            fn = jax.jit(h) if n == 1 else _split_over_devices(
+                h, sim_batch.lanes_in_shardings(self._member, n, io.get("last_in", ())))
             try:
                 out = fn(key, state, actions)
             except sim_batch.NotLaneable:
@@ -580,6 +645,30 @@ class BatchStep:
                 return out
         self._by_size[B] = self._vmap
         return self._vmap(key, state, actions)
+
+
+def _split_over_devices(h, shardings: tuple):
+    """``jax.jit(h)`` for arguments split over several devices (``shardings``, per
+    argument): a state made on one device (a reset's) is split first, so that it and the
+    step's own split output take the same compiled program."""
+    from jax.sharding import NamedSharding
+
+    fn = jax.jit(h, in_shardings=shardings)
+
+    def call(key, state, actions):
+        if not isinstance(jax.tree.leaves(state)[0].sharding, NamedSharding):
+            state = jax.device_put(state, shardings[1])
+        return fn(key, state, actions)
+
+    return call
+
+
+def _known_zero(x) -> bool:
+    """Whether x is a concrete array of zeros (params fixed in a compiled program), so that
+    what it multiplies can be left out: adding x * draws would add zeros only."""
+    if isinstance(x, jax.core.Tracer):
+        return False
+    return not np.any(np.asarray(x))
 
 
 def _others(n: int) -> np.ndarray:

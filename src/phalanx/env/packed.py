@@ -6,7 +6,9 @@ small environment's step (bench/README.md, "Learning environments beside VMAS").
 :class:`Packer`, made from the tree's structure, packs the leaves of each dtype into 1-D
 arrays (leaves raveled and joined in tree order), a plain tuple of a few arrays, and
 unpacks it again. Under vmap each packed array gets the batch axis in front; ``unpack``
-keeps leading axes (on JAX or NumPy arrays alike).
+keeps leading axes (on JAX or NumPy arrays alike), or with ``batch_last`` moves trailing
+batch axes to the front (the layout of a lanes batch, whose arrays go in and out of its
+program without a transpose).
 
 With ``max_bytes``, no packed array is larger than that: a leaf too large for one is split
 into blocks of rows (its first axis), and the pieces fill arrays of at most ``max_bytes``
@@ -79,8 +81,13 @@ class Packer:
                 parts[k].append(jnp.ravel(part))
         return tuple(p[0] if len(p) == 1 else jnp.concatenate(p) for p in parts)
 
-    def unpack(self, arrays: tuple):
-        """The tree of a packed tuple (leading axes of the arrays lead every leaf)."""
+    def unpack(self, arrays: tuple, batch_last: bool = False):
+        """The tree of a packed tuple (leading axes of the arrays lead every leaf).
+
+        batch_last: the arrays hold the packed values on their *first* axis and batch axes
+        after it (a lanes batch's layout); every leaf then gets those batch axes in front
+        again, as views of NumPy arrays (no copy).
+        """
         leaves = []
         for shape, pieces in self.slots:
             out = []
@@ -88,7 +95,14 @@ class Packer:
                 a = arrays[k]
                 block = shape if len(pieces) == 1 else (r1 - r0,) + shape[1:]
                 size = int(np.prod(block, dtype=np.int64))
-                out.append(a[..., off:off + size].reshape(a.shape[:-1] + block))
+                if batch_last:
+                    nb = a.ndim - 1
+                    x = a[off:off + size].reshape(block + a.shape[1:])
+                    move = np.moveaxis if isinstance(a, np.ndarray) else jnp.moveaxis
+                    out.append(move(x, list(range(len(block), len(block) + nb)),
+                                    list(range(nb))))
+                else:
+                    out.append(a[..., off:off + size].reshape(a.shape[:-1] + block))
             if len(out) == 1:
                 leaves.append(out[0])
             else:

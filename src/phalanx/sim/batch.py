@@ -43,31 +43,74 @@ def simulate_vmap(system: System, plant0: Array, keys: Array, cfg: SimConfig) ->
 NotLaneable = lanes.NotLaneable
 
 
-def batch_first_lanes(fn, member_args: tuple, B: int, devices: int = 1):
+def batch_first_lanes(fn, member_args: tuple, B: int, devices: int = 1,
+                      last_in: tuple[int, ...] = (), last_out: tuple[int, ...] = ()):
     """``jax.vmap(fn)`` computed on lanes, for B members.
 
     member_args: fn's positional arguments for one member (ShapeDtypeStructs or arrays).
     Returns ``h(*args)``: args as vmap takes them (a leading batch axis B on every leaf),
     fn's outputs with a leading batch axis; inside, every array has the batch as its minor
-    axis (:mod:`phalanx.sim._fast.lanes`). With ``devices`` n > 1 the batch is split over
-    the first n CPU devices (B divisible by n), each running its B / n members on lanes.
-    Tracing ``h`` raises :class:`NotLaneable` where fn has a primitive without a lanes rule
-    (then use vmap).
+    axis (:mod:`phalanx.sim._fast.lanes`). ``last_in``: the positions of arguments whose
+    leaves hold the batch on their *last* axis instead (they go in as they are, no
+    transpose); ``last_out``: likewise for the outputs (fn returning a tuple), which then
+    come out with the batch last. With ``devices`` n > 1 the batch is split over the first
+    n CPU devices (B divisible by n), each running its B / n members on lanes. Tracing
+    ``h`` raises :class:`NotLaneable` where fn has a primitive without a lanes rule (then
+    use vmap).
     """
     flags = jax.tree.map(lambda _: True, member_args)
     g = lanes.lane_function(fn, member_args, flags, B // devices)
 
+    def first_to_last(tree):
+        return jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), tree)
+
+    def last_to_first(tree):
+        return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), tree)
+
     def h(*args):
-        out = g(jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), args))
-        return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
+        out = g(tuple(a if i in last_in else first_to_last(a) for i, a in enumerate(args)))
+        if not last_out:
+            return last_to_first(out)
+        return tuple(o if i in last_out else last_to_first(o) for i, o in enumerate(out))
 
     if devices <= 1:
         return h
-    from jax.sharding import Mesh, PartitionSpec
+    from jax.sharding import PartitionSpec
 
-    mesh = Mesh(np.array(jax.devices()[:devices]), ("batch",))
-    return jax.shard_map(h, mesh=mesh, in_specs=PartitionSpec("batch"),
-                         out_specs=PartitionSpec("batch"), check_vma=False)
+    if last_out:
+        outs = jax.eval_shape(fn, *member_args)
+        out_specs = tuple(_specs(o, i in last_out) for i, o in enumerate(outs))
+    else:
+        out_specs = PartitionSpec("batch")
+    in_specs = tuple(_specs(a, i in last_in) for i, a in enumerate(member_args))
+    return jax.shard_map(h, mesh=_mesh(devices), in_specs=in_specs, out_specs=out_specs,
+                         check_vma=False)
+
+
+def _mesh(devices: int):
+    from jax.sharding import Mesh
+
+    return Mesh(np.array(jax.devices()[:devices]), ("batch",))
+
+
+def _specs(tree, last: bool):
+    """PartitionSpecs splitting the batch axis (the last axis of every leaf, or the first)
+    of a tree of per-member shapes."""
+    from jax.sharding import PartitionSpec
+
+    return jax.tree.map(lambda x: PartitionSpec(*([None] * len(x.shape)), "batch") if last
+                        else PartitionSpec("batch"), tree)
+
+
+def lanes_in_shardings(member_args: tuple, devices: int, last_in: tuple[int, ...] = ()):
+    """The shardings :func:`batch_first_lanes`'s function over ``devices`` takes its
+    arguments in (for ``jax.jit(..., in_shardings=...)``, so that an argument made on one
+    device, such as a reset's state, is split rather than compiled for)."""
+    from jax.sharding import NamedSharding
+
+    mesh = _mesh(devices)
+    return tuple(jax.tree.map(lambda spec: NamedSharding(mesh, spec), _specs(a, i in last_in))
+                 for i, a in enumerate(member_args))
 
 
 def lanes_supported(features: Features, cfg: SimConfig, controller=None) -> bool:

@@ -92,8 +92,9 @@ class SimConfig(NamedTuple):
     cpu_rewrites: on CPU, evaluate the vector field with sin/cos shared and small batched
         matrix products as fused sums (:mod:`phalanx.sim._fast.rewrite`; same values to
         round-off).
-    fast_trig: with ``cpu_rewrites``, float64 sin/cos as vectorisable polynomials
-        (:mod:`phalanx.sim._fast.fastmath`, within 1 ulp of libm) instead of libm calls.
+    fast_trig: with ``cpu_rewrites``, float64 and float32 sin/cos as vectorisable
+        polynomials (:mod:`phalanx.sim._fast.fastmath`, within 2 ulp of the exact value)
+        instead of libm calls.
     lanes: batches of 8 or more members on CPU run with the members on the minor axis of
         every array (:mod:`phalanx.sim._fast.lanes`) where they can.
     opt_level: XLA's optimisation level for the compiled CPU code (0-3; None: XLA's

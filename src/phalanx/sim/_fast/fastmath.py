@@ -1,6 +1,6 @@
-"""sin and cos in float64 from arithmetic only, so that XLA:CPU vectorises them.
+"""sin and cos in float64 and float32 from arithmetic only, so that XLA:CPU vectorises them.
 
-XLA:CPU evaluates float64 ``sin``/``cos`` by calling the C library element by element,
+XLA:CPU evaluates ``sin``/``cos`` by calling the C library element by element,
 and the simulator needs both for every robot at every Runge-Kutta stage. These versions
 are plain polynomials that XLA fuses and vectorises with their neighbours (the cost of
 each is in ``bench/README.md``).
@@ -14,15 +14,21 @@ Method (the classic one of fdlibm and Cephes):
    degree-6 minimax coefficients for ``[-pi/4, pi/4]`` (relative error below 2^-58);
 3. the quadrant ``k mod 4`` picks +-sin r or +-cos r.
 
-Accuracy (``tests/test_fastmath.py``): within 1 ulp of the correctly rounded value on
+Accuracy (``tests/test_lanes.py``): within 1 ulp of the correctly rounded value on
 [-2000, 2000] (absolute error below 2e-16 everywhere tested, up to |x| = 1e8); a heading
 of 1e8 rad would be a robot spinning at 10 rad/s for four months. Non-finite input gives
 NaN, as libm does. Beyond ``|x| = 2.1e8`` the reduction loses exactness gradually (the
 values stay in [-1, 1]).
 
-Used by the simulator on CPU in float64 (:mod:`phalanx.sim._fast.rewrite`;
-``SimConfig.fast_trig=False`` switches back to libm); float32 and other backends keep
-XLA's own functions.
+float32 (the learning environments' default) follows Cephes' ``sinf``/``cosf``: pi/2 in
+three float32 parts (8, 11 and 24 significant bits: the first two products are exact
+for ``|x| < 12868``) and degree-3 polynomials; within 2 ulp of the exact value there, and
+below 1.2e-7 absolutely everywhere tested (up to |x| = 1e5, where float32 x itself is only
+known to 4e-3).
+
+Used by the simulator and the environments on CPU (:mod:`phalanx.sim._fast.rewrite`;
+``SimConfig.fast_trig=False`` switches back to libm); other backends keep XLA's own
+functions.
 """
 
 from __future__ import annotations
@@ -56,6 +62,14 @@ _C = (
 )
 
 
+# float32: pi/2 = _Q1 + _Q2 + _Q3 (+ 1.8e-15), _Q1 with 8 and _Q2 with 11 significant bits
+# (Cephes' sinf split, doubled), and Cephes' sinf / cosf minimax coefficients on
+# [-pi/4, pi/4]
+_Q1, _Q2, _Q3 = 1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8
+_S32 = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
+_C32 = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
+
+
 def _horner(z: Array, coeffs) -> Array:
     acc = jnp.full_like(z, coeffs[-1])
     for c in coeffs[-2::-1]:
@@ -66,18 +80,22 @@ def _horner(z: Array, coeffs) -> Array:
 def _reduce(x: Array) -> tuple[Array, Array]:
     """(r, q): x = r + k pi/2 with |r| <= pi/4, q = k mod 4 as a float in {0, 1, 2, 3}."""
     k = jnp.round(x * _TWO_OVER_PI)
-    r = x - k * _P1
-    r = r - k * _P2
-    r = r - k * _P3
-    r = r - k * _P4
+    if x.dtype == jnp.float32:
+        r = ((x - k * _Q1) - k * _Q2) - k * _Q3
+    else:
+        r = x - k * _P1
+        r = r - k * _P2
+        r = r - k * _P3
+        r = r - k * _P4
     q = k - 4.0 * jnp.floor(k * 0.25)
     return r, q
 
 
 def _kernels(r: Array) -> tuple[Array, Array]:
     z = r * r
-    s = r + (r * z) * _horner(z, _S)
-    c = (1.0 - 0.5 * z) + (z * z) * _horner(z, _C)
+    single = r.dtype == jnp.float32
+    s = r + (r * z) * _horner(z, _S32 if single else _S)
+    c = (1.0 - 0.5 * z) + (z * z) * _horner(z, _C32 if single else _C)
     return s, c
 
 
@@ -90,24 +108,45 @@ def parts(x: Array) -> tuple[Array, Array, Array]:
 
 
 def sin_of(s: Array, c: Array, q: Array) -> Array:
-    """sin x from :func:`parts` of x."""
+    """sin x from :func:`parts` of x: q = 0, 1, 2, 3 give s, c, -s, -c (selects)."""
     even = jnp.where(q < 2.0, s, -s)
     odd = jnp.where(q < 2.0, c, -c)
     return jnp.where((q == 1.0) | (q == 3.0), odd, even)
 
 
 def cos_of(s: Array, c: Array, q: Array) -> Array:
-    """cos x from :func:`parts` of x."""
+    """cos x from :func:`parts` of x: q = 0, 1, 2, 3 give c, -s, -c, s (selects)."""
     even = jnp.where((q == 0.0) | (q == 3.0), c, -c)
     odd = jnp.where((q == 0.0) | (q == 1.0), -s, s)
     return jnp.where((q == 1.0) | (q == 3.0), odd, even)
 
 
+# The same choices by exact arithmetic (products with 0 and 1, and a sign), for arrays
+# that XLA:CPU vectorises (batches): there a chain of selects ran about 4x slower, while
+# in the scalar code of a single run these take more instructions than the selects
+# (bench/README.md). The values are the selects' (a zero's sign aside).
+
+def sin_of_arith(s: Array, c: Array, q: Array) -> Array:
+    """:func:`sin_of` without selects."""
+    half = jnp.floor(q * 0.5)
+    w = q - 2.0 * half  # 1 for odd quadrants
+    return (s * (1.0 - w) + c * w) * (1.0 - 2.0 * half)
+
+
+def cos_of_arith(s: Array, c: Array, q: Array) -> Array:
+    """:func:`cos_of` without selects."""
+    half = jnp.floor(q * 0.5)
+    w = q - 2.0 * half
+    q1 = q + 1.0
+    neg = jnp.floor((q1 - 4.0 * jnp.floor(q1 * 0.25)) * 0.5)  # 1 for q = 1, 2
+    return (c * (1.0 - w) + s * w) * (1.0 - 2.0 * neg)
+
+
 def sin(x: Array) -> Array:
-    """sin(x) for float64 x, see the module docstring."""
+    """sin(x) for float64 or float32 x, see the module docstring."""
     return sin_of(*parts(x))
 
 
 def cos(x: Array) -> Array:
-    """cos(x) for float64 x, see the module docstring."""
+    """cos(x) for float64 or float32 x, see the module docstring."""
     return cos_of(*parts(x))

@@ -4,7 +4,7 @@ Two things XLA:CPU does badly for the tiny arrays of a swarm's vector field:
 
 - sin and cos count as cheap, so XLA recomputes them in every fused kernel that uses
   them (the measurement, the controller's G^-1 and the plant's rate each call libm for
-  every robot and stage). In float64 with ``fast_trig`` they become the polynomials of
+  every robot and stage). In float64 and float32 with ``fast_trig`` they become the polynomials of
   :mod:`phalanx.sim._fast.fastmath`; a single run recomputes those in each kernel that
   uses them (cheaper than kernels of their own), while libm calls, batches and lanes
   evaluate each once as ``sum([y, -0.0])`` (a reduction, which XLA treats as expensive
@@ -54,7 +54,7 @@ def rewritten(fn, layout: str, fast_trig: bool = True):
     ----------
     fn : a JAX function of pytrees; its non-array leaves are treated as static.
     layout : ``"single"``, ``"vmap"`` or ``"lanes"`` (see the module docstring).
-    fast_trig : float64 sin/cos as :mod:`~phalanx.sim._fast.fastmath` polynomials.
+    fast_trig : float64 and float32 sin/cos as :mod:`~phalanx.sim._fast.fastmath` polynomials.
 
     Returns
     -------
@@ -105,7 +105,7 @@ def _evaluate(jaxpr, consts, args, layout: str, fast_trig: bool):
             name in ("sin", "cos") and eqn.params.get("accuracy") is None
             and jnp.issubdtype(eqn.invars[0].aval.dtype, jnp.floating)
         ):
-            poly = fast_trig and invals[0].dtype == jnp.float64
+            poly = fast_trig and invals[0].dtype in (jnp.float64, jnp.float32)
             if poly:
                 x = eqn.invars[0]
                 p = trig.get(x) if not isinstance(x, Literal) else None
@@ -113,7 +113,10 @@ def _evaluate(jaxpr, consts, args, layout: str, fast_trig: bool):
                     p = fastmath.parts(invals[0])
                     if not isinstance(x, Literal):
                         trig[x] = p
-                y = (fastmath.sin_of if name == "sin" else fastmath.cos_of)(*p)
+                if layout == "single":
+                    y = (fastmath.sin_of if name == "sin" else fastmath.cos_of)(*p)
+                else:
+                    y = (fastmath.sin_of_arith if name == "sin" else fastmath.cos_of_arith)(*p)
             else:
                 y = (jax.lax.sin if name == "sin" else jax.lax.cos)(invals[0])
             ans = y if (poly and layout == "single") else _shared(y)
