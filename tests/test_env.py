@@ -215,7 +215,7 @@ def _quiet(fl, **changes):
     return p._replace(system=sys_, **changes)
 
 
-def test_rewards_and_episode_end(fl):
+def test_rewards_and_episode_end(fl, monkeypatch):
     """At the target formation, at rest: shape error 0, settled on the first step. A time
     limit truncates; the reward is its formula; overlap depths and shape errors by hand."""
     w = penv.Weights(*(jnp.asarray(np.float64(x)) for x in (2.0, 5.0, 0.1)))
@@ -243,6 +243,18 @@ def test_rewards_and_episode_end(fl):
                      jnp.array([0.05, 0.05, 0.1]), jnp.array([[5.0, 5.15, 0.1]]),
                      jnp.zeros((0, 3, 2)), jnp.array([-1.0, 5.05, -1.0, 10.0]))
     np.testing.assert_allclose(depth, [0.02, 0.02, 0.05 + 0.05], atol=1e-15)
+    # a crowded swarm: the pair-by-pair form (small swarms) and the (N, N) form (large ones)
+    # give the brute-force sums
+    rng = np.random.default_rng(5)
+    pos, rad = rng.uniform(0.0, 0.6, (10, 2)), rng.uniform(0.03, 0.1, 10)
+    want = [sum(max(rad[i] + rad[j] - np.hypot(*(pos[i] - pos[j])), 0.0)
+                for j in range(10) if j != i) for i in range(10)]
+    assert np.count_nonzero(want) >= 5
+    args = (jnp.asarray(pos), jnp.asarray(rad), jnp.zeros((0, 3)), jnp.zeros((0, 3, 2)),
+            jnp.array([-10.0, 10.0, -10.0, 10.0]))
+    for pair_sums in (16, 0):
+        monkeypatch.setattr("phalanx.env.core._PAIR_SUMS", pair_sums)
+        np.testing.assert_allclose(overlaps(*args), want, rtol=1e-13, atol=1e-16)
     err = shape_error(jnp.array([[0.0, 0.0], [1.1, 0.0]]), jnp.array([0]), jnp.array([1]),
                       jnp.array([1.0]))
     np.testing.assert_allclose(err, 0.1)

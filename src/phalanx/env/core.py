@@ -690,15 +690,32 @@ def shape_error(z: Array, i: Array, j: Array, target: Array) -> Array:
     return jnp.sqrt(jnp.mean(e2))
 
 
+_PAIR_SUMS = 16  # overlaps of swarms up to this size pair by pair
+
+
 def overlaps(r: Array, radius: Array, circles: Array, polygons: Array, arena: Array) -> Array:
     """(N,) the depth [m] by which each body (centres r (N, 2), radii (N,)) overlaps the
     other bodies, the disc and polygon obstacles and the arena's walls, summed."""
     n = r.shape[0]
-    dr = r[:, None, :] - r[None, :, :]
-    eye = jnp.eye(n, dtype=bool)
-    dist = jnp.sqrt(jnp.where(eye, 1.0, jnp.sum(dr * dr, axis=-1)))
-    pair = jnp.where(eye, 0.0, jnp.maximum(radius[:, None] + radius[None, :] - dist, 0.0))
-    total = jnp.sum(pair, axis=1)
+    if n <= _PAIR_SUMS:
+        # each pair once, added to both robots in robot order: elementwise work that
+        # vectorises across a batch (the (N, N) form's sum is a scalar loop per robot)
+        parts: list[list] = [[] for _ in range(n)]
+        for i in range(n):
+            for j in range(i + 1, n):
+                d = r[i] - r[j]
+                p = jnp.maximum(radius[i] + radius[j] - jnp.sqrt(d[0] * d[0] + d[1] * d[1]),
+                                0.0)
+                parts[i].append(p)
+                parts[j].append(p)
+        total = jnp.stack([functools.reduce(jnp.add, ps) if ps else jnp.zeros((), r.dtype)
+                           for ps in parts])
+    else:
+        dr = r[:, None, :] - r[None, :, :]
+        eye = jnp.eye(n, dtype=bool)
+        dist = jnp.sqrt(jnp.where(eye, 1.0, jnp.sum(dr * dr, axis=-1)))
+        pair = jnp.where(eye, 0.0, jnp.maximum(radius[:, None] + radius[None, :] - dist, 0.0))
+        total = jnp.sum(pair, axis=1)
     if circles.shape[0]:
         dc = jnp.sqrt(jnp.sum((r[:, None, :] - circles[None, :, :2]) ** 2, axis=-1))
         total = total + jnp.sum(jnp.maximum(circles[None, :, 2] + radius[:, None] - dc, 0.0), 1)

@@ -337,16 +337,18 @@ def _gym_classes():
 
             (self._reset, self._step, _, self._unpack_out) = env.compiled(
                 p, batch=True, autoreset=True, packed=True)
-            self._split = jax.jit(lambda key: jax.random.split(key, num_envs + 1))
+            # (the next key, the environments' keys) in one compiled call: indexing a JAX
+            # array from Python is an eager operation of its own
+            self._split = jax.jit(lambda key: (lambda k: (k[0], k[1:]))(
+                jax.random.split(key, num_envs + 1)))
             self._key = self._states = None
 
         def reset(self, *, seed=None, options=None):
             from phalanx.arrays import prng_key
 
             super().reset(seed=seed)
-            keys = self._split(prng_key(int(self.np_random.integers(0, 2**63))))
-            obs, self._states = self._reset(keys[1:])
-            self._key = keys[0]
+            self._key, keys = self._split(prng_key(int(self.np_random.integers(0, 2**63))))
+            obs, self._states = self._reset(keys)
             return np.asarray(obs), {}
 
         def step(self, actions):
@@ -365,9 +367,8 @@ def _gym_classes():
                 raise EnvError("actions has entries outside the action space "
                                "(single_action_space.low / .high): give values within it, or "
                                "make the environment with clip_actions=True")
-            keys = self._split(self._key)
-            self._key = keys[0]
-            self._states, out = self._step(keys[1:], self._states, a.astype(self.core.dtype))
+            self._key, keys = self._split(self._key)
+            self._states, out = self._step(keys, self._states, a.astype(self.core.dtype))
             obs, r, _, info = self._unpack_out(jax.device_get(out))
             r = np.sum(r, axis=1)
             term, trunc = np.asarray(info["terminated"]), np.asarray(info["truncated"])
