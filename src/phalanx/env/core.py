@@ -429,9 +429,9 @@ class FormationEnv:
         return mode
 
     def _fast(self, fn, x):
-        """fn with the simulator's CPU rewrites for the layout x is traced in (sin and cos
-        as polynomials computed once: about half of a batched step's time otherwise,
-        bench/README.md), as the loop's vector field has them."""
+        """fn with the simulator's CPU rewrites for the layout x is traced in, as the
+        loop's vector field has them: sin and cos as polynomials, computed once (libm's
+        took about 40 % of a batched step, bench/README.md)."""
         mode = self._mode(x)
         return rewritten(fn, mode.layout, mode.fast_trig) if mode.rewrites else fn
 
