@@ -421,8 +421,11 @@ def test_packed_calls_give_the_plain_calls_states_and_outputs(epuck):
     for batch, B in ((False, 0), (True, 3), (True, 8)):
         key = jax.random.split(jax.random.PRNGKey(2), B) if batch else jax.random.PRNGKey(2)
         acts = jnp.broadcast_to(a, (B, 6, 2)) if batch else a
-        reset, step = epuck.compiled(p, batch=batch)
-        preset, pstep, unpack_state, unpack_out = epuck.compiled(p, batch=batch, packed=True)
+        # (a params object of its own for B = 8: the compiled functions are cached per
+        # params object, and other tests check what a fresh batch of 8 caches)
+        pb = p._replace() if B == 8 else p
+        reset, step = epuck.compiled(pb, batch=batch)
+        preset, pstep, unpack_state, unpack_out = epuck.compiled(pb, batch=batch, packed=True)
         _, st = reset(key)
         obs0, pst = preset(key)
         for _ in range(3):
