@@ -47,3 +47,25 @@ def test_criterion_sides_are_consistent(short_example2):
     # the initial term of (46) contains E(0)^T P E(0) with E(0) = [z(0), f(z(0))] (robots at rest)
     assert m["hinf_rhs_initial"] > 0
     assert m["hinf_holds"] == (m["hinf_ratio"] <= 1)
+
+
+def test_the_criterion_for_many_runs_gives_the_single_runs_values(short_example2):
+    """Within ``for_many_runs`` (a batch's members) the criterion is one program compiled
+    at XLA's default level with the bases inside; its values and series are the single
+    run's (bases on the host, level 0) to round-off."""
+    import jax
+
+    from phalanx.analysis import hinf
+    from phalanx.analysis.hinf import for_many_runs
+
+    built, traj = short_example2
+    one = hinf_criterion(built, traj, series=True)
+    hinf._RECORD_TERMS_MANY.clear()
+    with for_many_runs():
+        many = hinf_criterion(built, traj, series=True)
+    assert jax.default_backend() in hinf._RECORD_TERMS_MANY  # the batch form ran
+    for k in ("hinf_lhs", "hinf_rhs", "hinf_ratio", "hinf_rhs_initial", "hinf_w_rms"):
+        assert many[k] == pytest.approx(one[k], rel=1e-12), k
+    np.testing.assert_allclose(many["w_prime"], one["w_prime"], rtol=1e-9,
+                               atol=1e-9 * np.abs(one["w_prime"]).max())
+    assert many["hinf_robots"] == one["hinf_robots"]

@@ -28,6 +28,9 @@ and the projection the bound is not guaranteed by the proof, so it is checked, n
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -49,6 +52,44 @@ def _record_terms(*args):
 
 
 _RECORD_TERMS: dict = {}
+_RECORD_TERMS_MANY: dict = {}
+# True inside for_many_runs(): the criterion is compiled for runs in numbers
+_MANY = contextvars.ContextVar("phalanx_hinf_many", default=False)
+
+
+@contextlib.contextmanager
+def for_many_runs():
+    """Within this context the criterion is evaluated for runs in numbers (a batch's or a
+    sweep's members): one program compiled at XLA's default level, the fuzzy bases inside
+    it, instead of level 0 and the bases on the host (which a single run's cold start
+    prefers). About 0.1 s more to compile once, about 20 ms less per run of 9000 records
+    (bench/README.md); the same values to round-off."""
+    token = _MANY.set(True)
+    try:
+        yield
+    finally:
+        _MANY.reset(token)
+
+
+def _record_terms_many_jit(h_basis, g_basis, formation, m, J, L, plant, u, d):
+    """:func:`_record_terms_jit` and the bases zeta_H (R, N, n_H), zeta_G (R, N, n_G) at
+    the true states, in one compiled call."""
+    from phalanx.model.fuzzy import basis_vector
+
+    z, zd, theta, f, fdot, zdd = _record_terms_jit(formation, m, J, L, plant, u, d)
+    shape = theta.shape
+    xs = jnp.concatenate([z, zd, theta[..., None]], axis=-1).reshape(-1, 5)  # h_inputs
+    zeta_H = jax.vmap(lambda x: basis_vector(h_basis, x))(xs).reshape(shape + (-1,))
+    zeta_G = jax.vmap(lambda x: basis_vector(g_basis, x))(theta.reshape(-1, 1)).reshape(
+        shape + (-1,))
+    return z, zd, theta, f, fdot, zdd, zeta_H, zeta_G
+
+
+def _record_terms_many(*args):
+    fn = _RECORD_TERMS_MANY.get(jax.default_backend())
+    if fn is None:
+        fn = _RECORD_TERMS_MANY[jax.default_backend()] = jax.jit(_record_terms_many_jit)
+    return fn(*args)
 
 
 def _record_terms_jit(formation, m, J, L, plant, u, d):
@@ -114,9 +155,14 @@ def hinf_criterion(built, traj, *, series: bool = False) -> dict:
     m, J, L = (np.asarray(a) for a in (rob.m, rob.J, rob.L))
     n = m.shape[0]
 
-    z, zd, theta, f, fdot, zdd = (np.asarray(a) for a in _record_terms(
-        built.system.formation, rob.m, rob.J, rob.L, plant, u, d))
-    zeta_H, zeta_G = _bases(ctrl.h_basis, ctrl.g_basis, z, zd, theta)
+    if _MANY.get():
+        z, zd, theta, f, fdot, zdd, zeta_H, zeta_G = (np.asarray(a) for a in _record_terms_many(
+            ctrl.h_basis, ctrl.g_basis, built.system.formation, rob.m, rob.J, rob.L, plant,
+            u, d))
+    else:
+        z, zd, theta, f, fdot, zdd = (np.asarray(a) for a in _record_terms(
+            built.system.formation, rob.m, rob.J, rob.L, plant, u, d))
+        zeta_H, zeta_G = _bases(ctrl.h_basis, ctrl.g_basis, z, zd, theta)
     z_ref = np.zeros_like(z[0]) if ctrl.error_start == "paper" else z[0]
     e = z - z_ref + aux["integral"]
     ed = zd + f

@@ -289,8 +289,8 @@ def member_metrics(built, traj, extra_metrics: str = "ok") -> dict:
     the adaptive controller) for every run (``"all"``), for runs that did not diverge
     (``"ok"``, the default) or for none (``"none"``).
 
-    The extra metrics may cost far more than the run: the H-infinity criterion runs JAX op
-    by op on the run's valid records, so every diverged run (its own length) compiles
+    The extra metrics can cost a good part of the run: the H-infinity criterion is compiled
+    for the run's number of valid records, so every diverged run (its own length) compiles
     afresh, and its bound says little about a run that diverged.
     """
     from phalanx import runner
@@ -336,15 +336,18 @@ def run_batch(
     exe, compile_s = compiled_batch(stacked, builts[0].cfg, feats)
     traj = jax.device_get(exe(stacked.leaves, stacked.plant0, stacked.keys))
     wall = time.perf_counter() - t0
+    from phalanx.analysis.hinf import for_many_runs
+
     metrics, trajs = [], []
-    for i, b in enumerate(builts):
-        tr = member(traj, i)
-        m = member_metrics(b, tr, extra_metrics)
-        m["status"] = _status_name(tr)
-        m["wall_time_s"] = wall / n
-        metrics.append(m)
-        if keep_trajectories:
-            trajs.append(tr)
+    with for_many_runs():  # the criterion (46) compiled for runs in numbers
+        for i, b in enumerate(builts):
+            tr = member(traj, i)
+            m = member_metrics(b, tr, extra_metrics)
+            m["status"] = _status_name(tr)
+            m["wall_time_s"] = wall / n
+            metrics.append(m)
+            if keep_trajectories:
+                trajs.append(tr)
     return BatchResult(metrics, trajs if keep_trajectories else None, wall, compile_s, size,
                        static_signature(builts[0]))
 
