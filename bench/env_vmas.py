@@ -167,6 +167,23 @@ def time_phalanx_scan(env, acts: np.ndarray) -> float:
     return time.perf_counter() - t0
 
 
+def time_vector_env(env, acts: np.ndarray) -> float:
+    """Seconds for len(acts) steps of the Gymnasium vector env (``phalanx.env.vector_env``:
+    its actions checked, the step, the outputs on the host as NumPy arrays), acts (S, B, N,
+    2); each step's actions a NumPy array made before the clock starts."""
+    import phalanx.env
+
+    steps, b = acts.shape[:2]
+    venv = phalanx.env.vector_env(env, b)
+    per_step = [np.ascontiguousarray(a, np.float32) for a in acts]
+    venv.reset(seed=0)
+    venv.step(per_step[0])
+    t0 = time.perf_counter()
+    for k in range(steps):
+        venv.step(per_step[k])
+    return time.perf_counter() - t0
+
+
 def time_vmas(env, acts: np.ndarray) -> float:
     """Seconds for len(acts) steps of a VMAS environment (acts (S, B, N, 2))."""
     import torch

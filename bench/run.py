@@ -982,6 +982,12 @@ def bench_env(args):
             ours.append(n * b * steps / ev.time_phalanx(env, acts))
             theirs.append(n * b * steps / ev.time_vmas(venv, acts))
         scan = n * b * steps / ev.time_phalanx_scan(env, acts)
+        if b > 1:  # the Gymnasium vector env: the same step, its outputs on the host
+            vec = n * b * steps / ev.time_vector_env(env, acts)
+            put(f"env_vector_agent_steps_per_s_{label}", vec, "1/s",
+                f"phalanx.env.vector_env (Gymnasium), one step per call; N = {n}, batch {b}")
+            put(f"env_vector_over_vmas_{label}", vec / float(np.median(theirs)), "x",
+                "the Gymnasium vector env / VMAS per-call steps")
         what = f"N = {n}, batch {b}, {steps} steps, float32, CPU"
         put(f"env_agent_steps_per_s_{label}", ours, "1/s",
             f"phalanx.env, one compiled step per call from Python; {what}")

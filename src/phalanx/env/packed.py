@@ -96,11 +96,10 @@ class Packer:
                 block = shape if len(pieces) == 1 else (r1 - r0,) + shape[1:]
                 size = int(np.prod(block, dtype=np.int64))
                 if batch_last:
-                    nb = a.ndim - 1
+                    nb, nl = a.ndim - 1, len(block)
                     x = a[off:off + size].reshape(block + a.shape[1:])
-                    move = np.moveaxis if isinstance(a, np.ndarray) else jnp.moveaxis
-                    out.append(move(x, list(range(len(block), len(block) + nb)),
-                                    list(range(nb))))
+                    # the batch axes to the front (for NumPy a view)
+                    out.append(x.transpose(tuple(range(nl, nl + nb)) + tuple(range(nl))))
                 else:
                     out.append(a[..., off:off + size].reshape(a.shape[:-1] + block))
             if len(out) == 1:
