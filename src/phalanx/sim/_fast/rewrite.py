@@ -8,7 +8,10 @@ Two things XLA:CPU does badly for the tiny arrays of a swarm's vector field:
   :mod:`phalanx.sim._fast.fastmath`; a single run recomputes those in each kernel that
   uses them (cheaper than kernels of their own), while libm calls, batches and lanes
   evaluate each once as ``sum([y, -0.0])`` (a reduction, which XLA treats as expensive
-  and shares; -0.0 is the additive identity, so the value is y exactly).
+  and shares; -0.0 is the additive identity, so the value is y exactly). In the batched
+  layouts the polynomials pick their quadrant by exact arithmetic
+  (:func:`~phalanx.sim._fast.fastmath.sin_of_arith`), which vectorises; a single run keeps
+  the selects, fewer instructions in scalar code.
 - a ``dot_general`` with a short contraction under a batch (the controller's 2 x 2 G^-1
   applied per robot; under vmap any small matrix product) runs as a loop of tiny GEMM
   calls; it is evaluated as a product and a sum over the contraction instead, which XLA
