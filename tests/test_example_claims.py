@@ -35,6 +35,7 @@ CLAIMS = {
     "robots/turtlebot3_waffle_pi.toml": WHEELS,
     "safety/crossing_cbf.toml": SAFE,
     "safety/gritsbot_arena.toml": {**SAFE, "wheel_speed_within_limit": True},
+    "safety/knot.toml": {**SAFE, "wheel_speed_within_limit": True},
     "safety/turtlebot3_cbf.toml": {**SAFE, "wheel_speed_within_limit": True},
 }
 

@@ -42,9 +42,11 @@ DESIGNED = {
 
 
 def scenario(preset: str, n: int, controller: str, safety: bool, seed: int,
-             form: str = "auto", swerve: float = 0.0) -> dict:
+             form: str = "auto", swerve: float = 0.0, assign: str = "none") -> dict:
     """The scenario table of one run (``form``: the filter's, ``auto`` picks ``sampled`` for
-    these speed-limited wheels in the sampled loop; ``swerve``: its deadlock gain)."""
+    these speed-limited wheels in the sampled loop; ``swerve``: its deadlock gain;
+    ``assign``: ``formation.assign``, ``start`` to give each robot its target point from the
+    start)."""
     from phalanx.studies.compare import BUILTIN_CONTROLLERS
 
     scale, dt, substeps, duration = ROBOTS[preset]
@@ -57,7 +59,7 @@ def scenario(preset: str, n: int, controller: str, safety: bool, seed: int,
         "name": f"{preset}_{n}_{controller}_{'cbf' if safety else 'none'}_{seed}",
         "robots": {"count": n, "preset": preset,
                    "random": {"seed": seed, "x": [-box, box], "y": [-box, box]}},
-        "formation": {"shape": "polygon", "radius": radius},
+        "formation": {"shape": "polygon", "radius": radius, "assign": assign},
         "controller": ctrl,
         "actuators": {"wheels": True},
         "obstacles": [
@@ -75,12 +77,12 @@ def scenario(preset: str, n: int, controller: str, safety: bool, seed: int,
     }
 
 
-def group(preset, n, controller, safety, starts, swerve=0.0) -> dict:
+def group(preset, n, controller, safety, starts, swerve=0.0, assign="none") -> dict:
     from phalanx.config.scenario import build, scenario_from_dict
     from phalanx.studies.batch import run_batch
 
     builts = [build(scenario_from_dict(scenario(preset, n, controller, safety, s,
-                                                swerve=swerve)))
+                                                swerve=swerve, assign=assign)))
               for s in range(starts)]
     t0 = time.perf_counter()
     res = run_batch(builts)
@@ -91,6 +93,7 @@ def group(preset, n, controller, safety, starts, swerve=0.0) -> dict:
     return {
         "robot": preset, "n": n, "controller": controller,
         "filter": ("none" if not safety else f"cbf, swerve {swerve:g}" if swerve else "cbf"),
+        "assign": assign,
         "runs": len(ms),
         "runs_with_collision": int(sum(m["collisions"] > 0 for m in ms)),
         "collisions": int(sum(m["collisions"] for m in ms)),
@@ -128,6 +131,8 @@ def main(argv=None) -> None:
     ap.add_argument("--swerve", type=float, default=0.0,
                     help="the filter's deadlock gain ([safety] swerve; 0: off)")
     ap.add_argument("--filtered-only", action="store_true", help="only the rows with the filter")
+    ap.add_argument("--assign", default="none", choices=("none", "start"),
+                    help="formation.assign: 'start' gives each robot its target from the start")
     args = ap.parse_args(argv)
     import jax
 
@@ -139,7 +144,8 @@ def main(argv=None) -> None:
         for preset in args.robots.split(","):
             for controller in args.controllers.split(","):
                 for safety in ((True,) if args.filtered_only else (False, True)):
-                    r = group(preset, n, controller, safety, args.starts, args.swerve)
+                    r = group(preset, n, controller, safety, args.starts, args.swerve,
+                              args.assign)
                     rows.append(r)
                     print(table([r]).splitlines()[-1], flush=True)
                     (out / "safety_study.json").write_text(json.dumps(rows, indent=1))

@@ -23,6 +23,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    PrivateAttr,
     ValidationError,
     model_validator,
 )
@@ -294,6 +295,14 @@ class Formation(_Strict):
     ``[formation.motion]``, :mod:`phalanx.model.motion`). leaders: robot numbers (from 1) of
     the robots that know the reference motion; the others follow their graph neighbours.
     Leaders without a motion hold the target points where they are written.
+
+    assign: ``none`` (robot i takes the i-th target point, as written) or ``start`` (the
+    robots are taken as interchangeable and each gets the target point that makes the sum
+    of squared distances from the look-ahead points at the start to the targets least, over
+    the motions the formation is free to make; :mod:`phalanx.model.assignment`). Under a
+    safety filter ``start`` keeps robots from having to pass through one another to reach
+    their targets. It needs target points and a formation that stands on its own (no
+    schedule, motion or leaders).
     """
 
     shape: ShapeName = "hexagon"
@@ -313,9 +322,21 @@ class Formation(_Strict):
     motion: FormationMotion | None = None
     leaders: list[Annotated[int, Field(strict=True)]] | None = None
     sparse: Flag = False
+    assign: Literal["none", "start"] = "none"
 
     @model_validator(mode="after")
     def _consistent(self):
+        if self.assign == "start":
+            why = None
+            if self.shape == "distances":
+                why = "a distances table has no target points: give formation.points"
+            elif self.distance_mode != "squared":
+                why = "distance_mode = 'literal' is Table 1 by robot number: use 'squared'"
+            elif self.schedule or self.motion or self.leaders:
+                why = ("shape switching, motion and leaders tie targets to times, paths or "
+                       "robots: drop them")
+            if why is not None:
+                raise ValueError(f"formation.assign = 'start': {why}, or set assign = 'none'")
         if self.shape == "points" and self.points is None:
             raise ValueError("formation.shape = 'points' needs formation.points = [[x, y], ...]")
         if self.shape == "points":
@@ -939,6 +960,7 @@ class Scenario(_Strict):
     arena: Arena | None = None
     communication: Communication | None = None
     outputs: Outputs = Outputs()
+    _slots: Any = PrivateAttr(default=None)  # (start points' bytes, assigned_slots())
 
     @model_validator(mode="after")
     def _cross(self):
@@ -1043,6 +1065,44 @@ class Scenario(_Strict):
             return f
         return ("sampled" if self.simulation.loop == "sampled" and self.held_form_applies()
                 else "dynamic")
+
+    def assigned_slots(self) -> np.ndarray | None:
+        """(N,) the target point each robot takes under ``formation.assign = 'start'``
+        (robot i the i-th point as written: ``None``), from the start poses' look-ahead
+        points (:func:`phalanx.model.assignment.assign_targets`)."""
+        f = self.formation
+        if f.assign != "start":
+            return None
+        from phalanx.model.assignment import assign_targets
+
+        n = self.robots.count
+        poses = self.initial_poses()
+        L = self.robots.parameters()[2]
+        z = poses[:, :2] + L[:, None] * np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], 1)
+        key = z.tobytes()
+        if self._slots is not None and self._slots[0] == key:
+            return self._slots[1]
+        try:
+            perm = assign_targets(z, f.target_points(n), rotate=f.kind == "distance",
+                                  translate=f.global_weight == 0.0)
+        except ValueError as e:
+            raise ScenarioError(f"formation.assign = 'start': {e}: set assign = 'none'") from None
+        self._slots = (key, perm)
+        return perm
+
+    def slot_formation(self) -> Formation:
+        """The ``[formation]`` with its target points in the robots' order: as written, or
+        under ``assign = 'start'`` as points reordered by :meth:`assigned_slots` (per-robot
+        global targets follow their points)."""
+        perm = self.assigned_slots()
+        f = self.formation
+        if perm is None:
+            return f
+        n = self.robots.count
+        update = {"shape": "points", "points": [tuple(p) for p in f.target_points(n)[perm]]}
+        if isinstance(f.global_targets, list):
+            update["global_targets"] = [f.global_targets[int(i)] for i in perm]
+        return f.model_copy(update=update)
 
     def scene(self):
         """The run's :class:`~phalanx.model.scene.Scene`: body radii, obstacles, arena."""
@@ -1421,11 +1481,12 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
     obstacle_terms = any(o.weight > 0 for o in s.obstacles)
     if formation is None:
         # every segment of a schedule gets the obstacle terms before the segments are stacked
-        segments, pts = s.formation.build_segments(n, dtype)
+        slots = s.slot_formation()  # the target points in the robots' order
+        segments, pts = slots.build_segments(n, dtype)
         if obstacle_terms:
             segments = [_with_obstacles(s, f, L, dtype) for f in segments]
-        formation = s.formation.stack_segments(segments, dtype)
-        formation = s.formation.moving(formation, n, dtype)
+        formation = slots.stack_segments(segments, dtype)
+        formation = slots.moving(formation, n, dtype)
     else:
         from phalanx.config.plugins import check_formation
 
