@@ -139,3 +139,33 @@ def test_the_knot_example_stalls_without_assignment():
     assert m["collisions"] == 0 and m["min_clearance"] > 0
     assert m["settling_time_s"] is None
     assert m["shape_error"] > 5 * m["settling_threshold_m"]
+
+
+def test_safe_turtlebot3_comparison_case():
+    """examples/studies/compare_turtlebot3_safe.toml, "10 Hz, start 2": with the filter and
+    the slots assigned, the kinematic baseline and the adaptive controller settle with no
+    contact and within the wheel limits, the adaptive one within 1.5x the baseline's time
+    (the README's table: every controller at every rate)."""
+    import tomllib
+
+    import phalanx
+    from phalanx.config.compare import load_study
+    from phalanx.studies.compare import deep_merge
+
+    study = load_study(ROOT / "examples" / "studies" / "compare_turtlebot3_safe.toml")
+    variant = next(v for v in study.variants if v.name == "10 Hz, start 2")
+    path = ROOT / "examples" / "robots" / "turtlebot3_burger.toml"
+    base = deep_merge(deep_merge(tomllib.loads(path.read_text()), study.study.set), variant.set)
+    base["simulation"]["duration"] = 12.0
+    times = {}
+    for name in ("kinematic", "adaptive_fuzzy_hinf"):
+        d = dict(base, controller={"kind": name, "limits": "turtlebot3_burger",
+                                   **study.controllers.get(name, {})})
+        m = phalanx.run(scenario_from_dict(d)).metrics
+        assert m["collisions"] == 0 and m["min_clearance"] > 0
+        assert m["safety_infeasible_steps"] == 0
+        assert m["peak_wheel_speed_ratio"] <= 1.0 + 1e-9
+        assert m["peak_wheel_torque_ratio"] <= 1.0 + 1e-9
+        times[name] = m["settling_time_s"]
+    assert None not in times.values(), times
+    assert times["adaptive_fuzzy_hinf"] <= 1.5 * times["kinematic"], times
