@@ -169,3 +169,18 @@ def test_safe_turtlebot3_comparison_case():
         times[name] = m["settling_time_s"]
     assert None not in times.values(), times
     assert times["adaptive_fuzzy_hinf"] <= 1.5 * times["kinematic"], times
+
+
+@pytest.mark.parametrize("name", ["compare_turtlebot3", "compare_small_robots"])
+def test_safe_studies_are_their_originals_with_the_filter_and_the_slots(name):
+    """The *_safe study files change only [study] set (filter and slots), name and
+    description: the same scenarios, controllers, designs and variants as the originals."""
+    from phalanx.config.compare import load_study
+
+    a = load_study(ROOT / "examples" / "studies" / f"{name}.toml")
+    b = load_study(ROOT / "examples" / "studies" / f"{name}_safe.toml")
+    assert b.study.set == {"safety": {"kind": "cbf"}, "formation": {"assign": "start"}}
+    assert a.variants == b.variants and a.controllers == b.controllers
+    assert a.nominal == b.nominal
+    keep = ("scenarios", "controllers", "include_base", "duration")
+    assert [getattr(a.study, k) for k in keep] == [getattr(b.study, k) for k in keep]
