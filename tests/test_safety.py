@@ -15,7 +15,7 @@ from scipy.optimize import minimize
 from phalanx import sim
 from phalanx.config.scenario import build, scenario_from_dict
 from phalanx.errors import ScenarioError
-from phalanx.model.safety import cbf_filter, polygon_nearest, solve_qp2
+from phalanx.model.safety import cbf_filter, polygon_nearest, solve_qp2, solve_qp2_enumerated
 from phalanx.model.scene import obstacle_clearances, pair_clearances, wall_clearances
 from phalanx.runner import metrics_of, once, simulate_built
 
@@ -50,6 +50,52 @@ def test_qp2_matches_a_general_solver_on_random_problems():
         assert np.all(g @ np.asarray(x) - b >= -1e-9)
         assert np.sum((np.asarray(x) - x0) ** 2) <= ref.fun + 1e-7
         np.testing.assert_allclose(np.asarray(x), ref.x, atol=1e-5)
+
+
+def test_qp2_agrees_with_the_enumeration_of_every_active_set():
+    # random problems, feasible and not, with parallel, repeated and inactive rows: the same
+    # feasibility, the same optimum where feasible, and the same worst violation as the
+    # enumeration's where it is not (both keep the least worst violation of their candidates)
+    rng = np.random.default_rng(11)
+    ours = jax.jit(jax.vmap(solve_qp2))
+    ref = jax.jit(jax.vmap(solve_qp2_enumerated))
+    for k in (1, 2, 5, 12, 20):
+        g = rng.normal(size=(256, k, 2))
+        if k > 2:
+            g[:64, 1] = -2.0 * g[:64, 0]  # opposite parallel rows
+            g[64:128, 2] = 3.0 * g[64:128, 0]  # a repeated direction
+            g[128:160, -1] = 0.0  # an inactive row
+        centre = rng.normal(size=(256, 2))
+        # a negative margin makes a row cut the centre off (more often infeasible as k grows)
+        b = np.einsum("pkd,pd->pk", g, centre) - rng.uniform(-0.1, 1.0, (256, k))
+        if k > 2:  # opposite rows 0.5 apart: an empty band, then a thin one
+            b[:32, 1] = -2.0 * (b[:32, 0] - 0.5)
+            b[32:64, 1] = -2.0 * (b[32:64, 0] + 0.5)
+        b[128:160, -1] = -np.inf
+        x0 = rng.normal(size=(256, 2)) * 3
+        x, ok = (np.asarray(a) for a in ours(*(jnp.asarray(a) for a in (x0, g, b))))
+        xr, okr = (np.asarray(a) for a in ref(*(jnp.asarray(a) for a in (x0, g, b))))
+        np.testing.assert_array_equal(ok, okr)
+        assert ok.sum() > 20 and (~ok).sum() > (10 if k > 2 else -1), (k, ok.sum())  # both kinds
+        np.testing.assert_allclose(x[ok], xr[ok], atol=1e-9)
+        v, vr = _worst_violation(x, g, b), _worst_violation(xr, g, b)
+        assert np.all(v[ok] <= 1e-9)
+        assert np.all(v[~ok] > 0) and np.all(v[~ok] <= 3.0 * vr[~ok])
+
+
+def _worst_violation(x, g, b):
+    """Largest distance [same units as x] by which x violates a row g·x >= b (-inf rows unused)."""
+    nrm = np.where(np.isfinite(b), np.linalg.norm(g, axis=-1), 1.0)
+    return np.max(np.where(np.isfinite(b), (b - np.einsum("pkd,pd->pk", g, x)) / nrm, -np.inf),
+                  axis=1)
+
+
+def test_qp2_vertex_optimum_is_the_corner():
+    # x >= 1 and y >= 2 from the origin: the corner (1, 2), reached from two lines at once
+    x, ok = solve_qp2(jnp.array([0.0, 0.0]), jnp.array([[1.0, 0.0], [0.0, 1.0]]),
+                      jnp.array([1.0, 2.0]))
+    assert bool(ok)
+    np.testing.assert_allclose(np.asarray(x), [1.0, 2.0], atol=1e-12)
 
 
 def test_qp2_reports_infeasible_and_ignores_inactive_rows():

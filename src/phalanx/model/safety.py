@@ -83,11 +83,11 @@ changed (the filter stays minimally invasive where that is safe), and the constr
 the same rows: the barriers hold as without it.
 
 The minimally invasive input minimises |a - a_nom|^2 (dynamic) or |z' - z'_nom|^2
-(kinematic) over each robot's half-planes: a QP in two variables, solved exactly by
-enumerating its possible active sets (none, one constraint, two constraints: the optimum of
-a strictly convex QP in the plane is one of them) and keeping the feasible candidate of
-least cost. When no candidate is feasible the one of least worst violation is used and the
-robot's step is marked infeasible.
+(kinematic) over each robot's half-planes: a QP in two variables, solved exactly
+(:func:`solve_qp2`): the nominal if it is feasible, else the nearest point of the feasible
+interval of each constraint's line (the optimum of a strictly convex QP in the plane lies on
+one of them), the feasible candidate of least cost. When no candidate is feasible the one of
+least worst violation is used and the robot's step is marked infeasible.
 
 Shapes: N robots, K constraints per robot; z, z' (N, 2) [m, m/s]; rows g (K, 2), bounds
 b (K,) for g . x >= b. Only measured data enter (the filter sees what the controller sees).
@@ -110,6 +110,17 @@ FORMS = ("dynamic", "kinematic", "sampled")
 def solve_qp2(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
     """argmin |x - x0|^2 subject to g x >= b, in the plane, exactly.
 
+    With the rows normalised (|g_k| = 1), x0 is the answer when it satisfies every row.
+    Otherwise the answer lies on the boundary of the feasible polygon, so on some row's
+    line, inside that line's feasible interval: on line k, x = p_k + t d_k (p_k the
+    projection of x0, d_k the line's direction), each other row j bounds t from one side
+    (c_kj t >= r_kj, c_kj = g_j . d_k, r_kj = b_j - g_j . p_k; parallel rows bound nothing,
+    or empty the line), and the point of the interval [lo_k, hi_k] nearest x0 is
+    t = clip(0, lo_k, hi_k), at the cost (b_k - g_k . x0)^2 + t^2. The answer is the
+    feasible candidate of least cost: O(K^2) work for K rows, where enumerating every
+    active pair is O(K^3) (the candidates' feasibility is checked against every row, with
+    the same tolerance).
+
     Parameters
     ----------
     x0 : Array, shape (2,)
@@ -122,11 +133,11 @@ def solve_qp2(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
     Returns
     -------
     x : Array, shape (2,)
-        The optimum; when the constraints have no common point, the candidate of least
-        worst violation.
+        The optimum; when the constraints have no common point, the point of least worst
+        (normalised) violation among x0, each line's candidate and the ends of each line's
+        interval (its intersections with the two rows that bound it).
     feasible : Array, shape () bool
     """
-    k = g.shape[0]
     dtype = x0.dtype
     eps = jnp.asarray(1e3 * np.finfo(dtype).eps, dtype)
     nrm = jnp.sqrt(jnp.sum(g * g, axis=1))
@@ -134,7 +145,43 @@ def solve_qp2(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
     inv = jnp.where(on, 1.0 / jnp.where(on, nrm, 1.0), 0.0)
     gn = g * inv[:, None]
     bn = jnp.where(on, b * inv, -1.0)  # an inactive row: 0 . x >= -1
-    # candidates: x0, its projection on each line, the intersection of each pair of lines
+    tol = eps * (1.0 + jnp.abs(bn))
+    s0 = gn @ x0 - bn  # (K,) the slack of x0
+    ok0 = jnp.all(s0 >= -tol)
+    p = x0 - s0[:, None] * gn  # (K, 2) projections on the lines
+    d = jnp.stack([-gn[:, 1], gn[:, 0]], axis=1)  # (K, 2) the lines' directions
+    c = d @ gn.T  # (K, K): row j along line k
+    r = bn[None, :] - p @ gn.T
+    par = jnp.abs(c) <= 1e-9
+    q = r / jnp.where(par, 1.0, c)
+    lo = jnp.max(jnp.where(~par & (c > 0), q, -jnp.inf), axis=1)
+    hi = jnp.min(jnp.where(~par & (c < 0), q, jnp.inf), axis=1)
+    t = jnp.clip(0.0, lo, hi)
+    ends = jnp.stack([t, jnp.where(jnp.isfinite(lo), lo, t), jnp.where(jnp.isfinite(hi), hi, t)])
+    cand = p[None] + ends[..., None] * d[None]  # (3, K, 2): nearest point, both ends
+    worst = jnp.max(bn - cand @ gn.T - tol, axis=-1)  # (3, K)
+    ok = on & (worst[0] <= 0)
+    best = jnp.argmin(jnp.where(ok, s0 * s0 + t * t, jnp.inf))
+    any_ok = jnp.any(ok)
+    flat = jnp.where(jnp.concatenate([on, on, on]), worst.reshape(-1), jnp.inf)
+    fb = jnp.argmin(flat)
+    fallback = jnp.where(jnp.max(-s0 - tol) <= flat[fb], x0, cand.reshape(-1, 2)[fb])
+    x = jnp.where(ok0, x0, jnp.where(any_ok, cand[0, best], fallback))
+    return x, ok0 | any_ok
+
+
+def solve_qp2_enumerated(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
+    """:func:`solve_qp2` by enumerating every active set (x0, each row's projection, each
+    pair's intersection; O(K^3)): the reference the tests hold it to. When no candidate is
+    feasible, the candidate of least worst violation."""
+    k = g.shape[0]
+    dtype = x0.dtype
+    eps = jnp.asarray(1e3 * np.finfo(dtype).eps, dtype)
+    nrm = jnp.sqrt(jnp.sum(g * g, axis=1))
+    on = (nrm > 0) & jnp.isfinite(b)
+    inv = jnp.where(on, 1.0 / jnp.where(on, nrm, 1.0), 0.0)
+    gn = g * inv[:, None]
+    bn = jnp.where(on, b * inv, -1.0)
     proj = x0 + (bn - gn @ x0)[:, None] * gn  # (K, 2)
     i, j = np.triu_indices(k, 1)
     gi, gj = gn[i], gn[j]
