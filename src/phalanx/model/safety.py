@@ -146,27 +146,30 @@ def solve_qp2(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
     gn = g * inv[:, None]
     bn = jnp.where(on, b * inv, -1.0)  # an inactive row: 0 . x >= -1
     tol = eps * (1.0 + jnp.abs(bn))
-    s0 = gn @ x0 - bn  # (K,) the slack of x0
+    # by components, not matmuls: the K x K products stay elementwise and fuse (XLA:CPU)
+    gx, gy = gn[:, 0], gn[:, 1]
+    s0 = gx * x0[0] + gy * x0[1] - bn  # (K,) the slack of x0
     ok0 = jnp.all(s0 >= -tol)
-    p = x0 - s0[:, None] * gn  # (K, 2) projections on the lines
-    d = jnp.stack([-gn[:, 1], gn[:, 0]], axis=1)  # (K, 2) the lines' directions
-    c = d @ gn.T  # (K, K): row j along line k
-    r = bn[None, :] - p @ gn.T
+    px, py = x0[0] - s0 * gx, x0[1] - s0 * gy  # projections on the lines
+    dx, dy = -gy, gx  # the lines' directions
+    c = dx[:, None] * gx[None, :] + dy[:, None] * gy[None, :]  # (K, K): row j along line k
+    r = bn[None, :] - (px[:, None] * gx[None, :] + py[:, None] * gy[None, :])
     par = jnp.abs(c) <= 1e-9
     q = r / jnp.where(par, 1.0, c)
     lo = jnp.max(jnp.where(~par & (c > 0), q, -jnp.inf), axis=1)
     hi = jnp.min(jnp.where(~par & (c < 0), q, jnp.inf), axis=1)
     t = jnp.clip(0.0, lo, hi)
     ends = jnp.stack([t, jnp.where(jnp.isfinite(lo), lo, t), jnp.where(jnp.isfinite(hi), hi, t)])
-    cand = p[None] + ends[..., None] * d[None]  # (3, K, 2): nearest point, both ends
-    worst = jnp.max(bn - cand @ gn.T - tol, axis=-1)  # (3, K)
+    cx, cy = px[None] + ends * dx[None], py[None] + ends * dy[None]  # (3, K): nearest, both ends
+    worst = jnp.max(bn - cx[..., None] * gx - cy[..., None] * gy - tol, axis=-1)  # (3, K)
     ok = on & (worst[0] <= 0)
     best = jnp.argmin(jnp.where(ok, s0 * s0 + t * t, jnp.inf))
     any_ok = jnp.any(ok)
     flat = jnp.where(jnp.concatenate([on, on, on]), worst.reshape(-1), jnp.inf)
     fb = jnp.argmin(flat)
-    fallback = jnp.where(jnp.max(-s0 - tol) <= flat[fb], x0, cand.reshape(-1, 2)[fb])
-    x = jnp.where(ok0, x0, jnp.where(any_ok, cand[0, best], fallback))
+    use_x0 = jnp.max(-s0 - tol) <= flat[fb]
+    fallback = jnp.where(use_x0, x0, jnp.stack([cx.reshape(-1)[fb], cy.reshape(-1)[fb]]))
+    x = jnp.where(ok0, x0, jnp.where(any_ok, jnp.stack([cx[0, best], cy[0, best]]), fallback))
     return x, ok0 | any_ok
 
 
