@@ -750,19 +750,21 @@ def _qpax_solve(x0, g, b):
 
 
 def bench_qp_solvers(args):
-    """The filter's per-robot QP (two variables, K rows): the exact enumeration of
-    model/safety.py against qpax on the same random feasible problems, batch 64 x 6 robots;
-    K = 6 (six neighbours), 12, 24 (the sampled form with walls, a disc, a polygon)."""
+    """The filter's per-robot QP (two variables, K rows): the exact solvers of model/safety.py
+    (the line-interval solver the filter uses, and the enumeration of every active set) against
+    qpax on the same random feasible problems, batch 64 x 6 robots; K = 6 (six neighbours),
+    12, 24 (the sampled form with walls, a disc, a polygon)."""
     try:
         import qpax  # noqa: F401
     except ImportError:
         NOTES["safety_qpax"] = "skipped: pip install qpax (the bench extra)"
         return
-    from phalanx.model.safety import solve_all
+    from phalanx.model.safety import solve_all, solve_qp2_enumerated
 
     reps = 3 if args.quick else 5
     ours = jax.jit(jax.vmap(solve_all))
     theirs = jax.jit(jax.vmap(jax.vmap(_qpax_solve)))
+    enum = jax.jit(jax.vmap(jax.vmap(solve_qp2_enumerated)))
     for k in (6, 12, 24):
         rng = np.random.default_rng(k)
         g = rng.normal(size=(64, 6, k, 2))
@@ -771,19 +773,22 @@ def bench_qp_solvers(args):
         x0, g, b = (jnp.asarray(a) for a in (rng.normal(size=(64, 6, 2)) * 3, g, b))
         xo, _ = block(ours(x0, g, b))
         xt = block(theirs(x0, g, b))
-        to, tt = [], []
+        block(enum(x0, g, b))
+        to, tt, te = [], [], []
         for _ in range(reps):
-            for f, acc in ((ours, to), (theirs, tt)):
+            for f, acc in ((ours, to), (theirs, tt), (enum, te)):
                 t0 = time.perf_counter()
                 for _ in range(20):
                     r = f(x0, g, b)
                 block(r)
                 acc.append((time.perf_counter() - t0) / 20 / 64)
         viol = float(jnp.max(b - jnp.einsum("bnkd,bnd->bnk", g, xt)))
-        put(f"safety_qp_k{k}_enumeration_s", to, "s", "per member (six robots), exact")
+        put(f"safety_qp_k{k}_exact_s", to, "s", "per member (six robots), line-interval, exact")
         put(f"safety_qp_k{k}_qpax_s", tt, "s", "per member, qpax interior point")
-        put(f"safety_qp_k{k}_qpax_over_enumeration", [t / o for t, o in zip(tt, to, strict=True)],
-            "x", "> 1: the enumeration is faster")
+        put(f"safety_qp_k{k}_enumeration_over_exact", [e / o for e, o in zip(te, to, strict=True)],
+            "x", "every active set enumerated (O(K^3)) over the line-interval solver (O(K^2))")
+        put(f"safety_qp_k{k}_qpax_over_exact", [t / o for t, o in zip(tt, to, strict=True)],
+            "x", "> 1: the exact solver is faster")
         put(f"safety_qp_k{k}_qpax_max_difference", float(jnp.max(jnp.abs(xo - xt))), "",
             f"largest |x_qpax - x_exact|; qpax's worst row violation {viol:.1e}")
 
