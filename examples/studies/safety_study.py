@@ -7,9 +7,10 @@ runs with a collision and the total contact events, the 5th percentile and the m
 minimum clearance [m], the settle rate, the median settling time of the settled runs [s],
 and the filter's infeasible steps (summed over runs and robots).
 
-Run (about 1 h on 2 cores with 200 starts; ``--starts 50`` about 15 min)::
+Run (about 45 min on 2 cores with 200 starts; ``--starts 50`` about 12 min); the README's
+table assigns each robot its vertex from the start (``--assign start``)::
 
-    python examples/studies/safety_study.py --starts 200 --out out/safety_study
+    python examples/studies/safety_study.py --starts 200 --assign start --out out/safety_study
 
 It writes ``safety_study.md`` (the table) and ``safety_study.json`` (every group's figures).
 """
