@@ -524,3 +524,52 @@ def test_off_diagonal_keeps_the_other_columns_in_order():
         x = rng.normal(size=(n, n, 2))
         want = x[~np.eye(n, dtype=bool)].reshape(n, n - 1, 2)
         np.testing.assert_array_equal(np.asarray(_off_diagonal(jnp.asarray(x))), want)
+
+
+def _random_swarm(clearance, seed=3):
+    return {"name": "clear", "robots": {"count": 20, "preset": "gritsbot", "random": {
+                "seed": seed, "x": [-1.0, 1.0], "y": [-1.0, 1.0], "clearance": clearance}},
+            "formation": {"shape": "polygon", "radius": 0.5},
+            "controller": {"kind": "kinematic"},
+            "obstacles": [{"kind": "circle", "center": [0.0, 0.0], "radius": 0.2}],
+            "arena": {"x": [-1.3, 1.3], "y": [-1.3, 1.3]},
+            "safety": {"kind": "cbf", "margin": 0.02}}
+
+
+def test_random_clearance_starts_every_pair_inside_the_filters_safe_set():
+    # 4 L + margin between bodies keeps the look-ahead discs (radius rho + L) margin apart
+    # whatever the headings: the barrier h >= 0 at t = 0 for every pair, obstacle and wall
+    L, rho, margin = 0.03, 0.055, 0.02
+    for seed in range(5):
+        plain = scenario_from_dict(_random_swarm(0.0, seed))
+        safe = scenario_from_dict(_random_swarm(4 * L + margin, seed))
+        for s, gap in ((plain, 0.0), (safe, 4 * L + margin)):
+            p = s.initial_poses()
+            rad = s.robots.radii()
+            assert pair_clearances(p[:, :2], rad).min() >= gap - 1e-12
+            assert obstacle_clearances(p[:, :2], s.scene()).min() >= gap - 1e-12
+            assert wall_clearances(p[:, :2], s.scene()).min() >= gap - 1e-12
+        p = safe.initial_poses()
+        z = p[:, :2] + L * np.stack([np.cos(p[:, 2]), np.sin(p[:, 2])], 1)
+        d = np.linalg.norm(z[:, None] - z[None], axis=-1) + np.diag(np.full(20, np.inf))
+        assert d.min() >= 2 * (rho + L) + margin - 1e-12
+        assert np.linalg.norm(z, axis=1).min() >= 0.2 + rho + L + margin - 1e-12
+        # without the clearance some pair of this crowded draw starts outside the safe set
+        p0 = plain.initial_poses()
+        z0 = p0[:, :2] + L * np.stack([np.cos(p0[:, 2]), np.sin(p0[:, 2])], 1)
+        d0 = np.linalg.norm(z0[:, None] - z0[None], axis=-1) + np.diag(np.full(20, np.inf))
+        if seed == 0:
+            assert d0.min() < 2 * (rho + L) + margin
+    # the default draws what it always drew
+    a = scenario_from_dict(_random_swarm(0.0)).initial_poses()
+    d = _random_swarm(0.0)
+    del d["robots"]["random"]["clearance"]
+    np.testing.assert_array_equal(a, scenario_from_dict(d).initial_poses())
+
+
+def test_a_clearance_that_cannot_be_drawn_is_refused_in_one_line():
+    d = _random_swarm(0.5)
+    with pytest.raises(ScenarioError) as e:
+        scenario_from_dict(d)
+    msg = str(e.value)
+    assert "robots.random.clearance = 0.5" in msg and "widen" in msg and "\n" not in msg

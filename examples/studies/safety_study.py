@@ -43,11 +43,12 @@ DESIGNED = {
 
 
 def scenario(preset: str, n: int, controller: str, safety: bool, seed: int,
-             form: str = "auto", swerve: float = 0.0, assign: str = "none") -> dict:
+             form: str = "auto", swerve: float = 0.0, assign: str = "none",
+             clearance: float = 0.0) -> dict:
     """The scenario table of one run (``form``: the filter's, ``auto`` picks ``sampled`` for
     these speed-limited wheels in the sampled loop; ``swerve``: its deadlock gain;
     ``assign``: ``formation.assign``, ``start`` to give each robot its target point from the
-    start)."""
+    start; ``clearance``: ``robots.random.clearance`` [m], the least gap of the draw)."""
     from phalanx.studies.compare import BUILTIN_CONTROLLERS
 
     scale, dt, substeps, duration = ROBOTS[preset]
@@ -59,7 +60,8 @@ def scenario(preset: str, n: int, controller: str, safety: bool, seed: int,
     return {
         "name": f"{preset}_{n}_{controller}_{'cbf' if safety else 'none'}_{seed}",
         "robots": {"count": n, "preset": preset,
-                   "random": {"seed": seed, "x": [-box, box], "y": [-box, box]}},
+                   "random": {"seed": seed, "x": [-box, box], "y": [-box, box],
+                              "clearance": clearance}},
         "formation": {"shape": "polygon", "radius": radius, "assign": assign},
         "controller": ctrl,
         "actuators": {"wheels": True},
@@ -78,12 +80,14 @@ def scenario(preset: str, n: int, controller: str, safety: bool, seed: int,
     }
 
 
-def group(preset, n, controller, safety, starts, swerve=0.0, assign="none") -> dict:
+def group(preset, n, controller, safety, starts, swerve=0.0, assign="none",
+          clearance=0.0) -> dict:
     from phalanx.config.scenario import build, scenario_from_dict
     from phalanx.studies.batch import run_batch
 
     builts = [build(scenario_from_dict(scenario(preset, n, controller, safety, s,
-                                                swerve=swerve, assign=assign)))
+                                                swerve=swerve, assign=assign,
+                                                clearance=clearance)))
               for s in range(starts)]
     t0 = time.perf_counter()
     res = run_batch(builts)
@@ -95,6 +99,7 @@ def group(preset, n, controller, safety, starts, swerve=0.0, assign="none") -> d
         "robot": preset, "n": n, "controller": controller,
         "filter": ("none" if not safety else f"cbf, swerve {swerve:g}" if swerve else "cbf"),
         "assign": assign,
+        "clearance": clearance,
         "runs": len(ms),
         "runs_with_collision": int(sum(m["collisions"] > 0 for m in ms)),
         "collisions": int(sum(m["collisions"] for m in ms)),
@@ -134,6 +139,10 @@ def main(argv=None) -> None:
     ap.add_argument("--filtered-only", action="store_true", help="only the rows with the filter")
     ap.add_argument("--assign", default="none", choices=("none", "start"),
                     help="formation.assign: 'start' gives each robot its target from the start")
+    ap.add_argument("--clearance", type=float, default=0.0,
+                    help="robots.random.clearance [m]: the least gap between bodies (and "
+                         "obstacles, walls) at the start; 4 L + margin starts inside the "
+                         "filter's safe set")
     args = ap.parse_args(argv)
     import jax
 
@@ -146,7 +155,7 @@ def main(argv=None) -> None:
             for controller in args.controllers.split(","):
                 for safety in ((True,) if args.filtered_only else (False, True)):
                     r = group(preset, n, controller, safety, args.starts, args.swerve,
-                              args.assign)
+                              args.assign, args.clearance)
                     rows.append(r)
                     print(table([r]).splitlines()[-1], flush=True)
                     (out / "safety_study.json").write_text(json.dumps(rows, indent=1))

@@ -86,6 +86,11 @@ class RandomStart(_Strict):
     y: tuple[FiniteFloat, FiniteFloat] = (-1.0, 1.0)
     heading: tuple[FiniteFloat, FiniteFloat] = (-math.pi, math.pi)
     seed: Seed = 0
+    #: least gap [m] between two bodies, and between a body and an obstacle or wall, in the
+    #: draw (0: bodies may touch). Under a CBF filter, 2 (L_i + L_j) + margin between bodies
+    #: starts every pair inside the filter's safe set (its discs of radius rho + L about the
+    #: look-ahead points apart), whatever the headings.
+    clearance: NonNegFloat = 0.0
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -187,7 +192,8 @@ class Robots(_Strict):
     def initial_poses(self, scene=None) -> np.ndarray:
         """(N, 3) start poses (x, y, theta) [m, m, rad]. A random draw is redrawn where bodies
         overlap, or (with ``scene``, a :class:`~phalanx.model.scene.Scene`) where a body
-        overlaps an obstacle or leaves the arena."""
+        overlaps an obstacle or leaves the arena; with ``random.clearance`` > 0, where those
+        gaps are below it (ValueError when 100 redraws do not find such a draw)."""
         if self.poses is not None:
             return np.asarray(self.poses, dtype=float)
         r = self.random
@@ -202,22 +208,30 @@ class Robots(_Strict):
         from phalanx.model.scene import obstacle_clearances, overlapping_pairs, wall_clearances
 
         rho = self.radii()
+        gap = float(r.clearance)
         if n > 1 or scene is not None:
             for _ in range(100):
-                pairs = overlapping_pairs(poses[:, :2], rho)
+                pairs = overlapping_pairs(poses[:, :2], rho + 0.5 * gap)
                 bad = np.zeros(n, bool)
                 bad[pairs[:, 1]] = True
                 if scene is not None:
                     for c in (obstacle_clearances(poses[:, :2], scene),
                               wall_clearances(poses[:, :2], scene)):
                         if c.size:
-                            bad |= np.any(c < 0, axis=1)
+                            bad |= np.any(c < gap, axis=1)
                 if not bad.any():
                     break
                 k = int(bad.sum())
                 poses[bad] = np.stack(
                     [rng.uniform(*r.x, k), rng.uniform(*r.y, k), rng.uniform(*r.heading, k)], 1
                 )
+            else:
+                if gap > 0:  # (without a clearance the scene check names the overlap)
+                    raise ValueError(
+                        f"robots.random.clearance = {gap:g}: {n} bodies could not be drawn "
+                        f"{gap:g} m apart (and from the obstacles and walls) in x = "
+                        f"[{r.x[0]:g}, {r.x[1]:g}], y = [{r.y[0]:g}, {r.y[1]:g}]: widen "
+                        "robots.random.x and .y or lower the clearance")
         return poses
 
 
@@ -1121,8 +1135,8 @@ class Scenario(_Strict):
             targets = self.formation.segment_target_points(self.robots.count)
         except (ScenarioError, ValueError):
             targets = [None]
-        scene, starts = self.scene(), self.initial_poses()[:, :2]
         try:
+            scene, starts = self.scene(), self.initial_poses()[:, :2]
             for k, pts in enumerate(targets):
                 try:
                     check_scene(scene, self.obstacles, starts, pts)
