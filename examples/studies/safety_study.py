@@ -44,14 +44,20 @@ DESIGNED = {
 
 def scenario(preset: str, n: int, controller: str, safety: bool, seed: int,
              form: str = "auto", swerve: float = 0.0, assign: str = "none",
-             clearance: float = 0.0) -> dict:
+             clearance: float | str = 0.0) -> dict:
     """The scenario table of one run (``form``: the filter's, ``auto`` picks ``sampled`` for
     these speed-limited wheels in the sampled loop; ``swerve``: its deadlock gain;
     ``assign``: ``formation.assign``, ``start`` to give each robot its target point from the
-    start; ``clearance``: ``robots.random.clearance`` [m], the least gap of the draw)."""
+    start; ``clearance``: ``robots.random.clearance`` [m], the least gap of the draw, or
+    ``auto``: 4 L + margin of the robot, which starts every robot inside the filter's safe
+    set)."""
+    from phalanx.config.safety import Safety
+    from phalanx.model.robots import PRESETS
     from phalanx.studies.compare import BUILTIN_CONTROLLERS
 
     scale, dt, substeps, duration = ROBOTS[preset]
+    if clearance == "auto":
+        clearance = 4.0 * PRESETS[preset].L + Safety().margin
     duration *= 1.0 if n <= 6 else 2.0  # the larger polygon is farther to drive
     radius = scale * (1.0 if n <= 6 else 3.0)  # the polygon's circumradius: sides about 1 m x scale
     box = scale * (2.0 if n <= 6 else 4.0)
@@ -139,11 +145,16 @@ def main(argv=None) -> None:
     ap.add_argument("--filtered-only", action="store_true", help="only the rows with the filter")
     ap.add_argument("--assign", default="none", choices=("none", "start"),
                     help="formation.assign: 'start' gives each robot its target from the start")
-    ap.add_argument("--clearance", type=float, default=0.0,
+    ap.add_argument("--clearance", default="0",
                     help="robots.random.clearance [m]: the least gap between bodies (and "
-                         "obstacles, walls) at the start; 4 L + margin starts inside the "
-                         "filter's safe set")
+                         "obstacles, walls) at the start; 'auto': 4 L + margin of each "
+                         "robot, which starts inside the filter's safe set")
     args = ap.parse_args(argv)
+    if args.clearance != "auto":
+        try:
+            args.clearance = float(args.clearance)
+        except ValueError:
+            ap.error(f"--clearance {args.clearance}: give a gap in metres or 'auto'")
     import jax
 
     jax.config.update("jax_enable_x64", True)
