@@ -7,10 +7,12 @@ runs with a collision and the total contact events, the 5th percentile and the m
 minimum clearance [m], the settle rate, the median settling time of the settled runs [s],
 and the filter's infeasible steps (summed over runs and robots).
 
-Run (about 45 min on 2 cores with 200 starts; ``--starts 50`` about 12 min); the README's
-table assigns each robot its vertex from the start (``--assign start``)::
+Run (about 30 min on 2 cores with 200 starts; ``--starts 50`` about 8 min); the README's
+table assigns each robot its vertex from the start (``--assign start``) and starts every
+robot inside the filter's safe set (``--clearance auto``)::
 
-    python examples/studies/safety_study.py --starts 200 --assign start --out out/safety_study
+    python examples/studies/safety_study.py --starts 200 --assign start --clearance auto \
+        --out out/safety_study
 
 It writes ``safety_study.md`` (the table) and ``safety_study.json`` (every group's figures).
 """
