@@ -107,6 +107,18 @@ from phalanx.model.actuators import motor_torque_bounds, wheel_speeds
 FORMS = ("dynamic", "kinematic", "sampled")
 
 
+def _unit_rows(g: Array, b: Array, dtype) -> tuple[Array, Array, Array, Array]:
+    """Rows g . x >= b (K, 2), (K,) scaled to |g| = 1: (on, gn, bn, tol), ``on`` false for a
+    zero or unbounded row (made 0 . x >= -1, never active), ``tol`` the feasibility tolerance
+    of each row (relative to its bound)."""
+    eps = jnp.asarray(1e3 * np.finfo(dtype).eps, dtype)
+    nrm = jnp.sqrt(jnp.sum(g * g, axis=1))
+    on = (nrm > 0) & jnp.isfinite(b)
+    inv = jnp.where(on, 1.0 / jnp.where(on, nrm, 1.0), 0.0)
+    bn = jnp.where(on, b * inv, -1.0)
+    return on, g * inv[:, None], bn, eps * (1.0 + jnp.abs(bn))
+
+
 def solve_qp2(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
     """argmin |x - x0|^2 subject to g x >= b, in the plane, exactly.
 
@@ -138,14 +150,7 @@ def solve_qp2(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
         interval (its intersections with the two rows that bound it).
     feasible : Array, shape () bool
     """
-    dtype = x0.dtype
-    eps = jnp.asarray(1e3 * np.finfo(dtype).eps, dtype)
-    nrm = jnp.sqrt(jnp.sum(g * g, axis=1))
-    on = (nrm > 0) & jnp.isfinite(b)
-    inv = jnp.where(on, 1.0 / jnp.where(on, nrm, 1.0), 0.0)
-    gn = g * inv[:, None]
-    bn = jnp.where(on, b * inv, -1.0)  # an inactive row: 0 . x >= -1
-    tol = eps * (1.0 + jnp.abs(bn))
+    on, gn, bn, tol = _unit_rows(g, b, x0.dtype)
     # by components, not matmuls: the K x K products stay elementwise and fuse (XLA:CPU)
     gx, gy = gn[:, 0], gn[:, 1]
     s0 = gx * x0[0] + gy * x0[1] - bn  # (K,) the slack of x0
@@ -178,13 +183,7 @@ def solve_qp2_enumerated(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
     pair's intersection; O(K^3)): the reference the tests hold it to. When no candidate is
     feasible, the candidate of least worst violation."""
     k = g.shape[0]
-    dtype = x0.dtype
-    eps = jnp.asarray(1e3 * np.finfo(dtype).eps, dtype)
-    nrm = jnp.sqrt(jnp.sum(g * g, axis=1))
-    on = (nrm > 0) & jnp.isfinite(b)
-    inv = jnp.where(on, 1.0 / jnp.where(on, nrm, 1.0), 0.0)
-    gn = g * inv[:, None]
-    bn = jnp.where(on, b * inv, -1.0)
+    on, gn, bn, tol = _unit_rows(g, b, x0.dtype)
     proj = x0 + (bn - gn @ x0)[:, None] * gn  # (K, 2)
     i, j = np.triu_indices(k, 1)
     gi, gj = gn[i], gn[j]
@@ -196,7 +195,6 @@ def solve_qp2_enumerated(x0: Array, g: Array, b: Array) -> tuple[Array, Array]:
     cand = jnp.concatenate([x0[None], proj, xi], axis=0)
     valid = jnp.concatenate([jnp.ones((1,), bool), on, ok2])
     slack = cand @ gn.T - bn  # (C, K)
-    tol = eps * (1.0 + jnp.abs(bn))
     worst = jnp.max(-slack - tol, axis=1)
     feasible = valid & (worst <= 0)
     cost = jnp.sum((cand - x0) ** 2, axis=1)
