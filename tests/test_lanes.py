@@ -334,3 +334,88 @@ def _assert_same_runs(got, want):
         np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-11, err_msg=name)
     pot = np.asarray(got.potential)
     assert np.all(pot[:, -1] < 0.5 * pot[:, 0])  # the runs did something
+
+
+def _switching_fn(x, k):
+    """A cond whose branch differs between members, one branch invalid where not taken."""
+    return jax.lax.cond(jnp.all(x > 0), lambda: jnp.log(x) * k, lambda: x * x - k)
+
+
+@pytest.mark.parametrize("signs", [(1, 1, 1, 1), (-1, -1, -1, -1), (1, -1, 1, -1)])
+def test_lane_cond_with_an_index_per_member_matches_vmap(signs):
+    # every member in the first branch, every member in the second, and a mix: each
+    # branch runs only where some member takes it, and each lane gets its own branch's value
+    rng = np.random.default_rng(13)
+    B = len(signs)
+    x = jnp.asarray(np.abs(rng.normal(size=(B, 3))) + 0.1) * jnp.asarray(signs)[:, None]
+    k = jnp.asarray(rng.normal(size=(B,)))
+    want = jax.vmap(_switching_fn)(x, k)
+    member = (jax.ShapeDtypeStruct((3,), x.dtype), jax.ShapeDtypeStruct((), k.dtype))
+    g = lanes.lane_function(_switching_fn, member, (True, True), B)
+    got = jax.jit(g)((jnp.moveaxis(x, 0, -1), k))
+    np.testing.assert_allclose(np.moveaxis(np.asarray(got), -1, 0), np.asarray(want),
+                               rtol=1e-15, atol=0)
+    assert np.all(np.isfinite(np.asarray(got)))
+    # each branch sits in a cond of its own, on whether any member takes it
+    text = str(jax.make_jaxpr(g)((jnp.moveaxis(x, 0, -1), k)))
+    assert text.count("cond[") >= 2
+
+
+
+
+def test_lane_gather_with_an_index_per_member_matches_vmap():
+    def fn(d, z):
+        i = jnp.argmin(d)
+        j = jnp.argmax(d)
+        return d[i] * z[j] + jnp.take_along_axis(z, jnp.stack([i, j])[:, None], axis=0)[:, 0]
+
+    rng = np.random.default_rng(14)
+    B = 6
+    d, z = jnp.asarray(rng.normal(size=(B, 5))), jnp.asarray(rng.normal(size=(B, 5, 2)))
+    want = jax.vmap(fn)(d, z)
+    member = (jax.ShapeDtypeStruct((5,), d.dtype), jax.ShapeDtypeStruct((5, 2), z.dtype))
+    g = lanes.lane_function(fn, member, (True, True), B)
+    got = jax.jit(g)((jnp.moveaxis(d, 0, -1), jnp.moveaxis(z, 0, -1)))
+    np.testing.assert_allclose(np.moveaxis(np.asarray(got), -1, 0), np.asarray(want),
+                               rtol=1e-14, atol=1e-15)
+
+
+def _filtered_batch(path, B, seed, **safety):
+    """Scenario ``path`` (examples/), B members with starts moved by up to 5 cm."""
+    from phalanx.config.scenario import scenario_from_dict
+
+    with open(os.path.join(os.path.dirname(__file__), "..", "examples", path), "rb") as f:
+        import tomllib
+
+        d = tomllib.load(f)
+    d["safety"] = dict(d["safety"], **safety)
+    d["simulation"] = dict(d["simulation"], duration=3.0)
+    built = build(scenario_from_dict(d))
+    rng = np.random.default_rng(seed)
+    sb = jax.tree.map(lambda a: np.broadcast_to(np.asarray(a), (B,) + np.shape(a)).copy(),
+                      built.system)
+    p = np.asarray(built.plant0)[None].repeat(B, 0)
+    p[:, :, :2] += rng.uniform(-0.05, 0.05, (B, p.shape[1], 2))
+    steps = built.cfg.n_records * built.cfg.record_every  # 3 s
+    cfg = built.cfg._replace(record_every=10, n_records=steps // 10)
+    return built, sb, jnp.asarray(p), cfg
+
+
+@pytest.mark.parametrize("path, safety", [
+    ("safety/crossing_cbf.toml", {}),  # dynamic form, every pair, obstacles and walls
+    ("safety/crossing_cbf.toml", {"max_neighbors": 3}),  # the neighbour search
+    ("safety/turtlebot3_cbf.toml", {}),  # the sampled form, wheel limits
+    ("safety/gritsbot_arena.toml", {}),  # the kinematic form
+])
+def test_filtered_batches_run_on_lanes_and_match_vmap(path, safety):
+    built, sb, pb, cfg = _filtered_batch(path, 4, 5, **safety)
+    got, want = _both(sb, pb, cfg)  # lanes_call raises NotLaneable where it cannot run
+    for name in ("plant", "u_cmd", "u", "status"):
+        np.testing.assert_allclose(np.asarray(getattr(got, name)),
+                                   np.asarray(getattr(want, name)), rtol=1e-8, atol=1e-9,
+                                   err_msg=name)
+    for g, w in zip(jax.tree.leaves(got.aux), jax.tree.leaves(want.aux), strict=True):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-8, atol=1e-8)
+    # the filter acted in these runs (the QP branch ran), and the barriers held
+    assert float(np.max(np.asarray(got.aux["safety_correction"]))) > 1e-3
+    assert np.all(np.asarray(got.aux["safety_feasible"]) == 1.0)

@@ -11,9 +11,11 @@ single run) is traced once to a jaxpr with the shapes of one member, and that ja
 evaluated with every batched value carrying a trailing axis of size B (:func:`lane_eval`).
 Each primitive gets the rule it needs for a trailing batch axis (elementwise: broadcast;
 reductions, slices, transposes, reshapes: the same on the leading axes; small matrix
-products: products and sums; ``scan`` and ``cond``: their bodies on lanes; PRNG keys and
-draws: vmap's rules over the trailing axis); a primitive without a rule
-raises :class:`NotLaneable`, and :func:`phalanx.sim.simulate_batch` falls back to vmap.
+products: products and sums; ``scan`` and ``cond``: their bodies on lanes, a cond whose
+branch differs between members running each branch only when some member takes it; PRNG
+keys and draws, and gathers, slices and scatters at an index per member (an argmin's pick, a
+neighbour list): vmap's rules over the trailing axis); a primitive without a rule raises
+:class:`NotLaneable`, and :func:`phalanx.sim.simulate_batch` falls back to vmap.
 Values that do not depend on a batched input (for instance target distances shared by
 every member) stay unbatched.
 Results agree with vmap to round-off (sums of small products possibly in another order;
@@ -172,8 +174,8 @@ def _plain(prim, params: dict, vals: list[_V], shape, dtype, B: int) -> list[_V]
         return [_V(_dot_lanes(lhs, rhs, params["dimension_numbers"], dt, B), True)]
     if name == "gather":
         op, idx = vals
-        if idx.b:
-            raise NotLaneable("gather with batched indices")
+        if idx.b:  # an index per member (an argmin's pick, a neighbour list): vmap's rule
+            return _per_member(prim, params, vals)
         dn = params["dimension_numbers"]
         dn = dn._replace(offset_dims=tuple(dn.offset_dims) + (len(shape),))
         pp = dict(params, dimension_numbers=dn, slice_sizes=tuple(params["slice_sizes"]) + (B,))
@@ -181,7 +183,7 @@ def _plain(prim, params: dict, vals: list[_V], shape, dtype, B: int) -> list[_V]
     if name in _SCATTERS:
         op, idx, upd = vals
         if idx.b:
-            raise NotLaneable(f"{name} with batched indices")
+            return _per_member(prim, params, vals)
         o = _full(op, op.x.shape[:op.x.ndim - op.b], B)
         u = _full(upd, upd.x.shape[:upd.x.ndim - upd.b], B)
         dn = params["dimension_numbers"]
@@ -191,25 +193,30 @@ def _plain(prim, params: dict, vals: list[_V], shape, dtype, B: int) -> list[_V]
     if name == "dynamic_slice":
         op, *idx = vals
         if any(i.b for i in idx):
-            raise NotLaneable("dynamic_slice with batched indices")
+            return _per_member(prim, params, vals)
         ans = jax.lax.dynamic_slice(op.x, [i.x for i in idx] + [0],
                                     tuple(params["slice_sizes"]) + (B,))
         return [_V(ans, True)]
     if name == "dynamic_update_slice":
         op, upd, *idx = vals
         if any(i.b for i in idx):
-            raise NotLaneable("dynamic_update_slice with batched indices")
+            return _per_member(prim, params, vals)
         o = _full(op, op.x.shape[:op.x.ndim - op.b], B)
         u = _full(upd, upd.x.shape[:upd.x.ndim - upd.b], B)
         zero = jnp.zeros((), idx[0].x.dtype) if idx else 0
         return [_V(jax.lax.dynamic_update_slice(o, u, [i.x for i in idx] + [zero]), True)]
-    if name in _PER_MEMBER:  # keys and random bits: vmap's rule, over the trailing axis
-        ans = jax.vmap(lambda *xs: prim.bind(*xs, **params),
-                       in_axes=[-1 if v.b else None for v in vals], out_axes=-1)(
-                           *[v.x for v in vals])
-        ans = ans if prim.multiple_results else [ans]
-        return [_V(a, True) for a in ans]
+    if name in _PER_MEMBER:  # keys and random bits
+        return _per_member(prim, params, vals)
     raise NotLaneable(f"no trailing-batch rule for {name!r}")
+
+
+def _per_member(prim, params: dict, vals: list[_V]) -> list[_V]:
+    """vmap's batching rule of ``prim``, over the trailing axis."""
+    ans = jax.vmap(lambda *xs: prim.bind(*xs, **params),
+                   in_axes=[-1 if v.b else None for v in vals], out_axes=-1)(
+                       *[v.x for v in vals])
+    ans = ans if prim.multiple_results else [ans]
+    return [_V(a, True) for a in ans]
 
 
 _PER_MEMBER = frozenset({"random_bits", "random_wrap", "random_unwrap", "random_seed",
@@ -295,7 +302,8 @@ def _scan(eqn, vals: list[_V], B: int) -> list[_V]:
 def _cond(eqn, vals: list[_V], B: int) -> list[_V]:
     """``lax.cond`` / ``switch`` on lanes: with a shared branch index, the branches on lanes
     inside a cond (an output batched where any branch makes it so); with an index per
-    member, every branch evaluated and each lane's output selected (as vmap does)."""
+    member, each branch that some member takes evaluated on every lane and each lane's
+    output selected (vmap evaluates every branch)."""
     index, ops = vals[0], vals[1:]
     branches = eqn.params["branches"]
     avals = [v.aval for v in eqn.outvars]
@@ -304,7 +312,7 @@ def _cond(eqn, vals: list[_V], B: int) -> list[_V]:
         return _eval(closed.jaxpr, [_V(c, False) for c in closed.consts], ops, B)
 
     if index.b:
-        outs = [run(br) for br in branches]
+        outs = [_needed(k, br, run, index.x, avals, B) for k, br in enumerate(branches)]
         idx = index.x if len(branches) > 2 else index.x.astype(bool)
         res = []
         for k, a in enumerate(avals):
@@ -331,6 +339,23 @@ def _cond(eqn, vals: list[_V], B: int) -> list[_V]:
 
     outs = jax.lax.switch(index.x, [branch(br) for br in branches])
     return [_V(o, f) for o, f in zip(outs, flags, strict=True)]
+
+
+def _needed(k: int, br, run, index, avals, B: int) -> list[_V]:
+    """Branch k of a cond whose index differs between lanes, on lanes, evaluated only when
+    some lane takes it (a cond on ``any(index == k)``; zeros otherwise, which no lane then
+    selects): a branch that no member needs in this call costs nothing, as in one run."""
+    if any(jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key) for a in avals):
+        return run(br)
+
+    def take():
+        return [_full(o, a.shape, B) for o, a in zip(run(br), avals, strict=True)]
+
+    def skip():
+        return [jnp.zeros(tuple(a.shape) + (B,), a.dtype) for a in avals]
+
+    outs = jax.lax.cond(jnp.any(index == k), take, skip)
+    return [_V(o, True) for o in outs]
 
 
 def _eval(jaxpr, consts: list[_V], args: list[_V], B: int) -> list[_V]:
