@@ -836,6 +836,26 @@ def bench_safety(args):
             put(f"safety_{label}{suffix}_cbf_over_plain", ratio, "x",
                 "goal <= 2 at N = 6, <= 3 at N = 100 (6 nearest neighbours in range)")
             log(f"  {label}{suffix}: filtered / plain = {np.median(ratio):.2f}")
+    # --- whole runs: Example I's 30 s, where the filter acts while the hexagon forms and
+    # then passes every nominal (a cond skips the QP in a call where no member needs it)
+    keys = jax.random.split(jax.random.PRNGKey(1), 64)
+    for suffix, dt, sub, loop in loops:
+        cfg = sim.SimConfig(dt=dt, n_records=1, record_every=int(round(30.0 / dt)),
+                            substeps=sub, loop=loop)
+        variants = {"plain": _stack(system6, 64), "cbf": _stack(_safe_system(system6, 6, dt=dt), 64)}
+        for sb in variants.values():
+            block(sim.simulate_batch(sb, cases[0][2], keys, cfg))
+        ts = {k: [] for k in variants}
+        for _ in range(reps):
+            for k, sb in variants.items():
+                t0 = time.perf_counter()
+                block(sim.simulate_batch(sb, cases[0][2], keys, cfg))
+                ts[k].append(time.perf_counter() - t0)
+        put(f"safety_n6{suffix}_run30s_cbf_over_plain",
+            [c / p for c, p in zip(ts["cbf"], ts["plain"], strict=True)], "x",
+            f"Example I's whole 30 s run, batch 64, filtered / unfiltered ({loop} loop)")
+        log(f"  n6{suffix} 30 s runs: filtered / plain = "
+            f"{np.median(ts['cbf']) / np.median(ts['plain']):.2f}")
     # --- one filter call per step: the Robotarium's QP (cvxopt) and phalanx's kinematic form
     try:
         import cvxopt  # noqa: F401
