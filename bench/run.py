@@ -842,7 +842,8 @@ def bench_safety(args):
     for suffix, dt, sub, loop in loops:
         cfg = sim.SimConfig(dt=dt, n_records=1, record_every=int(round(30.0 / dt)),
                             substeps=sub, loop=loop)
-        variants = {"plain": _stack(system6, 64), "cbf": _stack(_safe_system(system6, 6, dt=dt), 64)}
+        variants = {"plain": _stack(system6, 64),
+                    "cbf": _stack(_safe_system(system6, 6, dt=dt), 64)}
         for sb in variants.values():
             block(sim.simulate_batch(sb, cases[0][2], keys, cfg))
         ts = {k: [] for k in variants}

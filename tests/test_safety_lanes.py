@@ -1,0 +1,62 @@
+"""Filtered batches (the CBF safety filter after a controller) on lanes against vmap: the
+QP's pick, the polygon's nearest edge and the neighbour search index per member."""
+
+from __future__ import annotations
+
+import os
+import tomllib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phalanx.sim as sim
+from phalanx.config.scenario import build, scenario_from_dict
+from phalanx.sim import batch as sim_batch
+
+HERE = os.path.dirname(__file__)
+
+
+def _filtered_batch(path, B, seed, **safety):
+    """Scenario ``path`` (examples/), B members with starts moved by up to 5 cm."""
+    with open(os.path.join(HERE, "..", "examples", path), "rb") as f:
+        d = tomllib.load(f)
+    d["safety"] = dict(d["safety"], **safety)
+    d["simulation"] = dict(d["simulation"], duration=2.0)
+    built = build(scenario_from_dict(d))
+    rng = np.random.default_rng(seed)
+    sb = jax.tree.map(lambda a: np.broadcast_to(np.asarray(a), (B,) + np.shape(a)).copy(),
+                      built.system)
+    p = np.asarray(built.plant0)[None].repeat(B, 0)
+    p[:, :, :2] += rng.uniform(-0.05, 0.05, (B, p.shape[1], 2))
+    steps = built.cfg.n_records * built.cfg.record_every  # 2 s
+    cfg = built.cfg._replace(record_every=10, n_records=steps // 10)
+    return built, sb, jnp.asarray(p), cfg
+
+
+@pytest.mark.parametrize("path, safety", [
+    # the dynamic form with the neighbour search, a disc, a polygon and walls
+    ("safety/crossing_cbf.toml", {"max_neighbors": 3}),
+    ("safety/turtlebot3_cbf.toml", {}),  # the sampled form, wheel limits
+])
+def test_filtered_batches_run_on_lanes_and_match_vmap(path, safety):
+    built, sb, pb, cfg = _filtered_batch(path, 4, 5, **safety)
+    keys = jax.random.split(jax.random.PRNGKey(0), pb.shape[0])
+    feats = sim.system_features(sb)
+    flags = sim_batch.lane_flags(sb)
+    leaves, tree = jax.tree.flatten(sb)
+    shared = jax.tree.unflatten(
+        tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags, strict=True)])
+    # lanes_call raises NotLaneable where lanes cannot run the program
+    got = sim_batch.lanes_call(shared, pb, keys, cfg, feats, flags)
+    want = sim.simulate_batch._jit(cfg)(sb, pb, keys, cfg=cfg._replace(features=feats))
+    for name in ("plant", "u_cmd", "u", "status"):
+        np.testing.assert_allclose(np.asarray(getattr(got, name)),
+                                   np.asarray(getattr(want, name)), rtol=1e-8, atol=1e-9,
+                                   err_msg=name)
+    for g, w in zip(jax.tree.leaves(got.aux), jax.tree.leaves(want.aux), strict=True):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-8, atol=1e-8)
+    # the filter acted in these runs (the QP branch ran), and the barriers held
+    assert float(np.max(np.asarray(got.aux["safety_correction"]))) > 1e-3
+    assert np.all(np.asarray(got.aux["safety_feasible"]) == 1.0)
