@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from lanes_pair import lanes_and_vmap
 
 import phalanx.sim as sim
 from phalanx.config.scenario import build, load_scenario
@@ -171,13 +172,7 @@ def _both(sb, pb, cfg):
     keys = jax.random.split(jax.random.PRNGKey(0), pb.shape[0])
     feats = sim.system_features(sb)
     assert sim_batch.lanes_supported(feats, cfg)
-    flags = sim_batch.lane_flags(sb)
-    leaves, tree = jax.tree.flatten(sb)
-    shared = jax.tree.unflatten(
-        tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags, strict=True)])
-    got = sim_batch.lanes_call(shared, pb, keys, cfg, feats, flags)
-    want = sim.simulate_batch._jit(cfg)(sb, pb, keys, cfg=cfg._replace(features=feats))  # vmap
-    return got, want
+    return lanes_and_vmap(sb, pb, keys, cfg)
 
 
 @pytest.mark.parametrize("loop, stages", [("continuous", "unrolled"), ("sampled", "unrolled"),

@@ -137,12 +137,9 @@ def test_lanes_layout_matches_vmap_with_the_motors():
     feats = sim.system_features(sb)
     if not sim_batch.lanes_supported(feats, cfg):
         pytest.skip("no lanes layout for this configuration")
-    flags = sim_batch.lane_flags(sb)
-    leaves, tree = jax.tree.flatten(sb)
-    shared = jax.tree.unflatten(
-        tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags, strict=True)])
-    got = sim_batch.lanes_call(shared, pb, keys, cfg, feats, flags)
-    want = sim.simulate_batch._jit(cfg)(sb, pb, keys, cfg=cfg._replace(features=feats))
+    from lanes_pair import lanes_and_vmap
+
+    got, want = lanes_and_vmap(sb, pb, keys, cfg)
     np.testing.assert_allclose(np.asarray(got.plant), np.asarray(want.plant), rtol=1e-9,
                                atol=1e-11)
     assert peak_wheel_speed(np.asarray(got.plant)) <= W_MAX * (1 + TOL)

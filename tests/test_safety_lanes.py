@@ -10,10 +10,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from lanes_pair import lanes_and_vmap
 
-import phalanx.sim as sim
 from phalanx.config.scenario import build, scenario_from_dict
-from phalanx.sim import batch as sim_batch
 
 HERE = os.path.dirname(__file__)
 
@@ -43,14 +42,7 @@ def _filtered_batch(path, B, seed, **safety):
 def test_filtered_batches_run_on_lanes_and_match_vmap(path, safety):
     built, sb, pb, cfg = _filtered_batch(path, 4, 5, **safety)
     keys = jax.random.split(jax.random.PRNGKey(0), pb.shape[0])
-    feats = sim.system_features(sb)
-    flags = sim_batch.lane_flags(sb)
-    leaves, tree = jax.tree.flatten(sb)
-    shared = jax.tree.unflatten(
-        tree, [x if f else np.asarray(x)[0] for x, f in zip(leaves, flags, strict=True)])
-    # lanes_call raises NotLaneable where lanes cannot run the program
-    got = sim_batch.lanes_call(shared, pb, keys, cfg, feats, flags)
-    want = sim.simulate_batch._jit(cfg)(sb, pb, keys, cfg=cfg._replace(features=feats))
+    got, want = lanes_and_vmap(sb, pb, keys, cfg)  # raises NotLaneable off lanes
     for name in ("plant", "u_cmd", "u", "status"):
         np.testing.assert_allclose(np.asarray(getattr(got, name)),
                                    np.asarray(getattr(want, name)), rtol=1e-8, atol=1e-9,
