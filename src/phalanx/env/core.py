@@ -464,7 +464,7 @@ class FormationEnv:
     def _measure_now(self, params: EnvParams, key, c: Carry) -> tuple[Measurement, Signals]:
         mode = self._mode(c.plant)
         meas = held.measured(params.system, mode, key, c.step, c.t, c.plant)
-        f, fdot = formation_terms(params.system.formation, meas.z, meas.zdot, "single", c.t)
+        f, fdot = formation_terms(params.system.formation, meas.z, meas.zdot, mode.layout, c.t)
         return meas, Signals(f, fdot)
 
     def reset(self, key: Array, params: EnvParams | None = None) -> tuple[Array, EnvState]:
