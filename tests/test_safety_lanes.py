@@ -52,3 +52,25 @@ def test_filtered_batches_run_on_lanes_and_match_vmap(path, safety):
     # the filter acted in these runs (the QP branch ran), and the barriers held
     assert float(np.max(np.asarray(got.aux["safety_correction"]))) > 1e-3
     assert np.all(np.asarray(got.aux["safety_feasible"]) == 1.0)
+
+
+def test_filters_that_search_for_neighbours_batch_with_vmap(monkeypatch):
+    """A filter that searches for each robot's nearest neighbours (more robots than
+    ``max_neighbors`` + 1) runs its batches with vmap, measured faster than lanes; one that
+    constrains every pair, and a swarm no larger than the search, stay on lanes."""
+    import phalanx.sim as sim
+    from phalanx.sim import batch as sim_batch
+
+    built, sb, pb, cfg = _filtered_batch("safety/crossing_cbf.toml", 8, 5, max_neighbors=3)
+    n = pb.shape[1]
+    assert n - 1 > 3
+    ctrl = built.system.controller
+    assert not sim_batch.prefers_lanes(ctrl, n)
+    assert sim_batch.prefers_lanes(ctrl, 4) and sim_batch.prefers_lanes(ctrl)
+    every, _, _, _ = _filtered_batch("safety/crossing_cbf.toml", 1, 5, max_neighbors=n - 1)
+    assert sim_batch.prefers_lanes(every.system.controller, n)
+    tried = []
+    monkeypatch.setattr(sim.simulate_batch, "_lanes", lambda *a, **k: tried.append(1))
+    keys = jax.random.split(jax.random.PRNGKey(0), pb.shape[0])
+    out = sim.simulate_batch(sb, pb, keys, cfg._replace(n_records=2))
+    assert not tried and np.all(np.asarray(out.status) == sim.STATUS_OK)

@@ -113,19 +113,24 @@ def lanes_in_shardings(member_args: tuple, devices: int, last_in: tuple[int, ...
                  for i, a in enumerate(member_args))
 
 
-def lanes_supported(features: Features, cfg: SimConfig, controller=None) -> bool:
+def lanes_supported(features: Features, cfg: SimConfig, controller=None,
+                    n_robots: int | None = None) -> bool:
     """Whether a batch with these features can run on lanes: random inputs that can be
     drawn ahead (noise with the known Sensing, random disturbances) or none; on CPU; and a
-    controller that runs faster there (:func:`prefers_lanes`)."""
+    controller that runs faster there for swarms of ``n_robots`` (:func:`prefers_lanes`)."""
     return (cfg.lanes and (not features.noise or features.noise_draws)
-            and jax.default_backend() == "cpu" and prefers_lanes(controller))
+            and jax.default_backend() == "cpu" and prefers_lanes(controller, n_robots))
 
 
-def prefers_lanes(controller) -> bool:
-    """False for a controller whose class says ``lanes = False`` (it, or the controller it
-    wraps as ``inner``, measured slower on lanes than with vmap); True otherwise."""
+def prefers_lanes(controller, n_robots: int | None = None) -> bool:
+    """False for a controller measured slower on lanes than with vmap: one whose class
+    says ``lanes = False``, or whose ``lanes_for(n_robots)`` says False for this swarm
+    size (it, or the controller it wraps as ``inner``); True otherwise."""
     while controller is not None:
         if getattr(type(controller), "lanes", True) is False:
+            return False
+        own = getattr(controller, "lanes_for", None)
+        if n_robots is not None and callable(own) and not own(int(n_robots)):
             return False
         controller = getattr(controller, "inner", None)
     return True

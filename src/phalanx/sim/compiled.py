@@ -79,7 +79,7 @@ class _Compiled:
         if not self._batched:
             return executables.call(f"phalanx.sim.{self.__name__}", self._jit(cfg),
                                     (system, plant0, keys), {"cfg": cfg})
-        if (batch.lanes_supported(cfg.features, cfg, system.controller)
+        if (batch.lanes_supported(cfg.features, cfg, system.controller, np.shape(plant0)[1])
                 and np.shape(plant0)[0] >= batch.LANES_MIN_BATCH):
             out = self._lanes(system, plant0, keys, cfg)
             if out is not None:

@@ -212,7 +212,7 @@ def _lanes_executable(stacked: StackedRuns, cfg, features):
     if features is None or stacked.plant0.shape[0] < sim_batch.LANES_MIN_BATCH:
         return None
     controller = jax.tree.unflatten(stacked.treedef, stacked.leaves).controller
-    if not sim_batch.lanes_supported(features, cfg, controller):
+    if not sim_batch.lanes_supported(features, cfg, controller, stacked.plant0.shape[1]):
         return None
     flags = tuple(True for _ in stacked.leaves)
     treedef = stacked.treedef
