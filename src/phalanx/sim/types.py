@@ -98,9 +98,10 @@ class SimConfig(NamedTuple):
     lanes: batches of 8 or more members on CPU run with the members on the minor axis of
         every array (:mod:`phalanx.sim._fast.lanes`) where they can.
     opt_level: XLA's optimisation level for the compiled CPU code (0-3; None: XLA's
-        default, 2). Level 0 compiles a run's loop about 2-4 times faster and runs it about
+        default, 3). Level 0 compiles a run's loop about 2-4 times faster and runs it about
         5 times slower, for short runs made once (:func:`phalanx.runner.once`); results
-        agree to round-off. Applied by :func:`phalanx.sim.simulate_jit`, the ``vmap`` path of
+        agree to round-off (which a chaotic run, such as Example III's at 10 dB,
+        amplifies). Applied by :func:`phalanx.sim.simulate_jit`, the ``vmap`` path of
         :func:`phalanx.sim.simulate_batch` and the studies' batch engine; the lanes path of
         ``simulate_batch`` keeps the default. Other backends ignore it.
     """
