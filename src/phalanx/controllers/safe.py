@@ -48,10 +48,10 @@ class SafeController:
     def lanes_for(self, n_robots: int) -> bool:
         """Whether batches of swarms of ``n_robots`` run faster on lanes than with vmap
         (:func:`phalanx.sim.batch.prefers_lanes`): not where the filter searches for each
-        robot's nearest neighbours (more robots than ``max_neighbors`` + 1). Its per-member
-        indices and the (N, N) distances of every member then measured 1.3-1.8x slower on
-        lanes (twenty GRITSbots, bench/README.md); with every pair constrained the two
-        layouts tie, and six robots run faster on lanes."""
+        robot's nearest neighbours (more robots than ``max_neighbors`` + 1): with its
+        per-member indices and every member's (N, N) distances on the minor axis such
+        batches measured slower on lanes (bench/README.md, "The safety filter"); with every
+        pair constrained the two layouts tie, and small swarms run faster on lanes."""
         return n_robots - 1 <= self.safety.neighbors
 
     def init(self, meas: Measurement, signals: Signals) -> SafeState:
