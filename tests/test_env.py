@@ -260,6 +260,39 @@ def test_rewards_and_episode_end(fl, monkeypatch):
     np.testing.assert_allclose(err, 0.1)
 
 
+def test_rewards_written_pair_by_pair_equal_the_general_forms(fl, monkeypatch):
+    """With the params fixed, the shape error and the potential are written pair by pair:
+    equal to :func:`shape_error` and the formation's own potential (a sparse graph with
+    global terms), and used only where the params are concrete and the swarm small."""
+    from phalanx.env.core import _fixed_terms, _potential_unrolled, _shape_error_unrolled
+    from phalanx.model.formations import PolynomialFormation
+
+    rng = np.random.default_rng(11)
+    n = 7
+    w = np.triu(rng.uniform(0.5, 2.0, (n, n)) * (rng.uniform(size=(n, n)) < 0.6), 1)
+    w = w + w.T
+    d = np.triu(rng.uniform(0.2, 1.5, (n, n)), 1)
+    d = d + d.T
+    kappa = np.where(np.arange(n) % 3 == 0, 0.7, 0.0)
+    c = rng.uniform(0.1, 1.0, n)
+    form = PolynomialFormation(*(jnp.asarray(x) for x in (d, w, kappa, c, np.sqrt(d))))
+    z = jnp.asarray(rng.normal(size=(n, 2)))
+    want = form.potential(z)
+    np.testing.assert_allclose(_potential_unrolled(z, w, d, kappa, c), want, rtol=1e-13)
+    i, j = np.nonzero(np.triu(w > 0, 1))
+    t = rng.uniform(0.2, 1.0, i.size)
+    np.testing.assert_allclose(
+        _shape_error_unrolled(z, i.tolist(), j.tolist(), t.tolist()),
+        shape_error(z, jnp.asarray(i), jnp.asarray(j), jnp.asarray(t)), rtol=1e-13)
+    pairs, coefficients = _fixed_terms(fl.default_params)
+    assert len(pairs[0]) == 15 and coefficients[0].shape == (6, 6)
+    traced = []
+    jax.jit(lambda p: traced.append(_fixed_terms(p)) or 0.0)(fl.default_params)
+    assert traced == [(None, None)]  # params as arguments: the general forms
+    monkeypatch.setattr("phalanx.env.core._PAIR_SUMS", 5)
+    assert _fixed_terms(fl.default_params) == (None, None)
+
+
 def test_divergence_ends_the_episode(fl):
     inf = jnp.asarray(np.full(6, np.inf))
     p = _quiet(fl, action_high=jnp.asarray(np.full((6, 2), np.inf)))
@@ -448,8 +481,12 @@ def test_batches_of_eight_or_more_step_on_lanes_as_vmap_does(fl, autoreset):
     draws included) with the states and outputs of ``jax.vmap(env.step)`` to round-off; a
     smaller batch runs with vmap."""
     env = fl
+    inf = jnp.asarray(np.full(6, np.inf))
     p = env.default_params._replace(start_jitter=jnp.asarray(np.array([0.05, 0.05, 0.2])),
-                                    max_steps=jnp.asarray(3, jnp.int32))
+                                    max_steps=jnp.asarray(3, jnp.int32),
+                                    action_high=jnp.asarray(np.full((6, 2), np.inf)))
+    p = p._replace(system=p.system._replace(  # no limits: member 0 diverges at step 1
+        actuators=p.system.actuators._replace(force_limit=inf, torque_limit=inf)))
     B = 8
     keys = jax.random.split(jax.random.PRNGKey(4), B)
     reset, step = env.compiled(p, batch=True, autoreset=autoreset)
@@ -459,11 +496,16 @@ def test_batches_of_eight_or_more_step_on_lanes_as_vmap_does(fl, autoreset):
     st_ref = st
     rng = np.random.default_rng(5)
     for k in range(5):  # episodes of 3 steps: the automatic reset happens
-        acts = jnp.asarray(rng.uniform(-0.4, 0.4, (B, env.n, 2)) * np.array([1.0, 0.01]))
+        acts = rng.uniform(-0.4, 0.4, (B, env.n, 2)) * np.array([1.0, 0.01])
+        if k == 1:
+            acts[0] = [1e9, 0.0]
+        acts = jnp.asarray(acts)
         ks = jax.vmap(jax.random.fold_in, (0, None))(keys, k)
         obs, st, r, d, info = step(ks, st, acts)
         want = ref(ks, st_ref, acts)
         st_ref = want[1]
+        # the step's check of the new state (its details only when some member fails)
+        np.testing.assert_array_equal(info["diverged"], np.arange(B) == 0 if k == 1 else False)
         for got, exp in zip(jax.tree.leaves((obs, st, r, d, info)), jax.tree.leaves(want),
                             strict=True):
             np.testing.assert_allclose(np.asarray(got), np.asarray(exp), rtol=1e-9,

@@ -536,7 +536,9 @@ class FormationEnv:
         u_cmd, integrals = self.command(state, a, p)
         d = held.disturbance(system, mode, key, c.step, c.t, c.plant.dtype)
         plant_n, u = held.hold_command(system, mode, self.cfg, c.t, c.plant, u_cmd, d)
-        c_n = accept(c, plant_n, integrals, self.cfg, lazy=mode.layout == "single")
+        # lazy: the details of a failed check only when some member fails (on lanes a
+        # cond taken by no member costs nothing; under vmap both sides run either way)
+        c_n = accept(c, plant_n, integrals, self.cfg, lazy=True)
         meas, signals = self._measure(p, key, c_n)
         state_n = EnvState(c_n, meas, signals, u)
         rewards, info = self.rewards(state_n, p)
@@ -563,18 +565,28 @@ class FormationEnv:
 
     def rewards(self, state: EnvState, params: EnvParams) -> tuple[Array, dict]:
         """(rewards (N,), their terms) of a state; see the module docstring."""
-        return self._fast(self._rewards, state.carry.plant)(state, params)
+        fixed = _fixed_terms(params)  # before the rewrite makes params tracers
+        return self._fast(functools.partial(self._rewards, fixed=fixed),
+                          state.carry.plant)(state, params)
 
-    def _rewards(self, state: EnvState, params: EnvParams) -> tuple[Array, dict]:
+    def _rewards(self, state: EnvState, params: EnvParams, fixed=(None, None)
+                 ) -> tuple[Array, dict]:
         p = params
         plant = state.carry.plant
         true = true_measurement(plant, p.system.robots.L)
-        err = shape_error(true.z, p.pair_i, p.pair_j, p.pair_target)
+        pairs, coefficients = fixed
+        if pairs is not None:
+            err = _shape_error_unrolled(true.z, *pairs)
+        else:
+            err = shape_error(true.z, p.pair_i, p.pair_j, p.pair_target)
         coll = overlaps(plant[:, :2], p.radius, p.circles, p.polygons, p.arena)
         effort = jnp.sum(state.u**2, axis=1)
         w = p.weights
         r = -self.cfg.dt * (w.formation * err + w.collision * coll + w.effort * effort)
-        pot = p.system.formation.potential(true.z)
+        if coefficients is not None:
+            pot = _potential_unrolled(true.z, *coefficients)
+        else:
+            pot = p.system.formation.potential(true.z)
         speed = jnp.max(jnp.sqrt(jnp.sum(true.zdot**2, axis=1)))
         return r, {"shape_error": err, "potential": pot, "collision": coll, "effort": effort,
                    "max_speed": speed}
@@ -690,7 +702,67 @@ def shape_error(z: Array, i: Array, j: Array, target: Array) -> Array:
     return jnp.sqrt(jnp.mean(e2))
 
 
-_PAIR_SUMS = 16  # overlaps of swarms up to this size pair by pair
+# --- the rewards' terms with the params fixed ----------------------------------------------
+# With the params constants of the program (FormationEnv.compiled), the pairs of the shape
+# error and the potential's coefficients are known when the step is traced: both are then
+# written pair by pair (elementwise work that vectorises across a batch, no gathers, no
+# terms of zero weight), instead of gathers and reductions over (N, N) arrays.
+
+
+def _fixed_terms(p: EnvParams) -> tuple:
+    """(pairs, coefficients): (i, j, target) lists of the shape error's pairs when concrete
+    and distance-valued, and (w, d, kappa, c) of a concrete, symmetric
+    :class:`~phalanx.model.formations.PolynomialFormation`; None where not, and for swarms
+    of more than ``_PAIR_SUMS`` robots."""
+    from phalanx.model.formations import PolynomialFormation
+
+    def concrete(*xs):
+        return not any(isinstance(x, jax.core.Tracer) for x in xs)
+
+    pairs = coefficients = None
+    if p.system.robots.L.shape[0] > _PAIR_SUMS:  # long unrolled sums: slow to compile
+        return pairs, coefficients
+    if concrete(p.pair_i, p.pair_j, p.pair_target) and np.ndim(p.pair_target) == 1:
+        pairs = tuple(np.asarray(x).tolist() for x in (p.pair_i, p.pair_j, p.pair_target))
+    f = p.system.formation
+    if type(f) is PolynomialFormation and concrete(f.w, f.d, f.kappa, f.c):
+        w, d, kappa, c = (np.asarray(x) for x in (f.w, f.d, f.kappa, f.c))
+        if np.array_equal(w, w.T) and np.array_equal(d, d.T):
+            coefficients = (w, d, kappa, c)
+    return pairs, coefficients
+
+
+def _shape_error_unrolled(z: Array, i: list, j: list, target: list) -> Array:
+    """:func:`shape_error` for distance targets given as lists (equal to round-off)."""
+    if not i:
+        return jnp.zeros((), z.dtype)
+    e2 = []
+    for a, b, d in zip(i, j, target, strict=True):
+        dx, dy = z[b, 0] - z[a, 0], z[b, 1] - z[a, 1]
+        e2.append((jnp.sqrt(dx * dx + dy * dy) - d) ** 2)
+    return jnp.sqrt(functools.reduce(jnp.add, e2) / len(e2))
+
+
+def _potential_unrolled(z: Array, w: np.ndarray, d: np.ndarray, kappa: np.ndarray,
+                        c: np.ndarray) -> Array:
+    """F(z) of eq. (4) for concrete symmetric (w, d) (N, N) and (kappa, c) (N,): the sum
+    over pairs i < j of w_ij s_ij^2 (half the sum over i, j) and over robots of
+    kappa_i g_i^2, terms of zero weight left out (equal to the formation's own to round-off)."""
+    terms = []
+    n = w.shape[0]
+    for a in range(n):
+        for b in range(a + 1, n):
+            if w[a, b] != 0:
+                dx, dy = z[a, 0] - z[b, 0], z[a, 1] - z[b, 1]
+                s = dx * dx + dy * dy - d[a, b]
+                terms.append(w[a, b] * (s * s))
+        if kappa[a] != 0:
+            g = z[a, 0] * z[a, 0] + z[a, 1] * z[a, 1] - c[a]
+            terms.append(kappa[a] * (g * g))
+    return functools.reduce(jnp.add, terms) if terms else jnp.zeros((), z.dtype)
+
+
+_PAIR_SUMS = 16  # overlaps, shape error and potential of swarms up to this size pair by pair
 
 
 def overlaps(r: Array, radius: Array, circles: Array, polygons: Array, arena: Array) -> Array:
