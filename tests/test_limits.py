@@ -278,6 +278,54 @@ def test_saturation_aware_auxiliary_system():
     np.testing.assert_allclose(np.asarray(aux["BtPE"])[0], BtP @ (E - c), rtol=1e-12)
 
 
+@pytest.mark.parametrize("dt", [0.02, 0.1])
+def test_auxiliary_system_of_a_sampled_loop_steps_exactly_over_the_period(dt):
+    """for_period: one Euler step of dt of the rate is chi(t + dt) of chi' = A chi + B Delta a
+    with Delta a held (the continuous system integrated finely), and the sampled build
+    applies it; at dt = 0.1 the plain Euler step's fast factor 1 - k1 dt + ... is negative."""
+    from scipy.integrate import solve_ivp
+
+    ctrl = _built(kind="adaptive_fuzzy_hinf", saturation_aware=True, limits="turtlebot3_burger",
+                  error_start="zero")
+    held = ctrl.for_period(dt)
+    assert ctrl.chi_rate is None and held.chi_rate.shape == (2, 3)
+    meas, sig = _blocked_robot()
+    chi = jnp.asarray([[0.1, -0.2, 0.05, 0.3]])
+    st = held.init(meas, sig)._replace(chi=chi)
+    _, ds, aux = jax.jit(held.step)(0.0, st, meas, sig)
+    _, ds_plain, _ = jax.jit(ctrl.step)(0.0, st, meas, sig)
+    da = np.asarray(aux["Ghat"])[0] @ np.asarray(aux["du"])[0]
+    assert np.all(np.abs(da) > 1e-3)  # the robot is blocked: the input matters
+    k1, k2 = 15.0, 4.0
+    c = np.asarray(chi)[0]
+    for axis in range(2):
+        x0 = c[2 * axis:2 * axis + 2]
+        exact = solve_ivp(lambda t, x, a=da[axis]: [x[1], -k2 * x[0] - k1 * x[1] + a],
+                          (0.0, dt), x0, rtol=1e-12, atol=1e-14).y[:, -1]
+        stepped = x0 + dt * np.asarray(ds.chi)[0, 2 * axis:2 * axis + 2]
+        np.testing.assert_allclose(stepped, exact, rtol=1e-8, atol=1e-12)
+    # the Euler step's factors: exp(lambda dt) > 0 held, 1 + lambda dt < 0 plain at 0.1 s
+    A = np.array([[0.0, 1.0], [-k2, -k1]])
+    held_factors = np.linalg.eigvals(np.eye(2) + dt * np.asarray(held.chi_rate)[:, :2])
+    np.testing.assert_allclose(np.sort(held_factors), np.sort(np.exp(np.linalg.eigvals(A) * dt)),
+                               rtol=1e-10)
+    assert (np.linalg.eigvals(np.eye(2) + dt * A).min() < 0) == (dt == 0.1)
+    # the other state rates are those of the plain controller
+    np.testing.assert_array_equal(np.asarray(ds.error.integral),
+                                  np.asarray(ds_plain.error.integral))
+    data = {"name": "held", "robots": {"count": 1, "preset": "turtlebot3_burger",
+                                       "poses": [[0.0, 0.0, 0.0]]},
+            "formation": {"shape": "line", "spacing": 1.0},
+            "controller": {"kind": "adaptive_fuzzy_hinf", "saturation_aware": True,
+                           "limits": "turtlebot3_burger"},
+            "simulation": {"loop": "sampled", "dt": dt, "duration": 1.0}}
+    built = build(scenario_from_dict(data)).system.controller
+    np.testing.assert_allclose(np.asarray(built.chi_rate), np.asarray(held.chi_rate),
+                               rtol=1e-14)
+    data["simulation"]["loop"] = "continuous"
+    assert build(scenario_from_dict(data)).system.controller.chi_rate is None
+
+
 def test_settings_that_need_limits_say_so():
     for table in ({"kind": "fl", "anti_windup": True},
                   {"kind": "adaptive", "saturation_aware": True},

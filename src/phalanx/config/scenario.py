@@ -1513,6 +1513,9 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
         raise
     except ValueError as e:  # a setting the schema cannot check without building
         raise ScenarioError(f"{s.name}: controller: {' '.join(str(e).split())}") from None
+    if s.simulation.loop == "sampled" and hasattr(controller, "for_period"):
+        # its state's Euler step per period made the exact update where it has one
+        controller = controller.for_period(s.simulation.dt)
 
     fail = np.full(n, np.inf)
     for f in s.failures:

@@ -69,6 +69,20 @@ Delta a = Ghat Delta u its effect on z'' in the controller's model.
   |Delta u| term in the chi dynamics: A is Hurwitz and Delta u is bounded whenever u is,
   so chi is bounded (their terms serve their Lyapunov proof, which is not repeated here).
 
+  In the ``sampled`` loop the controller's state takes one explicit Euler step of the
+  control period dt under the held command (:func:`phalanx.sim.field.finish_step`), and
+  Delta a is held over the period. For chi that step is wrong where it matters: the
+  fast root of A_1 (-14.7 1/s for k1 = 15, k2 = 4) times dt = 0.1 s gives the factor
+  1 - 1.47 = -0.47 per period, so chi's velocity part changes sign every period and
+  drives the command with it. :meth:`AdaptiveFuzzy.for_period` gives chi the rate whose
+  Euler step of dt is the exact update under the held Delta a (the zero-order-hold
+  discretisation): with exp([[A_1, b], [0, 0]] dt) = [[Phi, g], [0, 1]], b = (0, 1),
+
+      chi_axis' = ((Phi - I) chi_axis + g Delta a_axis) / dt,
+
+  so chi(t + dt) = Phi chi(t) + g Delta a, the continuous system's own response. The
+  scenario build applies it to every ``sampled`` run; the continuous loop keeps (27).
+
 Shapes: N robots, n_H rules of the H basis (21 for Table 3a), n_G of the G basis (3 for
 Table 3b); per robot z, z', e, e', s, u are (2,) (u = (F [N], tau [N m])).
 """
@@ -421,8 +435,10 @@ class AdaptiveFuzzy:
     (boolean arrays, so that every law shares one compiled loop); h_basis, g_basis: fuzzy
     bases. Options (None: off; see the module docstring): gradient_limit [m^3] (N,);
     saturation, the actuator limits the controller is designed for; anti_windup_rate
-    [1/s]. Static: error_start ("paper": e(0) = z(0); "zero": e(0) = 0);
-    saturation_aware (the auxiliary system, needs ``saturation``).
+    [1/s]; chi_rate (2, 3), the auxiliary system's rate per axis, d(e, e') = chi_rate @
+    (e, e', Delta a), for a loop that Euler-steps it over a sample period
+    (:meth:`for_period`; None: (27) as written). Static: error_start ("paper": e(0) = z(0);
+    "zero": e(0) = 0); saturation_aware (the auxiliary system, needs ``saturation``).
     """
 
     k1: Array
@@ -452,6 +468,7 @@ class AdaptiveFuzzy:
     saturation: Actuators | None = None
     anti_windup_rate: Array | None = None
     saturation_aware: bool = False
+    chi_rate: Array | None = None
     #: batches of this controller run on lanes (:mod:`phalanx.sim.batch`) 64 members at a
     #: time: its state per robot (the fuzzy parameters) makes the arrays of more members
     #: outgrow the caches (Example II on lanes: 1.3x vmap at 64 members, 0.6-0.9x at 256;
@@ -482,6 +499,18 @@ class AdaptiveFuzzy:
         phi_H, phi_G = (jnp.asarray(a) for a in self.initial_parameters(n))
         chi = jnp.zeros((n, 4), phi_G.dtype) if self.saturation_aware else None
         return AdaptiveState(init_error_state(meas, self.error_start), phi_H, phi_G, phi_G, chi)
+
+    def for_period(self, dt: float) -> AdaptiveFuzzy:
+        """This controller for a loop that samples it every ``dt`` [s] and takes one Euler
+        step of its state per period: the auxiliary system's rate becomes the one whose
+        Euler step is its exact update under the held Delta a (module docstring); the rest
+        is unchanged. k1, k2 must be concrete."""
+        from scipy.linalg import expm
+
+        k1, k2 = float(np.asarray(self.k1)), float(np.asarray(self.k2))
+        M = np.array([[0.0, 1.0, 0.0], [-k2, -k1, 1.0], [0.0, 0.0, 0.0]])
+        rate = (expm(M * float(dt))[:2] - np.eye(2, 3)) / float(dt)
+        return dataclasses.replace(self, chi_rate=const(rate, np.asarray(self.P).dtype))
 
     def input_scale(self) -> Array:
         """S = diag(m_guess, J_guess / L) per robot, (N, 2); ones when g_scaling is off
@@ -549,11 +578,17 @@ class AdaptiveFuzzy:
             da = jnp.einsum("nab,nb->na", aux["Ghat"], du)  # Ghat Delta u [m/s^2]
             if self.anti_windup_rate is not None:
                 rate = integral_rate(signals.f, da, self.k2, self.anti_windup_rate, e)
-            if aware:  # chi' = A chi + B Delta a, (27) per axis
+            if aware and self.chi_rate is None:  # chi' = A chi + B Delta a, (27) per axis
                 dchi = jnp.stack([
                     chi[:, 1], -self.k2 * chi[:, 0] - self.k1 * chi[:, 1] + da[:, 0],
                     chi[:, 3], -self.k2 * chi[:, 2] - self.k1 * chi[:, 3] + da[:, 1],
                 ], axis=1)
+            elif aware:  # the rate of the exact update over the sample period
+                R = jnp.asarray(self.chi_rate)
+                c = chi.reshape(chi.shape[0], 2, 2)  # (N, axis, (e, e'))
+                dchi = (jnp.einsum("ij,naj->nai", R[:, :2], c)
+                        + R[:, 2] * da[:, :, None]).reshape(chi.shape)
+            if aware:
                 aux["chi"] = chi
             aux["du"] = du
         derr = ErrorState(integral=rate, z_ref=jnp.zeros_like(state.error.z_ref))
@@ -570,7 +605,7 @@ jax.tree_util.register_dataclass(
     data_fields=["k1", "k2", "gamma1", "gamma2", "r", "P", "m_guess", "J_guess", "L",
                  "g_margin", "D_H", "D_G", "eps", "pull", "leak_H", "leak_G", "s_deadzone",
                  "normalize_g_update", "projection", "g_scaling", "h_basis", "g_basis",
-                 "gradient_limit", "saturation", "anti_windup_rate"],
+                 "gradient_limit", "saturation", "anti_windup_rate", "chi_rate"],
     meta_fields=["error_start", "saturation_aware"],
 )
 
