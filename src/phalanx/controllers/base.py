@@ -14,7 +14,11 @@ controller is built from its own model parameters (e.g. a guess of m and J); it 
 never handed the plant, so it cannot read the true mass or inertia.
 
 In the ``continuous`` loop the state is integrated with the plant (RK4); in the
-``sampled`` loop it advances once per control period by forward Euler.
+``sampled`` loop it advances once per control period by forward Euler. A controller may
+also have ``for_period(dt) -> controller``: the scenario build calls it for ``sampled``
+runs, so that a part of the state with a known exact update over a held period can give
+the rate whose Euler step is that update (the adaptive controller's auxiliary system,
+:meth:`phalanx.controllers.adaptive_fuzzy.AdaptiveFuzzy.for_period`).
 """
 
 from __future__ import annotations
