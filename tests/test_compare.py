@@ -94,6 +94,27 @@ def test_plant_scaling_keeps_the_nominal_model_except_for_the_oracle(scenario_fi
     np.testing.assert_allclose(built.system.controller.m_model, 0.3)
 
 
+def test_the_oracle_of_a_scaled_plant_keeps_the_filter_and_the_sampled_period(scenario_file):
+    """The oracle's controller, built again for the scaled plant, is wrapped as the build
+    wraps every controller: the [safety] filter after it, the sampled period applied."""
+    from phalanx.config.scenario import load_scenario_dict
+    from phalanx.controllers.safe import SafeController
+
+    data = load_scenario_dict(scenario_file)
+    data["safety"] = {"kind": "cbf"}
+    case = Case("heavy", "cmp_check", Variant(name="m +50%", plant_m_scale=1.5), data)
+    spec = resolve_controllers(["fl_oracle"])[0]
+    built, _ = build_run(case, spec, {})
+    assert isinstance(built.system.controller, SafeController)
+    np.testing.assert_allclose(built.system.controller.inner.m_model, 0.3)
+    adaptive = type(spec)("adaptive_oracle", {"kind": "adaptive_fuzzy_hinf"}, oracle=True)
+    sampled = dict(data, simulation=dict(data["simulation"], loop="sampled", dt=0.05))
+    built, _ = build_run(Case("heavy", "cmp_check", case.variant, sampled), adaptive, {})
+    inner = built.system.controller.inner
+    np.testing.assert_allclose(inner.m_guess, 0.3)
+    assert inner.saturation_aware and inner.chi_rate is not None
+
+
 def test_variants_run_as_one_batch(scenario_file):
     from phalanx.config.scenario import load_scenario_dict
 

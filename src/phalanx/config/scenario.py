@@ -1468,6 +1468,22 @@ def _with_obstacles(s: Scenario, formation, L, dtype):
     )
 
 
+def run_controller(s: Scenario, controller, actuators, formation, dtype):
+    """A controller built from the scenario's ``[controller]`` as its run uses it: for a
+    ``sampled`` loop its state's Euler step per period made the exact update where it has
+    one (``for_period``), then the ``[safety]`` filter after it and the ``[communication]``
+    channel before it. actuators: the run's :class:`~phalanx.model.actuators.Actuators`;
+    formation: the run's formation."""
+    if s.simulation.loop == "sampled" and hasattr(controller, "for_period"):
+        controller = controller.for_period(s.simulation.dt)
+    if s.safety.kind == "cbf":
+        m, J, L = s.robots.parameters()
+        controller = _safe(s, controller, actuators, m, J, L, dtype)
+    if s.communication is not None:
+        controller = _communicating(s, controller, formation, dtype)
+    return controller
+
+
 def build(s: Scenario, *, formation=None) -> BuiltRun:
     """Scenario -> (System, initial state, key, SimConfig). Needs x64 enabled for float64.
 
@@ -1513,9 +1529,6 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
         raise
     except ValueError as e:  # a setting the schema cannot check without building
         raise ScenarioError(f"{s.name}: controller: {' '.join(str(e).split())}") from None
-    if s.simulation.loop == "sampled" and hasattr(controller, "for_period"):
-        # its state's Euler step per period made the exact update where it has one
-        controller = controller.for_period(s.simulation.dt)
 
     fail = np.full(n, np.inf)
     for f in s.failures:
@@ -1552,10 +1565,7 @@ def build(s: Scenario, *, formation=None) -> BuiltRun:
         wheel_torque_limit=const(wheel("max_wheel_torque", np.inf), dtype),
         max_wheel_speed=const(speed, dtype) if np.any(np.isfinite(speed)) else None,
     )
-    if s.safety.kind == "cbf":
-        controller = _safe(s, controller, act, m, J, L, dtype)
-    if s.communication is not None:
-        controller = _communicating(s, controller, formation, dtype)
+    controller = run_controller(s, controller, act, formation, dtype)
     system = System(
         robots=robots,
         formation=formation,

@@ -255,7 +255,7 @@ def nominal_model(scenario_data: dict, nominal: Nominal | None) -> dict:
 
 def build_run(case: Case, spec: ControllerSpec, nominal: dict):
     """(BuiltRun, Scenario) of one controller on one case, with the plant scaled."""
-    from phalanx.config.scenario import build, scenario_from_dict
+    from phalanx.config.scenario import build, run_controller, scenario_from_dict
 
     data = copy.deepcopy(case.data)
     data["controller"] = _controller_table(spec, case.data.get("controller") or {}, nominal,
@@ -263,7 +263,7 @@ def build_run(case: Case, spec: ControllerSpec, nominal: dict):
                                                        .get("preset")))
     s = scenario_from_dict(data, f"{case.name} / {spec.name}")
     built = build(s)
-    act = built.system.actuators
+    act = act_built = built.system.actuators
     if (s.actuators.wheels and s.simulation.loop == "continuous"
             and getattr(act, "max_wheel_speed", None) is None):
         # the motors' speed-torque envelope (actuators.py) with the preset's wheel speed;
@@ -286,6 +286,8 @@ def build_run(case: Case, spec: ControllerSpec, nominal: dict):
                 m_true=m * v.plant_m_scale, J_true=J * v.plant_J_scale, L=L,
                 n=s.robots.count, dtype=dtype,
             )
+            # as the build makes it: the sampled period, the filter, the channel
+            ctrl = run_controller(s, ctrl, act_built, system.formation, dtype)
             system = system._replace(controller=ctrl)
         built.system = system
     return built, s
