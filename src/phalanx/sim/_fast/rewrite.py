@@ -9,7 +9,9 @@ Two things XLA:CPU does badly for the tiny arrays of a swarm's vector field:
   uses them (cheaper than kernels of their own), while libm calls, batches and lanes
   evaluate each once as ``sum([y, -0.0])`` (a reduction, which XLA treats as expensive
   and shares; -0.0 is the additive identity, so the value is y exactly). In the batched
-  layouts the polynomials pick their quadrant by exact arithmetic
+  layouts the reduction's parts (sin r, cos r and the quadrant) are shared the same way,
+  so that sin and cos of one x do not each repeat them, and the polynomials pick their
+  quadrant by exact arithmetic
   (:func:`~phalanx.sim._fast.fastmath.sin_of_arith`), which vectorises; a single run keeps
   the selects, fewer instructions in scalar code.
 - a ``dot_general`` with a short contraction under a batch (the controller's 2 x 2 G^-1
@@ -114,6 +116,8 @@ def _evaluate(jaxpr, consts, args, layout: str, fast_trig: bool):
                 p = trig.get(x) if not isinstance(x, Literal) else None
                 if p is None:
                     p = fastmath.parts(invals[0])
+                    if layout != "single":  # one kernel of the reduction for sin and cos
+                        p = tuple(_shared(a) for a in p)
                     if not isinstance(x, Literal):
                         trig[x] = p
                 if layout == "single":
