@@ -1,7 +1,9 @@
 """Lanes against vmap per controller (``python bench/lanes_vs_vmap.py [CASE ...]``).
 
-Robot-steps/s of batches of 64 and 256 members (Examples II and III, and Example I's swarm
-under fuzzy SMC and PD), 10 s runs, each layout twice, alternately, in one process. Lanes
+Robot-steps/s (robot-periods/s in the sampled loop) of batches of 64 and 256 members
+(Examples II and III, Example I's swarm under fuzzy SMC and PD, and sampled-loop cases: the
+robot presets and Example I at 20 Hz), 10 s runs, each layout twice, alternately, in one
+process. Lanes
 are forced here, also for the adaptive controller, whose batches otherwise run with vmap.
 """
 
@@ -23,14 +25,24 @@ from phalanx.sim.compiled import _with_features  # noqa: E402
 CASES = [("example2", "examples/paper/example2.toml", None),
          ("example3", "examples/paper/example3.toml", None),
          ("fuzzy_smc", "examples/paper/example1.toml", "fuzzy_smc"),
-         ("pd", "examples/paper/example1.toml", "pd_gradient")]
+         ("pd", "examples/paper/example1.toml", "pd_gradient"),
+         # the sampled loop (a command held over the control period, RK4 sub-steps of the
+         # plant under it): the robot presets, and Example I's swarm at 20 Hz
+         ("example1_sampled", "examples/paper/example1.toml", "sampled"),
+         ("epuck", "examples/robots/epuck.toml", None),
+         ("epuck_fl", "examples/robots/epuck.toml", "feedback_linearization"),
+         ("gritsbot", "examples/robots/gritsbot.toml", None),
+         ("burger", "examples/robots/turtlebot3_burger.toml", None),
+         ("burger_fl", "examples/robots/turtlebot3_burger.toml", "feedback_linearization")]
 
 
 def case(path, kind=None):
     d = load_scenario(bench.ROOT / path).model_dump(mode="json", exclude_none=True)
-    if kind:
+    if kind == "sampled":
+        d["simulation"].update(loop="sampled", dt=0.05, substeps=5)
+    elif kind:
         d["controller"] = {"kind": kind}
-    d["simulation"].update(duration=10.0, record_every=100)
+    d["simulation"].update(duration=10.0, record_every=int(round(1.0 / d["simulation"]["dt"])))
     return build(scenario_from_dict(d))
 
 

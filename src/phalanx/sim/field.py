@@ -194,7 +194,8 @@ def first_stage(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
     return (u_cmd, u, dcs), (u_cmd, u, aux)
 
 
-def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, noise, d, first):
+def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, noise, d, first,
+                unroll_substeps: bool = False):
     """Plant and controller state after one step of dt from (t, plant, cstate).
 
     ``sampled`` loop: the command u_cmd computed at t is held over the period as the
@@ -205,9 +206,12 @@ def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
     of the motor at its present speed), and after every RK4 sub-step the wheel speeds are
     held within +-max_wheel_speed by projecting (v, omega)
     (:func:`phalanx.model.actuators.hold_wheel_speeds`, as a speed-limited servo does).
-    With ``cfg.stages == "looped"`` the sub-steps are a loop over one copy of a sub-step
-    whose stages 2-4 are looped too (the same RK4, compiled once); with more than
-    ``UNROLLED_SUBSTEPS`` sub-steps they are a loop in either case.
+    The sub-steps are a loop over one copy of a sub-step (its four RK4 stages written out,
+    or with ``cfg.stages == "looped"`` stages 2-4 looped too): written out inside the time
+    loop, XLA:CPU took 17-65 s to compile a batch of six robots at 5 sub-steps against 5-7 s
+    for the loop, which also ran as fast or faster (bench/README.md, "Sub-steps as a
+    loop"). ``unroll_substeps`` (a caller's single step, not a time loop:
+    :func:`phalanx.sim.held.hold_command`) writes up to ``UNROLLED_SUBSTEPS`` of them out.
     """
     feats = mode.features
     dt = jnp.asarray(cfg.dt, plant.dtype)
@@ -243,7 +247,10 @@ def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
                 p, _ = rk4_step(pfield, t + i * h, p, h)
             return hold_wheel_speeds(p, system.actuators) if motors else p
 
-        if cfg.stages == "looped" or cfg.substeps > UNROLLED_SUBSTEPS:
+        if cfg.substeps == 1:
+            plant_n = substep(0, plant)
+        elif (cfg.stages == "looped" or not unroll_substeps
+              or cfg.substeps > UNROLLED_SUBSTEPS):
             # one copy of the sub-step for XLA to compile
             plant_n = jax.lax.fori_loop(0, cfg.substeps, substep, plant)
         else:
@@ -255,8 +262,9 @@ def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
     return plant_n, cstate_n
 
 
-#: the sampled loop's plant sub-steps are written out up to this many, a loop beyond (a
-#: Burger's 21 or 42 sub-steps written out took XLA:CPU tens of minutes to compile)
+#: a caller's single held step (``unroll_substeps``) writes the plant sub-steps out up to
+#: this many, a loop beyond (a Burger's 21 or 42 sub-steps written out took XLA:CPU tens of
+#: minutes to compile)
 UNROLLED_SUBSTEPS = 8
 
 

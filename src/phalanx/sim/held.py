@@ -59,7 +59,9 @@ def hold_command(system: System, mode: Mode, cfg: SimConfig, t: Array, plant: Ar
     """The plant one period ``cfg.dt`` after t under the command u_cmd (N, 2) held over it.
 
     As the ``sampled`` loop integrates a period (:func:`phalanx.sim.field.finish_step`):
-    ``cfg.substeps`` RK4 sub-steps; the actuators' output at t held, or with a wheel
+    ``cfg.substeps`` RK4 sub-steps (written out up to
+    :data:`~phalanx.sim.field.UNROLLED_SUBSTEPS`: this is one call per period, not a time
+    loop); the actuators' output at t held, or with a wheel
     speed limit the motors' envelope acting on u_cmd at every stage and the wheel speeds
     held after every sub-step; failed robots stand still.
 
@@ -69,5 +71,5 @@ def hold_command(system: System, mode: Mode, cfg: SimConfig, t: Array, plant: Ar
     """
     u = apply_actuators(u_cmd, system.actuators, plant) if mode.features.actuators else u_cmd
     plant_n, _ = field.finish_step(system, mode, cfg._replace(loop="sampled"), t, plant, (),
-                                   None, d, (u_cmd, u, ()))
+                                   None, d, (u_cmd, u, ()), unroll_substeps=True)
     return plant_n, u
