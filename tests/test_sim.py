@@ -101,3 +101,31 @@ def test_vmap_of_run_is_each_run_alone(noisy):
     for i in range(3):
         alone = jax.jit(one)(plant0s[i], keys[i])
         np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(alone), rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("substeps", [1, 5])
+def test_sampled_substeps_are_one_looped_copy_and_integrate_as_written_out(substeps):
+    # the time loop integrates a period with one copy of a sub-step in a loop (compiling the
+    # copies written out took XLA:CPU several times longer); a caller's single held step
+    # writes them out: the same RK4 sub-steps, so the same plant to round-off
+    from phalanx.sim import field
+    from phalanx.sim.compiled import _LastFeatures
+
+    b = build(phalanx.load_scenario("examples/robots/epuck.toml"))
+    cfg = b.cfg._replace(substeps=substeps, features=_LastFeatures()(b.system))
+    mode = field.mode_of(cfg, cfg.features, "single")
+    plant = jnp.asarray(b.plant0).at[:, 3].set(0.05).at[:, 4].set(0.4)  # moving
+    cstate = field.initial_cstate(b.system, plant)
+    t = jnp.asarray(0.0, plant.dtype)
+
+    def period(unroll):
+        first, _ = field.first_stage(b.system, mode, cfg, t, plant, cstate, None, None)
+        return field.finish_step(b.system, mode, cfg, t, plant, cstate, None, None, first,
+                                 unroll_substeps=unroll)[0]
+
+    loops = {u: sum(e.primitive.name in ("while", "scan") for e in jax.make_jaxpr(
+        lambda u=u: period(u))().jaxpr.eqns) for u in (False, True)}
+    assert loops == ({False: 1, True: 0} if substeps > 1 else {False: 0, True: 0})
+    looped, written = (np.asarray(jax.jit(lambda u=u: period(u))()) for u in (False, True))
+    assert np.max(np.abs(looped - np.asarray(plant))) > 1e-4  # the period moved the robots
+    np.testing.assert_allclose(looped, written, rtol=0, atol=1e-12)

@@ -208,9 +208,9 @@ def finish_step(system: System, mode: Mode, cfg: SimConfig, t, plant, cstate, no
     (:func:`phalanx.model.actuators.hold_wheel_speeds`, as a speed-limited servo does).
     The sub-steps are a loop over one copy of a sub-step (its four RK4 stages written out,
     or with ``cfg.stages == "looped"`` stages 2-4 looped too): written out inside the time
-    loop, XLA:CPU took 17-65 s to compile a batch of six robots at 5 sub-steps against 5-7 s
-    for the loop, which also ran as fast or faster (bench/README.md, "Sub-steps as a
-    loop"). ``unroll_substeps`` (a caller's single step, not a time loop:
+    loop, which XLA:CPU compiles into one function, they made that function several times
+    slower to compile and no faster to run (bench/README.md, "Sub-steps as a loop").
+    ``unroll_substeps`` (a caller's single step, not a time loop:
     :func:`phalanx.sim.held.hold_command`) writes up to ``UNROLLED_SUBSTEPS`` of them out.
     """
     feats = mode.features
