@@ -154,6 +154,44 @@ def test_one_step_against_the_equations_by_hand(law):
                                np.asarray(st.phi_G[0]) + h * dpG_h, rtol=1e-12)
 
 
+@pytest.mark.parametrize("leak", [0.0, 1.0])
+def test_projected_rates_are_the_projections_of_the_laws(leak):
+    """With phi_H and psi = phi_G S outside their balls, the controller's rates are
+    project_ball of (43) and project_det(project_ball of (44) / S), as the module docstring
+    writes them: the step takes <phi_H, dphi_H> from Hhat instead of summing over phi_H. No
+    leakage: phi_H is pushed outward (the tangent projection and the pull act); with it,
+    inward (the pull alone)."""
+    meas, sig, integral, (z, zd, th) = one_robot_case()
+    ctrl = adaptive_fuzzy(0.3, 2.0, 0.1, n=1, leak_H=leak, leak_G=leak)
+    st0 = ctrl.init(meas, sig)
+    err = ErrorState(jnp.asarray(integral[None]), jnp.zeros((1, 2)))
+    _, _, aux0 = ctrl.step(0.0, AdaptiveState(err, st0.phi_H, st0.phi_G, st0.phi_G0), meas, sig)
+    s = np.asarray(aux0["BtPE"][0])  # B^T P E does not depend on phi
+    zH, zG = zeta_by_hand(z, zd, th)
+    D_H, D_G, pull = float(ctrl.D_H), float(ctrl.D_G), float(ctrl.pull)
+    out = -np.outer(zH, s)
+    pH = 1.2 * D_H * out / np.linalg.norm(out)
+    S = np.array([float(ctrl.m_guess[0]), float(ctrl.J_guess[0] / ctrl.L[0])])
+    psi0 = np.asarray(st0.phi_G[0]) * S
+    pG = np.asarray(st0.phi_G[0]) * (1.5 * D_G / np.linalg.norm(psi0))
+    st = AdaptiveState(err, jnp.asarray(pH[None]), jnp.asarray(pG[None]), st0.phi_G0)
+    u, dst, _ = jax.jit(ctrl.step)(0.0, st, meas, sig)
+    dpH = -15.0 * np.outer(zH, s) - leak * pH
+    assert (np.sum(pH * dpH) > 0) == (leak == 0.0)
+    want_H = np.asarray(project_ball(jnp.asarray(pH), jnp.asarray(dpH), D_H, pull))
+    us = np.asarray(u[0]) / S
+    psi, pG0 = pG * S, np.asarray(st0.phi_G0[0])
+    dpsi = 15.0 * zG[:, None, None] * np.outer(s, us)[None] / (1 + us @ us) - leak * (psi - pG0 * S)
+    want_G = np.asarray(project_det(jnp.asarray(pG), project_ball(
+        jnp.asarray(psi), jnp.asarray(dpsi), D_G, pull) / S, jnp.asarray(zG), ctrl.eps))
+    assert np.linalg.norm(want_H - dpH) > 1e-3 * np.linalg.norm(dpH)  # the projection acted
+    assert np.linalg.norm(want_G * S - dpsi) > 1e-3 * np.linalg.norm(dpsi)
+    np.testing.assert_allclose(np.asarray(dst.phi_H[0]), want_H, rtol=1e-10,
+                               atol=1e-12 * np.abs(want_H).max())
+    np.testing.assert_allclose(np.asarray(dst.phi_G[0]), want_G, rtol=1e-10,
+                               atol=1e-12 * np.abs(want_G).max())
+
+
 def test_literal_law_numbers():
     """(43)-(44) as printed, on round numbers: phi = 0 except phi_G, s and u read off aux."""
     meas, sig, integral, zzt = one_robot_case()

@@ -169,15 +169,24 @@ def project_ball(phi: Array, dphi: Array, radius: Array, pull: Array = 0.0) -> A
     - with phi* in the ball, ``<phi - phi*, result - dphi> <= 0``: the Lyapunov function
       (47) decreases at least as fast as without projection.
     """
-    n2 = jnp.sum(phi**2)
-    inner = jnp.sum(phi * dphi)
+    alpha = ball_coefficient(jnp.sum(phi**2), jnp.sum(phi * dphi), radius, pull)
+    return dphi - alpha * phi
+
+
+def ball_coefficient(n2: Array, inner: Array, radius: Array, pull: Array = 0.0) -> Array:
+    """alpha () with :func:`project_ball`'s rate ``dphi - alpha phi``, from ``n2 = |phi|^2``
+    and ``inner = <phi, dphi>``: ``inner / n2`` while on or outside the ball and moving
+    outward (else 0), plus the radial pull ``pull (|phi| - radius) / |phi|`` outside it.
+    A caller that has ``inner`` cheaper than the sum over phi (the adaptive controller's
+    (43): ``<phi_H, dphi_H>`` from Hhat) passes it here."""
     r2 = radius**2
     outward = (n2 >= r2) & (inner > 0.0)
     safe_n2 = jnp.where(n2 > 0.0, n2, 1.0)
-    out = jnp.where(outward, dphi - (inner / safe_n2) * phi, dphi)
+    inv = 1.0 / safe_n2
     norm = jnp.sqrt(safe_n2)
     excess = jnp.maximum(norm - radius, 0.0)
-    return out - pull * jnp.where(n2 > r2, excess / norm, 0.0) * phi
+    return (jnp.where(outward, inner * inv, 0.0)
+            + pull * jnp.where(n2 > r2, excess * norm * inv, 0.0))
 
 
 def ghat(zeta_G: Array, phi_G: Array) -> Array:
@@ -535,10 +544,15 @@ class AdaptiveFuzzy:
         aware = self.saturation_aware
         chi = state.chi if aware else jnp.zeros(e.shape[:1] + (4,), e.dtype)
 
-        def one(z, zd, th, ei, edi, fdi, pH, pG, pG0, Sd, ch):
+        # S and 1 / S per robot, 1 / r: constants of the run (XLA takes them out of the loop)
+        S = self.input_scale()
+        inv_S = 1.0 / S
+        inv_r = 1.0 / self.r
+
+        def one(z, zd, th, ei, edi, fdi, pH, pG, pG0, Sd, iSd, ch):
             E = jnp.stack([ei[0], edi[0], ei[1], edi[1]])
             s = BtP @ (E - ch) if aware else BtP @ E   # E - chi: the saturation-aware error
-            u_a = -s / self.r                                                        # (42)
+            u_a = -s * inv_r                                                         # (42)
             zH = basis_vector(self.h_basis, h_inputs(z, zd, th))
             zG = basis_vector(self.g_basis, th[None])
             H_hat = pH.T @ zH                                                        # (29)
@@ -548,25 +562,31 @@ class AdaptiveFuzzy:
             # dead-zone: the adaptation sees s shrunk by s_deadzone (0: unchanged)
             ns = jnp.sqrt(jnp.sum(s**2))
             sa = s * jnp.maximum(1.0 - self.s_deadzone / jnp.maximum(ns, 1e-300), 0.0)
-            dpH = -self.gamma1 * jnp.outer(zH, sa) - self.leak_H * pH                # (43)
-            us = u / Sd                                # S^-1 u [m/s^2] (u when unscaled)
-            norm = jnp.where(self.normalize_g_update, 1.0 + jnp.sum(us**2), 1.0)
+            # (43) with its projection, dphi_H - alpha phi_H: <phi_H, dphi_H> =
+            # -gamma1 sa . Hhat - leak_H |phi_H|^2 (no sum over phi_H's 2 n_H entries)
+            nH = jnp.sum(pH**2)
+            inner = -self.gamma1 * jnp.sum(sa * H_hat) - self.leak_H * nH
+            aH = jnp.where(self.projection, ball_coefficient(nH, inner, self.D_H, self.pull), 0.0)
+            dpH = -self.gamma1 * jnp.outer(zH, sa) - (self.leak_H + aH) * pH           # (43)
+            us = u * iSd                               # S^-1 u [m/s^2] (u when unscaled)
+            inv_norm = jnp.where(self.normalize_g_update, 1.0 / (1.0 + jnp.sum(us**2)), 1.0)
             psi = pG * Sd                              # phi_G S (phi_G when unscaled)
-            dpsi = (self.gamma2 * zG[:, None, None] * jnp.outer(sa, us)[None] / norm  # (44)
+            dpsi = (self.gamma2 * zG[:, None, None] * (jnp.outer(sa, us) * inv_norm)[None]  # (44)
                     - self.leak_G * (psi - pG0 * Sd))
-            dpH_p = project_ball(pH, dpH, self.D_H, self.pull)
-            dpG_p = project_det(pG, project_ball(psi, dpsi, self.D_G, self.pull) / Sd, zG, self.eps)
-            dpH = jnp.where(self.projection, dpH_p, dpH)
-            dpG = jnp.where(self.projection, dpG_p, dpsi / Sd)
+            nG = jnp.sum(psi**2)
+            aG = jnp.where(self.projection,
+                           ball_coefficient(nG, jnp.sum(psi * dpsi), self.D_G, self.pull), 0.0)
+            dpG = (dpsi - aG * psi) * iSd
+            dpG = jnp.where(self.projection, project_det(pG, dpG, zG, self.eps), dpG)
             aux = {
                 "BtPE": s, "u_a": u_a, "detG": det2(G_hat), "Hhat": H_hat, "Ghat": G_hat,
-                "phi_H_norm": jnp.sqrt(jnp.sum(pH**2)), "phi_G_norm": jnp.sqrt(jnp.sum(psi**2)),
+                "phi_H_norm": jnp.sqrt(nH), "phi_G_norm": jnp.sqrt(nG),
             }
             return u, dpH, dpG, aux
 
         u, dpH, dpG, aux = jax.vmap(one)(
             meas.z, meas.zdot, meas.theta, e, edot, signals.fdot, state.phi_H, state.phi_G,
-            state.phi_G0, self.input_scale(), chi,
+            state.phi_G0, S, inv_S, chi,
         )
         rate, dchi = signals.f, None
         limited = self.saturation is not None or applied is not None

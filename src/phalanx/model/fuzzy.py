@@ -340,7 +340,7 @@ def basis_vector(basis: FuzzyBasis, x) -> Array:
     """zeta(x), (n_rules,): the groups' (normalised) firing strengths, concatenated."""
     ws = firing_strengths(basis, x)
     if basis.normalize:
-        ws = [w / jnp.maximum(jnp.sum(w), _TINY) for w in ws]
+        ws = [w * (1.0 / jnp.maximum(jnp.sum(w), _TINY)) for w in ws]
     return jnp.concatenate(ws)
 
 
