@@ -13,7 +13,9 @@ import pytest
 from lanes_pair import lanes_and_vmap
 
 import phalanx.sim as sim
+from phalanx import pytrees
 from phalanx.config.scenario import build, load_scenario
+from phalanx.controllers import FeedbackLinearization
 from phalanx.sim import batch as sim_batch
 from phalanx.sim._fast import fastmath, lanes
 
@@ -373,3 +375,56 @@ def test_lane_gather_with_an_index_per_member_matches_vmap():
     got = jax.jit(g)((jnp.moveaxis(d, 0, -1), jnp.moveaxis(z, 0, -1)))
     np.testing.assert_allclose(np.moveaxis(np.asarray(got), -1, 0), np.asarray(want),
                                rtol=1e-14, atol=1e-15)
+
+
+@dataclasses.dataclass(frozen=True)
+class _HalvedFL(FeedbackLinearization):
+    """A user's subclass that overrides ``step`` only: half the parent's command."""
+
+    def step(self, t, state, meas, signals, *args, **kwargs):
+        u, ds, aux = super().step(t, state, meas, signals, *args, **kwargs)
+        return 0.5 * u, ds, aux
+
+
+jax.tree_util.register_dataclass(
+    _HalvedFL, meta_fields=["error_start"],
+    data_fields=[f.name for f in dataclasses.fields(_HalvedFL) if f.name != "error_start"])
+
+
+def _halved(ctrl):
+    return _HalvedFL(**{f.name: getattr(ctrl, f.name) for f in dataclasses.fields(ctrl)})
+
+
+def test_a_subclass_with_its_parents_fields_gets_its_own_lanes_program():
+    """Two controller classes registered with the same fields have equal treedefs
+    (PyTreeDef equality does not compare a dataclass node's class); the lanes batch, which
+    passes the structure as a static argument, must not hand the subclass its parent's
+    compiled program."""
+    sb, pb = _example1_batch(8, vary_params=False)
+    half = _halved(sb.controller)
+    assert jax.tree.structure(half) == jax.tree.structure(sb.controller)  # why the key
+    assert pytrees.structure(half) != pytrees.structure(sb.controller)
+    keys = jax.random.split(jax.random.PRNGKey(0), pb.shape[0])
+    cfg = sim.SimConfig(dt=0.01, n_records=2, record_every=5)
+    parent = sim.simulate_batch(sb, pb, keys, cfg)
+    child = sim.simulate_batch(sb._replace(controller=half), pb, keys, cfg)
+    child_vmap = sim.simulate_batch(sb._replace(controller=half), pb, keys,
+                                    cfg._replace(lanes=False))
+    np.testing.assert_allclose(np.asarray(child.u_cmd[:, 0]),
+                               0.5 * np.asarray(parent.u_cmd[:, 0]), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(child.plant), np.asarray(child_vmap.plant),
+                               rtol=1e-9, atol=1e-11)
+
+
+def test_studies_do_not_stack_a_subclass_with_its_parent():
+    """A sweep or comparison groups its runs by signature and stacks a group into one
+    batch: a subclass and its parent, same fields, must land in separate groups."""
+    from phalanx.studies import batch as study_batch
+
+    built = build(load_scenario(os.path.join(EXAMPLES, "example1.toml")))
+    child = build(load_scenario(os.path.join(EXAMPLES, "example1.toml")))
+    child.system = child.system._replace(controller=_halved(child.system.controller))
+    groups = study_batch.group_by_signature([built, child, built])
+    assert list(groups.values()) == [[0, 2], [1]]
+    with pytest.raises(ValueError, match="different shapes"):
+        study_batch.stack_runs([built, child])

@@ -586,7 +586,9 @@ def _same_structure(a: _Point, b: _Point) -> str:
     """'' when two points differ in float values only, else what differs."""
     import jax
 
-    if a.treedef != b.treedef or a.mask != b.mask:
+    from phalanx.pytrees import Structure
+
+    if Structure(a.treedef) != Structure(b.treedef) or a.mask != b.mask:
         return "the System's structure"
     if a.built.cfg != b.built.cfg:
         return "the simulation settings"

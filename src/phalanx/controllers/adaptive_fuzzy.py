@@ -97,6 +97,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from phalanx import pytrees
 from phalanx.arrays import const
 from phalanx.controllers.base import Signals
 from phalanx.controllers.feedback_linearization import (
@@ -363,8 +364,8 @@ _OPTIMAL: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
 def _tree_key(tree) -> tuple:
     """A hashable key of a pytree's structure and leaf values."""
-    leaves, treedef = jax.tree.flatten(tree)
-    return (treedef,) + tuple((np.shape(a), np.asarray(a).tobytes()) for a in leaves)
+    leaves, structure = pytrees.flatten(tree)
+    return (structure,) + tuple((np.shape(a), np.asarray(a).tobytes()) for a in leaves)
 
 
 def _optimal_parameters(m, J, L, h_basis, g_basis, samples, n_samples, z_range, zdot_range,

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from phalanx.pytrees import Structure
 from phalanx.sim import field, loop
 from phalanx.sim._fast import lanes
 from phalanx.sim.types import Features, SimConfig, System, Trajectory
@@ -169,9 +170,10 @@ def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
 
     Parameters
     ----------
-    leaves, tree : the System's flat leaves and structure; a leaf flagged in ``flags``
-        carries a leading batch axis B, the others are one member's (shared by all). The
-        System is rebuilt only with one member's leaves.
+    leaves, tree : the System's flat leaves and structure (a treedef, or the
+        :class:`~phalanx.pytrees.Structure` of one that the compiled program takes); a leaf
+        flagged in ``flags`` carries a leading batch axis B, the others are one member's
+        (shared by all). The System is rebuilt only with one member's leaves.
     plant0 : (B, N, 5) initial states.
     keys : (B, ...) one PRNG key per member.
     cfg, features : static settings and the loop's features.
@@ -182,6 +184,7 @@ def simulate_lanes(leaves, tree, plant0: Array, keys: Array, cfg: SimConfig,
     -------
     The batch's Trajectory (leading axis B), as :func:`simulate_vmap` gives it.
     """
+    tree = tree.tree if isinstance(tree, Structure) else tree
     cfg = cfg._replace(features=features)
     mode = field.mode_of(cfg, features, "lanes")
     B = plant0.shape[0]
@@ -329,8 +332,8 @@ def lanes_call(system: System, plant0, keys, cfg: SimConfig, features: Features,
         lv = [next(it) if f else x for x, f in zip(leaves, flags, strict=True)]
         devices = jax.devices()
         if len(devices) < 2 or p.shape[0] % len(devices):
-            return _lanes_jit(lv, tree, p, k, cfg=cfg, features=features, flags=flags,
-                              final_after=after)
+            return _lanes_jit(lv, Structure(tree), p, k, cfg=cfg, features=features,
+                              flags=flags, final_after=after)
         return _lanes_sharded(cfg, features, flags, len(devices), after)(
             jax.tree.unflatten(tree, lv), p, k)
 

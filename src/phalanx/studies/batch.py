@@ -93,12 +93,12 @@ def static_signature(built) -> tuple:
     Two :class:`~phalanx.config.scenario.BuiltRun` with equal signatures can be stacked into one
     batch.
     """
-    import jax
+    from phalanx import pytrees
 
-    leaves, treedef = jax.tree.flatten(built.system)
+    leaves, structure = pytrees.flatten(built.system)
     shapes = tuple((np.shape(a), str(np.asarray(a).dtype)) for a in leaves)
     p0 = np.asarray(built.plant0)
-    return (treedef, shapes, p0.shape, str(p0.dtype), tuple(np.shape(built.key)), built.cfg)
+    return (structure, shapes, p0.shape, str(p0.dtype), tuple(np.shape(built.key)), built.cfg)
 
 
 class StackedRuns(NamedTuple):
@@ -263,9 +263,11 @@ def compiled_batch(stacked: StackedRuns, cfg, features=None):
     """
     import jax
 
+    from phalanx.pytrees import Structure
+
     shapes = tuple((a.shape, str(a.dtype)) for a in stacked.leaves)
-    key = (stacked.treedef, shapes, stacked.plant0.shape, str(stacked.plant0.dtype),
-           stacked.keys.shape, cfg, features)
+    key = (Structure(stacked.treedef), shapes, stacked.plant0.shape,
+           str(stacked.plant0.dtype), stacked.keys.shape, cfg, features)
     exe = _EXECUTABLES.get(key)
     if exe is not None:
         return exe, 0.0

@@ -419,11 +419,11 @@ def _run_group(builts: list) -> list[tuple[Any, float]]:
 
 
 def _group_key(built) -> tuple:
-    import jax
+    from phalanx import pytrees
 
-    leaves, treedef = jax.tree.flatten(built.system)
+    leaves, structure = pytrees.flatten(built.system)
     shapes = tuple((tuple(x.shape), str(x.dtype)) for x in leaves)
-    return (built.cfg, str(treedef), shapes, tuple(built.plant0.shape))
+    return (built.cfg, structure, shapes, tuple(built.plant0.shape))
 
 
 def make_cases(
