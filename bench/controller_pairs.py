@@ -1,6 +1,6 @@
 """Example II with another tree's adaptive controller and this tree's, in one process.
 
-``python bench/controller_pairs.py OLD_ROOT [--reps 20]``
+``python bench/controller_pairs.py OLD_ROOT [--reps 20] [--batch B]``
 
 Runs on this machine's host vary by up to 1.6x between processes minutes apart, more than a
 change to one controller's step moves a run, so this compares the two in one process.
@@ -13,7 +13,9 @@ Example II controller (``examples/paper/example2.toml``), and the two runs (30 s
 median CPU time of each, the median of the per-round ratios new / old with its quartiles,
 Example II over Example I for both (the bench's ``example2_vs_example1_ratio``, in CPU
 time), the first call of each (trace and compile, old first) and the largest difference of
-the two runs' states.
+the two runs' states. With ``--batch B``: batches of B members instead (``simulate_batch``,
+lanes from 8 members, as a sweep's tasks run; member i starts 1e-3 i m and rad from the
+file's poses), Example I's batch likewise.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("old_root", type=Path)
     ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--batch", type=int, default=0, help="members per batch (0: single runs)")
     args = ap.parse_args()
 
     import jax
@@ -65,9 +68,25 @@ def main() -> None:
     s1, p1 = bench.build_example1()
     cfg1 = sim.SimConfig(dt=bench.DT, n_records=bench.STEPS)
     k1 = jax.random.PRNGKey(0)
-    runs = {k: (lambda s=s: sim.simulate_jit(s, b.plant0, b.key, b.cfg))
-            for k, s in systems.items()}
-    runs["example1"] = lambda: sim.simulate_jit(s1, p1, k1, cfg1)
+    if args.batch:
+        B = args.batch
+
+        def stack(tree):
+            return jax.tree.map(lambda a: jnp.stack([a] * B), tree)
+
+        def starts(p):
+            return jnp.stack([p + 1e-3 * i for i in range(B)])
+
+        p2b, p1b, k2b, k1b = starts(b.plant0), starts(p1), stack(b.key), stack(k1)
+        stacked = {k: stack(s) for k, s in systems.items()}
+        runs = {k: (lambda s=s: sim.simulate_batch(s, p2b, k2b, b.cfg))
+                for k, s in stacked.items()}
+        s1b = stack(s1)
+        runs["example1"] = lambda: sim.simulate_batch(s1b, p1b, k1b, cfg1)
+    else:
+        runs = {k: (lambda s=s: sim.simulate_jit(s, b.plant0, b.key, b.cfg))
+                for k, s in systems.items()}
+        runs["example1"] = lambda: sim.simulate_jit(s1, p1, k1, cfg1)
     out = {}
     for k, f in runs.items():
         t0 = time.perf_counter()
@@ -82,7 +101,8 @@ def main() -> None:
             ts[k].append(time.process_time() - t0)
     o, n, e = (np.array(ts[k]) for k in ("old", "new", "example1"))
     r = n / o
-    print(f"Example II: old {np.median(o) * 1e3:.1f} ms, new {np.median(n) * 1e3:.1f} ms "
+    what = f"batch of {args.batch}" if args.batch else "run"
+    print(f"Example II {what}: old {np.median(o) * 1e3:.1f} ms, new {np.median(n) * 1e3:.1f} ms "
           f"(CPU time, median of {args.reps}); Example I {np.median(e) * 1e3:.2f} ms")
     print(f"new / old: {np.median(r):.3f} (quartiles {np.percentile(r, 25):.3f}-"
           f"{np.percentile(r, 75):.3f})")
