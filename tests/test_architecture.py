@@ -13,7 +13,7 @@ SRC = pathlib.Path(__file__).resolve().parents[1] / "src" / "phalanx"
 
 # lowest first; a module may import modules of its own layer or of any layer below
 LAYERS = [
-    ("base", ("phalanx._version", "phalanx.errors", "phalanx.arrays")),
+    ("base", ("phalanx._version", "phalanx.errors", "phalanx.arrays", "phalanx.pytrees")),
     ("model", ("phalanx.model",)),
     ("controllers", ("phalanx.controllers",)),
     ("sim", ("phalanx.sim",)),
