@@ -36,7 +36,10 @@ CASES = ("example2", "noise_failure", "sampled_saturation", "literal_nominal", "
 # relative tolerance per case: round-off (1e-10), except for the literal law, whose state
 # grows by orders of magnitude per step until it is stopped after 7 steps: that growth
 # amplifies a difference of one unit in the last place to about 3e-9 of the frozen state
-RTOL = {"literal_nominal": 1e-7}
+# the batch's member 1 (m guessed at half, J at twice the truth, 20 dB noise) ends with a
+# robot turning at 13 rad/s and speeding up: its last records carry round-off amplified to
+# about 1e-9 (relative) after the step's rewrite of 2026-12-25
+RTOL = {"literal_nominal": 1e-7, "batch": 1e-8}
 
 
 def _example2():
