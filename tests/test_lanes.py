@@ -428,3 +428,37 @@ def test_studies_do_not_stack_a_subclass_with_its_parent():
     assert list(groups.values()) == [[0, 2], [1]]
     with pytest.raises(ValueError, match="different shapes"):
         study_batch.stack_runs([built, child])
+
+
+def test_adaptive_batches_compute_their_rates_once_and_equal_single_runs():
+    """Batches of the adaptive controller compute its state rates once per RK4 stage
+    (``share_rates``: XLA would otherwise recompute the laws in each kernel that reads a
+    rate); the values are the same, so a batch on lanes still equals each member's single
+    run to round-off."""
+    from phalanx.controllers.safe import SafeController
+    from phalanx.sim import field
+    from phalanx.sim._fast.rewrite import shared
+
+    built = build(load_scenario(os.path.join(EXAMPLES, "example2.toml")))
+    ctrl = built.system.controller
+    assert field.rates_shared(ctrl) and field.rates_shared(SafeController(ctrl, None, 0.01))
+    assert not field.rates_shared(_example1_batch(2)[0].controller)
+    x = np.random.default_rng(3).normal(size=(6, 21, 2))
+    x[0, 0, 0] = 0.0
+    got = jax.jit(shared)({"a": jnp.asarray(x), "n": jnp.arange(3)})
+    np.testing.assert_array_equal(np.asarray(got["a"]), x)
+    np.testing.assert_array_equal(np.asarray(got["n"]), np.arange(3))
+
+    B = 8
+    cfg = built.cfg._replace(n_records=21)  # 0.2 s
+    p0 = np.asarray(built.plant0)
+    starts = np.stack([p0 + 0.02 * i for i in range(B)])
+    sb = jax.tree.map(lambda a: jnp.stack([a] * B), built.system)
+    keys = jnp.stack([built.key] * B)
+    batch = sim.simulate_batch(sb, jnp.asarray(starts), keys, cfg)
+    for i in (0, 5):
+        one = sim.simulate_jit(built.system, jnp.asarray(starts[i]), built.key, cfg)
+        np.testing.assert_allclose(np.asarray(batch.plant[i]), np.asarray(one.plant),
+                                   rtol=1e-11, atol=1e-13)
+        np.testing.assert_allclose(np.asarray(batch.u[i]), np.asarray(one.u),
+                                   rtol=1e-9, atol=1e-11)

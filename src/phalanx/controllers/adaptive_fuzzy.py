@@ -484,6 +484,11 @@ class AdaptiveFuzzy:
     #: outgrow the caches (Example II on lanes: 1.3x vmap at 64 members, 0.6-0.9x at 256;
     #: bench/README.md)
     lanes_chunk: ClassVar[int] = 64
+    #: batches compute this controller's state rates once per RK4 stage
+    #: (:func:`phalanx.sim.field.rates_shared`): XLA otherwise recomputes the laws (43)-(44)
+    #: in each kernel that reads a rate (Example II batches 0.85x the time, Example III's
+    #: 0.72x; bench/README.md)
+    share_rates: ClassVar[bool] = True
 
     @property
     def g_start(self) -> str:

@@ -29,7 +29,7 @@ from phalanx.model.sensing import (
     true_measurement,
 )
 from phalanx.sim._fast.lanes import NotLaneable
-from phalanx.sim._fast.rewrite import rewritten
+from phalanx.sim._fast.rewrite import rewritten, shared
 from phalanx.sim.rk4 import rk4_from_k1, rk4_from_k1_looped, rk4_step, tree_axpy
 from phalanx.sim.types import Features, SimConfig, System
 
@@ -167,7 +167,23 @@ def _closed_loop(system: System, mode: Mode, t, y, noise, d):
     ds = _plant_rate(system, mode, t, plant, u, d)
     if mode.features.failures:
         dcs = mask_failed(dcs, ~failed_mask(system.failures, t))
+    if mode.layout != "single" and rates_shared(system.controller):
+        dcs = shared(dcs)
     return (ds, dcs), (u_cmd, u, aux)
+
+
+def rates_shared(controller) -> bool:
+    """Whether a batch computes this controller's state rates once per stage
+    (:func:`phalanx.sim._fast.rewrite.shared`): its class, or that of a controller it
+    wraps as ``inner``, says ``share_rates = True``. XLA copies the computation of a rate
+    into every kernel that reads it (the next stage's state, the RK4 sum); for the
+    adaptive controller's laws that repeats most of its step (bench/README.md). A single
+    run, and batches of the other controllers, measured faster without."""
+    while controller is not None:
+        if getattr(type(controller), "share_rates", False):
+            return True
+        controller = getattr(controller, "inner", None)
+    return False
 
 
 def mask_failed(tree, keep: Array):

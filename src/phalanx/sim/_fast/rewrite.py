@@ -158,6 +158,14 @@ def _shared(y):
     return jnp.sum(jnp.stack([y, jnp.full_like(y, -0.0)]), axis=0)
 
 
+def shared(tree):
+    """Every floating leaf of ``tree`` computed once (:func:`_shared`: the same values, a
+    zero's sign aside), where XLA would otherwise copy the computation of a leaf into
+    each kernel that reads it. Other leaves unchanged."""
+    return jax.tree.map(lambda y: _shared(y) if jnp.issubdtype(y.dtype, jnp.floating) else y,
+                        tree)
+
+
 def _small_batched_dot(eqn, layout: str) -> bool:
     (lc, _), (lb, _) = eqn.params["dimension_numbers"]
     a = eqn.invars[0].aval
