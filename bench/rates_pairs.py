@@ -1,6 +1,6 @@
 """Batches of the adaptive controller with its state rates computed once per stage, and not.
 
-``python bench/rates_pairs.py [--reps 8] [--batch 16]``
+``python bench/rates_pairs.py [--reps 8] [--batch 16] [--stages looped]``
 
 ``AdaptiveFuzzy.share_rates`` (:func:`phalanx.sim.field.rates_shared`) makes a batch
 compute the controller's state rates once per RK4 stage instead of letting XLA copy
@@ -26,7 +26,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-def _program(path: Path, B: int, share: bool):
+def _program(path: Path, B: int, share: bool, stages: str):
     """(the compiled batch as a function of nothing, its name) with the hint set to share."""
     import jax
     import jax.numpy as jnp
@@ -39,6 +39,7 @@ def _program(path: Path, B: int, share: bool):
     d = load_scenario_dict(path)
     d["simulation"]["duration"] = 30.0
     b = build(scenario_from_dict(d))
+    b.cfg = b.cfg._replace(stages=stages)
     s = jax.tree.map(lambda a: jnp.stack([a] * B), b.system)
     p = jnp.stack([b.plant0 + 1e-3 * i for i in range(B)])
     keys = jax.random.split(b.key, B)
@@ -75,6 +76,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=8)
     ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--stages", choices=("unrolled", "looped"), default="unrolled",
+                    help="the RK4 stages written out (the files' setting) or looped (sweeps')")
     args = ap.parse_args()
 
     from phalanx import sim
@@ -90,8 +93,8 @@ def main() -> None:
              ("Example III", paper / "example3.toml", args.batch)]
     for name, path, B in cases:
         t0 = time.perf_counter()
-        off, layout = _program(path, B, False)
-        on, _ = _program(path, B, True)
+        off, layout = _program(path, B, False, args.stages)
+        on, _ = _program(path, B, True, args.stages)
         compile_s = time.perf_counter() - t0
         a, b = jax.block_until_ready(off()), jax.block_until_ready(on())
         diff = float(jnp.max(jnp.abs(a.plant - b.plant)))

@@ -484,10 +484,10 @@ class AdaptiveFuzzy:
     #: outgrow the caches (Example II on lanes: 1.3x vmap at 64 members, 0.6-0.9x at 256;
     #: bench/README.md)
     lanes_chunk: ClassVar[int] = 64
-    #: batches compute this controller's state rates once per RK4 stage
-    #: (:func:`phalanx.sim.field.rates_shared`): XLA otherwise recomputes the laws (43)-(44)
-    #: in each kernel that reads a rate (Example II batches 0.85x the time, Example III's
-    #: 0.72x; bench/README.md)
+    #: batches with the RK4 stages written out compute this controller's state rates once
+    #: per stage (:func:`phalanx.sim.field.rates_shared`): XLA otherwise recomputes the
+    #: laws (43)-(44) in each kernel that reads a rate (Example II batches 0.85x the time,
+    #: Example III's 0.66x; bench/README.md)
     share_rates: ClassVar[bool] = True
 
     @property

@@ -37,19 +37,24 @@ from phalanx.sim.types import Features, SimConfig, System
 class Mode(NamedTuple):
     """How a step is traced (static): the run's :class:`Features`, the layout it is traced
     for (``"single"``, ``"vmap"`` or ``"lanes"``), whether the CPU rewrites apply (with
-    polynomial sin/cos) and whether the lanes layout may be used."""
+    polynomial sin/cos), whether the lanes layout may be used, and whether a controller
+    that asks for it has its state rates computed once per stage (:func:`rates_shared`:
+    batches with the RK4 stages written out)."""
 
     features: Features
     layout: str = "single"
     rewrites: bool = True
     fast_trig: bool = True
     lanes: bool = True
+    share_rates: bool = False
 
 
 def mode_of(cfg: SimConfig, features: Features, layout: str) -> Mode:
     """The Mode of a run with these settings, features and layout on this backend."""
     cpu = jax.default_backend() == "cpu"
-    return Mode(features, layout, cfg.cpu_rewrites and cpu, cfg.fast_trig, cfg.lanes and cpu)
+    share = cpu and layout != "single" and cfg.stages == "unrolled"
+    return Mode(features, layout, cfg.cpu_rewrites and cpu, cfg.fast_trig, cfg.lanes and cpu,
+                share)
 
 
 def _fast(fn, mode: Mode):
@@ -167,18 +172,20 @@ def _closed_loop(system: System, mode: Mode, t, y, noise, d):
     ds = _plant_rate(system, mode, t, plant, u, d)
     if mode.features.failures:
         dcs = mask_failed(dcs, ~failed_mask(system.failures, t))
-    if mode.layout != "single" and rates_shared(system.controller):
+    if mode.share_rates and rates_shared(system.controller):
         dcs = shared(dcs)
     return (ds, dcs), (u_cmd, u, aux)
 
 
 def rates_shared(controller) -> bool:
     """Whether a batch computes this controller's state rates once per stage
-    (:func:`phalanx.sim._fast.rewrite.shared`): its class, or that of a controller it
-    wraps as ``inner``, says ``share_rates = True``. XLA copies the computation of a rate
-    into every kernel that reads it (the next stage's state, the RK4 sum); for the
-    adaptive controller's laws that repeats most of its step (bench/README.md). A single
-    run, and batches of the other controllers, measured faster without."""
+    (:func:`phalanx.sim._fast.rewrite.shared`; :attr:`Mode.share_rates`: batches whose
+    RK4 stages are written out): its class, or that of a controller it wraps as
+    ``inner``, says ``share_rates = True``. With the stages written out XLA copies the
+    computation of a rate into every kernel that reads it (the next stages' states, the
+    RK4 sum); for the adaptive controller's laws that repeats most of its step
+    (bench/README.md). Single runs, looped stages (which compute each stage's rates once
+    already) and batches of the other controllers measured faster without."""
     while controller is not None:
         if getattr(type(controller), "share_rates", False):
             return True
