@@ -15,6 +15,7 @@ from collections import OrderedDict
 import jax
 import numpy as np
 
+from phalanx.pytrees import Structure
 from phalanx.sim import batch, loop
 from phalanx.sim._fast import executables, lanes
 from phalanx.sim.types import ALL_FEATURES, Features, SimConfig
@@ -102,8 +103,8 @@ class _Compiled:
         if flags is None:
             return None
         leaves, tree = jax.tree.flatten(system)
-        key = (tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
-               np.shape(plant0), cfg, flags)
+        shapes = tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves)
+        key = (Structure(tree), shapes, np.shape(plant0), cfg, flags)
         if key in self._not_laneable:
             return None
         shared = jax.tree.unflatten(
